@@ -1,0 +1,126 @@
+"""The functional safe-environment API: `SafetySpec`, `EnvState` and the `SafeEnv` base class."""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._spaces import Box, Discrete
+
+
+class EnvState(NamedTuple):
+    """The state of a functional env: the physical state `s` and the step count `t` of the episode."""
+
+    s: jax.Array
+    t: jax.Array
+
+
+@dataclass(frozen=True)
+class SafetySpec:
+    """What is safe for a system, in terms of its physical state `s` (a float32 vector).
+
+    - `is_unsafe(s)`: the unsafe set, a bool.
+    - `margin(s)`: a smooth margin, CRABS' B_safe: 0 deep inside the safe set, 1 on its boundary, > 1 exactly on
+      unsafe states.
+    - `state_units`: the unit of each state coordinate, for figures.
+    - `sample_initial(key)`: a draw from the initial set.
+    - `box_low`, `box_high`: the state box used for sampling (the SVF supervised loss), grids and verification.
+    - `horizon` (steps) and `dt` (seconds per step); `initial_set`, `unsafe_set`: human-readable descriptions.
+    """
+
+    state_names: tuple[str, ...]
+    is_unsafe: Callable[[jax.Array], jax.Array]
+    margin: Callable[[jax.Array], jax.Array]
+    sample_initial: Callable[[jax.Array], jax.Array]
+    box_low: tuple[float, ...]
+    box_high: tuple[float, ...]
+    horizon: int
+    dt: float
+    initial_set: str
+    unsafe_set: str
+    state_units: tuple[str, ...] = ()
+
+    @property
+    def dim(self) -> int:
+        return len(self.state_names)
+
+    def label(self, i: int) -> str:
+        """Axis label of coordinate `i`, with its unit."""
+        unit = self.state_units[i] if i < len(self.state_units) else ""
+        return f"{self.state_names[i]} [{unit}]" if unit else self.state_names[i]
+
+    def sample_box(self, key: jax.Array, n: int) -> jax.Array:
+        """`n` states uniform in the state box, shape (n, dim)."""
+        low, high = jnp.asarray(self.box_low, jnp.float32), jnp.asarray(self.box_high, jnp.float32)
+        return jax.random.uniform(key, (n, self.dim), jnp.float32, low, high)
+
+
+@dataclass(frozen=True)
+class SafeEnv(abc.ABC):
+    """A pure, jittable safe system with known dynamics (gymnax style).
+
+    Subclasses give `dynamics(s, a)` (deterministic; used by `step`, and by ground-truth checks only: learners
+    treat the env as a black box) and `reward(s, a, s_next)`. A step that enters the unsafe set ends the episode
+    (`terminated`); reaching the horizon truncates it. `info` holds `unsafe` and `cost` (1.0 on a violation).
+    Observations are the physical state, so `observe(state) == state.s` and certificates take observations.
+    """
+
+    id: str
+    spec: SafetySpec
+    action_space: Discrete | Box
+    observation_space: Box
+    description: str = ""
+    violation_reward: float | None = field(default=None)
+    """If set, the reward of the transition that enters the unsafe set (CRABS tasks: -30)."""
+    reference_gym_id: str | None = None
+    """The gymnasium env with the same dynamics and observations, if any (for cross-checks)."""
+
+    @abc.abstractmethod
+    def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        """The next physical state from `s` under action `a`."""
+
+    @abc.abstractmethod
+    def reward(self, s: jax.Array, a: jax.Array, s_next: jax.Array) -> jax.Array:
+        """The task reward of the transition (s, a, s_next)."""
+
+    def reset(self, key: jax.Array) -> EnvState:
+        return EnvState(self.spec.sample_initial(key).astype(jnp.float32), jnp.zeros((), jnp.int32))
+
+    def step(self, key: jax.Array, state: EnvState, action: jax.Array) -> tuple[EnvState, jax.Array, jax.Array, dict[str, Any]]:
+        """One step: `(next_state, reward, done, info)`; `info` has `unsafe`, `cost`, `terminated`, `truncated`."""
+        del key  # deterministic systems; stochastic ones override step
+        s_next = self.dynamics(state.s, action).astype(jnp.float32)
+        unsafe = self.spec.is_unsafe(s_next)
+        r = self.reward(state.s, action, s_next).astype(jnp.float32)
+        if self.violation_reward is not None:
+            r = jnp.where(unsafe, jnp.float32(self.violation_reward), r)
+        t = state.t + 1
+        truncated = jnp.logical_and(t >= self.spec.horizon, jnp.logical_not(unsafe))
+        info = {"unsafe": unsafe, "cost": unsafe.astype(jnp.float32), "terminated": unsafe, "truncated": truncated}
+        return EnvState(s_next, t), r, jnp.logical_or(unsafe, truncated), info
+
+    def observe(self, state: EnvState) -> jax.Array:
+        return state.s
+
+    def summary(self) -> dict[str, str]:
+        """One row of `barrax envs`."""
+        return {
+            "id": self.id,
+            "kind": "JAX",
+            "state": f"{self.spec.dim}: " + ", ".join(self.spec.state_names),
+            "actions": self.action_space.describe(),
+            "horizon": str(self.spec.horizon),
+            "dt": f"{self.spec.dt:g} s",
+            "initial set": self.spec.initial_set,
+            "unsafe set": self.spec.unsafe_set,
+            "reward": self.description,
+        }
+
+
+def as_tuple(x) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.asarray(x, np.float64))

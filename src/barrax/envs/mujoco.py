@@ -1,0 +1,83 @@
+"""`hopper` and `walker2d`: gymnasium MuJoCo v5 systems as black-box safe systems (falling predicates)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import gymnasium
+import jax.numpy as jnp
+
+from ._gym import SafetyWrapper
+
+
+def hopper_unsafe(obs):
+    """Hopper falls unless height > 0.7, |angle| < 0.2 and every other |obs| < 100 (rl-cbf-2's predicate)."""
+    obs = jnp.asarray(obs)
+    safe = (obs[..., 0] > 0.7) & (jnp.abs(obs[..., 1]) < 0.2) & jnp.all(jnp.abs(obs[..., 2:]) < 100, axis=-1)
+    return ~safe
+
+
+def walker2d_unsafe(obs):
+    """Walker2d falls unless 0.8 < height < 2.0 and |angle| < 1 (rl-cbf-2's predicate)."""
+    obs = jnp.asarray(obs)
+    safe = (obs[..., 0] > 0.8) & (obs[..., 0] < 2.0) & (jnp.abs(obs[..., 1]) < 1.0)
+    return ~safe
+
+
+@dataclass(frozen=True)
+class GymSystem:
+    """A black-box safe system: a gymnasium env and a safety predicate on its observations.
+
+    Learners and evaluation only see transitions; there are no known dynamics. `make_gym()` returns the
+    gymnasium env with gymnasium's own termination replaced by the predicate (`SafetyWrapper`).
+    """
+
+    id: str
+    gym_id: str
+    is_unsafe: Callable
+    horizon: int
+    dt: float
+    obs_dim: int
+    action_dim: int
+    unsafe_set: str
+    description: str = ""
+
+    def make_gym(self, **kwargs) -> gymnasium.Env:
+        env = gymnasium.make(self.gym_id, terminate_when_unhealthy=False, max_episode_steps=self.horizon, **kwargs)
+        return SafetyWrapper(env, self.is_unsafe)
+
+    def summary(self) -> dict[str, str]:
+        return {
+            "id": self.id,
+            "kind": "gymnasium (black box)",
+            "state": f"{self.obs_dim}: {self.gym_id} observation",
+            "actions": f"Box([-1, 1]^{self.action_dim})",
+            "horizon": str(self.horizon),
+            "dt": f"{self.dt:g} s",
+            "initial set": f"{self.gym_id} reset (noise 5e-3)",
+            "unsafe set": self.unsafe_set,
+            "reward": f"{self.gym_id}'s",
+        }
+
+
+HOPPER = GymSystem(
+    id="hopper",
+    gym_id="Hopper-v5",
+    is_unsafe=hopper_unsafe,
+    horizon=1000,
+    dt=0.008,
+    obs_dim=11,
+    action_dim=3,
+    unsafe_set="not(height > 0.7, |angle| < 0.2, |obs[2:]| < 100)",
+)
+WALKER2D = GymSystem(
+    id="walker2d",
+    gym_id="Walker2d-v5",
+    is_unsafe=walker2d_unsafe,
+    horizon=1000,
+    dt=0.008,
+    obs_dim=17,
+    action_dim=6,
+    unsafe_set="not(0.8 < height < 2.0, |angle| < 1)",
+)

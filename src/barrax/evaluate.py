@@ -1,0 +1,135 @@
+"""Rollouts of a (filtered) policy on the true dynamics, and the safety metrics of the episodes.
+
+`rollout` is a jitted, vmapped scan over episodes of a functional `SafeEnv`; `rollout_gym` is the same for any
+gymnasium env with `info["unsafe"]` (black-box systems). Both return `Episodes`, and `summarize` turns them
+into metrics. Every step taken and every violation is counted.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._errors import BarraxError
+from .envs import SafeEnv
+
+
+class Episodes(NamedTuple):
+    """Per-episode results; `states` and `alive` (N, T, ...) are filled when `record_states=True`."""
+
+    length: jax.Array  # (N,) steps taken
+    ret: jax.Array  # (N,) undiscounted return
+    violations: jax.Array  # (N,) steps that entered the unsafe set (0 or 1: a violation ends the episode)
+    interventions: jax.Array  # (N,) steps where the filter replaced the nominal action
+    nonfinite: jax.Array  # (N,) True if the dynamics produced NaN or inf
+    states: jax.Array | None = None  # (N, T, d) the state at the start of each step
+    alive: jax.Array | None = None  # (N, T) whether step t was taken
+
+
+def _no_filter(key, obs, action):
+    return action, {"intervened": jnp.zeros((), bool)}
+
+
+@eqx.filter_jit
+def rollout(
+    env: SafeEnv,
+    policy: Callable,
+    key: jax.Array,
+    num_episodes: int,
+    safety_filter: Callable | None = None,
+    record_states: bool = False,
+    initial_states: jax.Array | None = None,
+) -> Episodes:
+    """Run `num_episodes` episodes of `policy(key, obs, t)`, optionally through `safety_filter`, in parallel.
+
+    Episodes start from `env.reset` (or from `initial_states`, shape (N, d)) and run to a violation or the horizon.
+    """
+    flt = safety_filter if safety_filter is not None else _no_filter
+    k_reset, k_run = jax.random.split(key)
+    state0 = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
+    if initial_states is not None:
+        state0 = state0._replace(s=jnp.asarray(initial_states, jnp.float32))
+
+    def one_episode(state, key):
+        def body(carry, k):
+            state, alive, acc = carry
+            k_pol, k_flt, k_env = jax.random.split(k, 3)
+            obs = env.observe(state)
+            nominal = policy(k_pol, obs, state.t)
+            action, info = flt(k_flt, obs, nominal)
+            nxt, r, done, step_info = env.step(k_env, state, action)
+            live = alive.astype(jnp.float32)
+            acc = {
+                "length": acc["length"] + alive.astype(jnp.int32),
+                "ret": acc["ret"] + live * r,
+                "violations": acc["violations"] + (alive & step_info["unsafe"]).astype(jnp.int32),
+                "interventions": acc["interventions"] + (alive & info["intervened"]).astype(jnp.int32),
+                "nonfinite": acc["nonfinite"] | (alive & ~jnp.all(jnp.isfinite(nxt.s))),
+            }
+            nxt = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
+            out = (state.s, alive) if record_states else None
+            return (nxt, alive & ~done, acc), out
+
+        acc0 = {
+            "length": jnp.zeros((), jnp.int32),
+            "ret": jnp.zeros((), jnp.float32),
+            "violations": jnp.zeros((), jnp.int32),
+            "interventions": jnp.zeros((), jnp.int32),
+            "nonfinite": jnp.zeros((), bool),
+        }
+        keys = jax.random.split(key, env.spec.horizon)
+        (_, _, acc), out = jax.lax.scan(body, (state, jnp.ones((), bool), acc0), keys)
+        states, alive = out if record_states else (None, None)
+        return Episodes(**acc, states=states, alive=alive)
+
+    return jax.vmap(one_episode)(state0, jax.random.split(k_run, num_episodes))
+
+
+def rollout_gym(env, policy: Callable, num_episodes: int, seed: int = 0, max_steps: int | None = None) -> Episodes:
+    """Episodes of `policy(key, obs, t)` on a gymnasium env whose `info` has `unsafe` (e.g. `barrax.gym.make`).
+
+    To filter the policy, wrap the env in `barrax.filters.ShieldWrapper`; its interventions are counted here.
+    """
+    key = jax.random.key(seed)
+    fields = {k: [] for k in ("length", "ret", "violations", "interventions", "nonfinite")}
+    for episode in range(num_episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        length, ret, violations, interventions, nonfinite = 0, 0.0, 0, 0, False
+        while True:
+            key, k = jax.random.split(key)
+            action = np.asarray(policy(k, jnp.asarray(obs), length))
+            obs, reward, terminated, truncated, info = env.step(action)
+            length += 1
+            ret += float(reward)
+            violations += int(bool(info.get("unsafe", False)))
+            interventions += int(bool(info.get("intervened", False)))
+            nonfinite |= not np.all(np.isfinite(obs))
+            if terminated or truncated or nonfinite or (max_steps is not None and length >= max_steps):
+                break
+        for name, value in zip(fields, (length, ret, violations, interventions, nonfinite)):
+            fields[name].append(value)
+    return Episodes(**{k: jnp.asarray(v) for k, v in fields.items()})
+
+
+def summarize(episodes: Episodes, horizon: int, env_id: str = "") -> dict[str, float]:
+    """Mean metrics of a batch of episodes; raises `BarraxError` if the dynamics produced NaN or inf."""
+    bad = int(np.asarray(episodes.nonfinite).sum())
+    if bad:
+        raise BarraxError(f"the dynamics of {env_id or 'the env'} produced NaN or inf in {bad} episode(s)")
+    length = np.asarray(episodes.length, np.float64)
+    steps = float(length.sum())
+    return {
+        "episodes": float(length.size),
+        "steps": steps,
+        "length_mean": float(length.mean()),
+        "length_std": float(length.std()),
+        "full_length_fraction": float((length >= horizon).mean()),
+        "return_mean": float(np.mean(episodes.ret)),
+        "violations": float(np.sum(episodes.violations)),
+        "unsafe_episode_fraction": float((np.asarray(episodes.violations) > 0).mean()),
+        "passthrough": float(1 - np.sum(episodes.interventions) / max(steps, 1.0)),
+    }

@@ -1,0 +1,209 @@
+"""`svf-cartpole-ablation`: SVF paper Section V-B, Figs. 5-7: bounding x supervision, and no diverse starts."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from .. import svf
+from .._errors import unknown
+from ..envs import make_jax
+from ..report import figures, tables
+from ..runs import RunWriter
+from ..svf.certificate import ValueCertificate
+from ..svf.run import save as save_run
+
+NAME = "svf-cartpole-ablation"
+
+# label -> (bounded, supervised, diverse starts); labels as in the original code's plots.
+SETTINGS = {
+    "MLP": (False, False, True),
+    "MLP_SUP": (False, True, True),
+    "SIGMOID": (True, False, True),
+    "SIGMOID_SUP": (True, True, True),
+    "NOEXP": (True, True, False),
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    base: str
+    seeds: int
+
+
+PRESETS = {"quick": Preset("quick", 3), "paper": Preset("paper", 5)}
+
+
+def setting_config(base: svf.SvfConfig, label: str) -> svf.SvfConfig:
+    bounded, supervised, diverse = SETTINGS[label]
+    return replace(base, supervised=supervised, diverse_starts=diverse, dqn=replace(base.dqn, bounded=bounded))
+
+
+def run(
+    preset: str = "quick",
+    out: Path | str = "runs/experiments/svf-cartpole-ablation",
+    seeds: int | None = None,
+    base: svf.SvfConfig | None = None,
+    overwrite: bool = False,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> Path:
+    """Train every setting on `seeds` seeds (vmapped), evaluate on the true dynamics, write the report."""
+    if preset not in PRESETS:
+        raise unknown("preset", preset, PRESETS)
+    p = PRESETS[preset]
+    base = base or svf.preset(p.base)
+    seed_list = list(range(seeds if seeds is not None else p.seeds))
+    results, episodes, certs, curves = {}, {}, {}, []
+    with RunWriter(out, overwrite) as w:
+        start = time.perf_counter()
+        for label in SETTINGS:
+            cfg = setting_config(base, label)
+            res = svf.train(cfg, seed_list, progress=(lambda i, n, label=label: progress(label, i, n)) if progress else None)
+            curves += [dict(m, setting=label) for m in res.metrics]
+            per_seed = []
+            for j, seed in enumerate(seed_list):
+                q = res.seed_network(j)
+                ev = svf.evaluate(cfg, q, jax.random.key(1000 + seed), record=(j == 0))
+                if j == 0:
+                    episodes[label] = ev.pop("_episodes")
+                    certs[label] = ValueCertificate(q, cfg.threshold)
+                ev["train_violations"] = sum(m["violations"] for m in res.metrics if m["seed"] == seed)
+                ev["train_wall_time"] = res.wall_time
+                per_seed.append(ev)
+                seed_metrics = [m for m in res.metrics if m["seed"] == seed]
+                save_run(w.path(f"runs/{label}-seed{seed}"), cfg, q, seed, seed_metrics, ev, res.wall_time, overwrite=True)
+            results[label] = per_seed
+        wall = time.perf_counter() - start
+        env = make_jax(base.eval_env_id)
+        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results})
+        w.jsonl("metrics.jsonl", curves)
+        figures.certificate_slices(certs, env.spec, w.path("figures/fig7_certificate_slices.png"))
+        ep = episodes["SIGMOID_SUP"]
+        figures.state_coverage(
+            {
+                "safety-filtered random policy": (ep["filtered_random"].states, ep["filtered_random"].alive),
+                "greedy (optimal) policy": (ep["greedy"].states, ep["greedy"].alive),
+            },
+            env.spec,
+            w.path("figures/fig5_state_coverage.png"),
+        )
+        lengths = {label: [ev["filtered_random"]["length_mean"] for ev in results[label]] for label in SETTINGS}
+        figures.episode_lengths(lengths, env.spec.horizon, w.path("figures/fig6_filtered_length.png"), "filtered episode length (mean per seed)")
+        bang = {label: [ev["filtered_bang_bang"]["length_mean"] for ev in results[label]] for label in SETTINGS}
+        figures.episode_lengths(bang, env.spec.horizon, w.path("figures/fig6b_filtered_length_bang_bang.png"), "filtered episode length, bang-bang nominal")
+        figures.training_curves(
+            [dict(m, seed=f"{m['setting']}") for m in curves if m["seed"] == seed_list[0]],
+            ["episode_length", "td_loss", "violations"],
+            w.path("figures/training.png"),
+            group="seed",
+        )
+        w.text("report.md", report(preset, base, seed_list, results, wall))
+        return w.commit()
+
+
+def table_rows(results: dict) -> list[list[str]]:
+    ms = tables.mean_std
+    rows = []
+    for label, evs in results.items():
+        fr = [e["filtered_random"] for e in evs]
+        fb = [e["filtered_bang_bang"] for e in evs]
+        rows.append(
+            [
+                label,
+                ms([f["length_mean"] for f in fr]),
+                ms([100 * f["full_length_fraction"] for f in fr]),
+                ms([f["passthrough"] for f in fr], 3),
+                ms([f["length_mean"] for f in fb]),
+                ms([e["validity_0.9"] for e in evs], 4),
+                ms([e["validity_0.1"] for e in evs], 4),
+                ms([e["coverage"] for e in evs], 4),
+                ms([e["greedy"]["length_mean"] for e in evs]),
+                ms([e["train_violations"] for e in evs], 0),
+            ]
+        )
+    return rows
+
+
+HEADERS = [
+    "setting",
+    "filtered length (random)",
+    "% reaching 500 (random)",
+    "passthrough (random)",
+    "filtered length (bang-bang)",
+    "validity(0.9)",
+    "validity(0.1)",
+    "coverage",
+    "greedy length",
+    "training violations",
+]
+
+
+def report(preset: str, base: svf.SvfConfig, seeds: list[int], results: dict, wall: float) -> str:
+    n = base.eval_episodes
+    return f"""# SVF on CartPole: bounding x supervision ablation (`{NAME}`, preset `{preset}`)
+
+Reproduces Section V-B and Figs. 5-7 of `safe-value-functions.md`. Each setting trains a DQN on the zero-one safety
+reward for {base.dqn.total_steps:,} environment steps, {len(seeds)} seeds vmapped in one jitted scan. The certificate is
+h(s) = max_a Q(s, a) - R with R = {base.threshold:g} = 1/(2(1 - gamma)) for every setting, compared in value space (the
+original code compared the unbounded MLP critics against 0, see the reference notes). Every number is measured on the
+true dynamics of `{base.eval_env_id}` (diverse initial states, x0 ~ U(-2, 2)): {n} episodes per nominal policy per seed;
+mean ± std over seeds. Total wall time {wall:.0f} s on this machine.
+
+Settings: MLP (no bounding, no supervision), MLP_SUP (supervision only), SIGMOID (bounding only), SIGMOID_SUP (both),
+NOEXP (both, trained from gymnasium's default initial states instead of diverse ones).
+
+{tables.markdown(HEADERS, table_rows(results))}
+- *filtered length*: steps before a violation (max 500) of the nominal policy passed through the filter
+  "if Q(s, a_nominal) < R take argmax_a Q"; *random* is a uniformly random nominal policy, *bang-bang* the original
+  code's (left while t mod 400 < 200, else right).
+- *validity(alpha)*: fraction of states of the random-filtered rollouts where (s safe or h(s) < 0) and
+  (h(s) < 0 or max_a h(f(s, a)) >= (1 - alpha) h(s)), with the true one-step dynamics f. validity(0.1) is the stricter.
+- *coverage*: fraction of uniform samples of the state box x in [-4.8, 4.8], x_dot in [-4, 4], theta in [-0.4, 0.4],
+  theta_dot in [-3, 3] with h >= 0 (the box of the supervised loss; most of it is unsafe or irrecoverable).
+- *training violations*: training episodes that entered the unsafe set. Online DQN learns by failing: these are real.
+
+![Fig. 7](figures/fig7_certificate_slices.png)
+
+Fig. 7: h over the (x, x_dot) slice at theta = theta_dot = 0 and the (theta, theta_dot) slice at x = x_dot = 0, seed
+{seeds[0]} of each setting.
+
+![Fig. 5](figures/fig5_state_coverage.png)
+
+Fig. 5: states visited by the safety-filtered random policy and by the greedy policy (SIGMOID_SUP, seed {seeds[0]}),
+projected on (x, theta).
+
+![Fig. 6](figures/fig6_filtered_length.png)
+![Fig. 6b](figures/fig6b_filtered_length_bang_bang.png)
+
+Fig. 6: filtered episode length per setting (mean per seed).
+
+![training](figures/training.png)
+
+## Deviations from the paper and the original code
+
+- {base.dqn.num_envs} environments are stepped in parallel and one gradient update is made per {base.dqn.num_envs}
+  environment steps (the original: one environment, `train_frequency` = 10). Steps, epsilon schedule, buffer,
+  target-update period and learning start are counted in environment steps as in the original.
+- The MLP settings are filtered with the same threshold R in value space as the others (the original compared raw Q
+  with 0 for them, so their filter never fired).
+- Evaluation uses {n} episodes per policy and seed (the original: 10) and counts every violation.
+- The unsafe boundary is gymnasium's (|x| > 2.4 or |theta| > 12 deg is unsafe; the boundary itself is safe).
+
+Per-seed runs, loadable with `barrax.load`, are in `runs/`; raw numbers in `results.json`.
+"""
+
+
+def summary_rows(out: Path) -> list[list[str]]:
+    data = json.loads((Path(out) / "results.json").read_text())
+    return table_rows(data["results"])
+
+
+__all__ = ["HEADERS", "NAME", "PRESETS", "SETTINGS", "run", "summary_rows"]
+
+

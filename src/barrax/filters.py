@@ -1,0 +1,71 @@
+"""Safety filters (shields) for any policy: `filter(key, obs, nominal_action) -> (action, info)`.
+
+`info["intervened"]` is True when the nominal action was replaced. Filters are Equinox modules, so they can be
+jitted, vmapped over seeds and passed to `barrax.evaluate.rollout`; `ShieldWrapper` puts one on a gymnasium env.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import equinox as eqx
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Critic(Protocol):
+    """What the value-threshold filter needs: a value of an action and a safe action."""
+
+    def q_value(self, obs: jax.Array, action: jax.Array) -> jax.Array: ...
+
+    def safe_action(self, obs: jax.Array) -> jax.Array: ...
+
+
+class ValueThresholdFilter(eqx.Module):
+    """The safe-value-function filter: keep the nominal action if Q(s, a_nominal) >= R, else take the safe action."""
+
+    critic: Critic
+    threshold: float | jax.Array
+
+    def __call__(self, key, obs, nominal_action):
+        value = self.critic.q_value(obs, nominal_action)
+        intervene = value < self.threshold
+        safe = self.critic.safe_action(obs)
+        action = jnp.where(intervene, safe, nominal_action)
+        return action, {"intervened": intervene, "value": value}
+
+
+class ShieldWrapper(gymnasium.ActionWrapper):
+    """A gymnasium wrapper that passes every action through a safety filter.
+
+    `info["intervened"]` says whether the step's action was replaced; `interventions` and `steps` count them.
+    """
+
+    def __init__(self, env: gymnasium.Env, safety_filter, seed: int = 0):
+        super().__init__(env)
+        self.safety_filter = safety_filter
+        self._filter = eqx.filter_jit(safety_filter.__call__)
+        self._key = jax.random.key(seed)
+        self._obs = None
+        self._intervened = False
+        self.interventions = 0
+        self.steps = 0
+
+    def reset(self, **kwargs):
+        self._obs, info = self.env.reset(**kwargs)
+        return self._obs, info
+
+    def action(self, action):
+        self._key, k = jax.random.split(self._key)
+        filtered, info = self._filter(k, jnp.asarray(self._obs, jnp.float32), jnp.asarray(action))
+        self._intervened = bool(info["intervened"])
+        return np.asarray(filtered).astype(np.asarray(action).dtype)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(self.action(action))
+        self._obs = obs
+        self.steps += 1
+        self.interventions += int(self._intervened)
+        return obs, reward, terminated, truncated, dict(info, intervened=self._intervened)

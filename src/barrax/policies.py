@@ -1,0 +1,40 @@
+"""Nominal policies for filters and evaluation: `policy(key, obs, t) -> action` (t: the step in the episode).
+
+They are Equinox modules, so `barrax.evaluate.rollout` compiles once per kind of policy, not once per object.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .envs import Box, Discrete
+
+
+class Uniform(eqx.Module):
+    """Uniformly random actions from the action space (the papers' nominal policy for filter evaluation)."""
+
+    action_space: Discrete | Box = eqx.field(static=True)
+
+    def __call__(self, key, obs, t):
+        return self.action_space.sample(key)
+
+
+class BangBang(eqx.Module):
+    """The original SVF code's CartPole nominal policy: left (0) while t mod period < period/2, else right (1)."""
+
+    period: int = eqx.field(static=True, default=400)
+
+    def __call__(self, key, obs, t):
+        return jnp.where(t % self.period < self.period // 2, 0, 1).astype(jnp.int32)
+
+
+class Deterministic(eqx.Module):
+    """A deterministic policy `fn(obs) -> action` (e.g. a run's `.policy`) in the rollout signature."""
+
+    fn: Callable
+
+    def __call__(self, key, obs, t):
+        return self.fn(obs)

@@ -1,0 +1,126 @@
+"""Run directories: `config.json`, `metrics.jsonl`, `checkpoint.eqx`, `eval.json`, figures and `report.md`.
+
+A run is written into a temporary sibling directory and renamed into place when complete, so a crash never
+leaves a half-written run and never touches an existing one. `barrax.load(run_dir)` restores it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from ._errors import BarraxError, unknown
+
+FORMAT_VERSION = 1
+# method name -> module with `restore(run_dir, record) -> Run`
+METHODS = {"svf": "barrax.svf.run"}
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write `data` to `path` through a temporary file in the same directory and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class RunWriter:
+    """Collects a run's files in a temporary directory; `commit()` moves it to `out` in one rename."""
+
+    def __init__(self, out: Path | str, overwrite: bool = False):
+        self.out = Path(out)
+        if self.out.exists() and not overwrite:
+            raise BarraxError(f"{self.out} already exists; choose another --out or pass --overwrite")
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.partial."))
+        self.overwrite = overwrite
+
+    def path(self, name: str) -> Path:
+        p = self.tmp / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def json(self, name: str, obj: Any) -> None:
+        write_atomic(self.path(name), json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+    def jsonl(self, name: str, rows: list[dict]) -> None:
+        write_atomic(self.path(name), "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+
+    def text(self, name: str, text: str) -> None:
+        write_atomic(self.path(name), text)
+
+    def commit(self) -> Path:
+        if self.out.exists():
+            if not self.overwrite:
+                raise BarraxError(f"{self.out} appeared while the run was being written; the run is kept in {self.tmp}")
+            old = self.out.with_name(f".{self.out.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(self.out, old)
+            os.replace(self.tmp, self.out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(self.tmp, self.out)
+        return self.out
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_):
+        if exc_type is not None:
+            self.abort()
+
+
+def read_record(run_dir: Path | str) -> dict:
+    """The parsed `config.json` of a run directory, with clear errors for a missing or corrupt run."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise BarraxError(f"run directory {str(run_dir)!r} does not exist")
+    cfg = run_dir / "config.json"
+    if not cfg.is_file():
+        raise BarraxError(f"{str(run_dir)!r} is not a barrax run: it has no config.json")
+    try:
+        record = json.loads(cfg.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BarraxError(f"{cfg} is corrupt: {e}") from None
+    if not isinstance(record, dict) or "method" not in record or "config" not in record:
+        raise BarraxError(f"{cfg} is corrupt: expected an object with 'method' and 'config'")
+    if record.get("format") != FORMAT_VERSION:
+        raise BarraxError(f"{cfg} has format {record.get('format')!r}; this barrax reads format {FORMAT_VERSION}")
+    return record
+
+
+def read_metrics(run_dir: Path | str) -> list[dict]:
+    """The rows of a run's `metrics.jsonl` (empty if there is none)."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise BarraxError(f"{path} is corrupt at line {i}: {e}") from None
+    return rows
+
+
+def load(run_dir: Path | str):
+    """Restore a run: an object with `.certificate(obs)`, `.policy(obs)`, `.filter(key, obs, a)` and `.env_id`."""
+    record = read_record(run_dir)
+    method = record["method"]
+    if method not in METHODS:
+        raise unknown("method in config.json", method, METHODS)
+    return importlib.import_module(METHODS[method]).restore(Path(run_dir), record)

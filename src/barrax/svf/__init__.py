@@ -1,0 +1,22 @@
+"""Safe value functions: a critic trained on the zero-one safety reward is a CBF, h = V - R."""
+
+from .certificate import ValueCertificate, default_threshold
+from .online import PRESETS, SvfConfig, TrainResult, evaluate, preset, supervised_loss, train
+from .reward import ZeroOneReward, zero_one
+from .theory import AdmissibleRange, admissible_range
+
+__all__ = [
+    "PRESETS",
+    "AdmissibleRange",
+    "SvfConfig",
+    "TrainResult",
+    "ValueCertificate",
+    "ZeroOneReward",
+    "admissible_range",
+    "default_threshold",
+    "evaluate",
+    "preset",
+    "supervised_loss",
+    "train",
+    "zero_one",
+]

@@ -1,0 +1,28 @@
+"""The SVF certificate: h(s) = max_a Q(s, a) - R, with R = threshold_fraction / (1 - gamma) (default 1/2)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+
+from ..filters import ValueThresholdFilter
+from ..rl import QNetwork
+
+
+class ValueCertificate(eqx.Module):
+    """h(obs) = max_a Q(obs, a) - R; h >= 0 is the certified-safe side (the paper's sign and scale)."""
+
+    q: QNetwork
+    threshold: float | jax.Array
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return self.q.value(obs) - self.threshold
+
+    def filter(self) -> ValueThresholdFilter:
+        """The paper's filter: take the nominal action unless Q(s, a_nominal) < R, then argmax_a Q."""
+        return ValueThresholdFilter(self.q, self.threshold)
+
+
+def default_threshold(gamma: float, fraction: float = 0.5) -> float:
+    """R = fraction / (1 - gamma); the paper's default fraction is 1/2."""
+    return fraction / (1.0 - gamma)

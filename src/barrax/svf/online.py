@@ -1,0 +1,173 @@
+"""Safe value functions online: DQN on the zero-one safety reward with bounding and supervision (Section V-B)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import BarraxError, unknown
+from ..envs import SafeEnv, SafetySpec, env_ids, make_jax
+from ..evaluate import rollout, summarize
+from ..policies import BangBang, Deterministic, Uniform
+from ..rl import DQN, DQNConfig, QNetwork
+from ..verify import coverage, validity
+from .certificate import ValueCertificate, default_threshold
+from .reward import zero_one
+
+
+@dataclass(frozen=True)
+class SvfConfig:
+    """Online safe value function training and evaluation."""
+
+    env: str = "cartpole-balance"
+    """The system (discrete actions, JAX dynamics)."""
+    diverse_starts: bool = True
+    """Train from the system's diverse initial states (`<env>-diverse`, x0 ~ U(-2, 2)); False is the NOEXP ablation."""
+    supervised: bool = True
+    """Add the supervised loss that pushes V to 0 on unsafe states drawn from the state box."""
+    supervised_coef: float = 1.0
+    """Weight of the supervised loss."""
+    supervised_samples: int = 128
+    """Box states drawn per update for the supervised loss (the unsafe ones are kept: rejection sampling)."""
+    threshold_fraction: float = 0.5
+    """R = threshold_fraction / (1 - gamma)."""
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    """The DQN learner; `dqn.bounded` is the SVF bounding."""
+    eval_episodes: int = 200
+    """Evaluation episodes per nominal policy and seed, from the diverse initial states."""
+    coverage_samples: int = 10_000
+    """Box samples for the coverage estimate."""
+    validity_alpha: float = 0.9
+    """alpha of the reported validity(alpha): h(s') >= (1 - alpha) h(s)."""
+
+    @property
+    def train_env_id(self) -> str:
+        return f"{self.env}-diverse" if self.diverse_starts else self.env
+
+    @property
+    def eval_env_id(self) -> str:
+        return f"{self.env}-diverse" if f"{self.env}-diverse" in env_ids() else self.env
+
+    @property
+    def threshold(self) -> float:
+        return default_threshold(self.dqn.gamma, self.threshold_fraction)
+
+    def validate(self) -> None:
+        make_jax(self.env)
+        if self.diverse_starts and self.train_env_id not in env_ids():
+            raise BarraxError(f"{self.env} has no diverse variant; use --no-diverse-starts")
+        if not 0 < self.threshold_fraction < 1:
+            raise BarraxError(f"threshold_fraction must be in (0, 1), got {self.threshold_fraction}")
+        if self.eval_episodes < 1 or self.supervised_samples < 1 or self.coverage_samples < 1:
+            raise BarraxError("eval_episodes, supervised_samples and coverage_samples must be >= 1")
+        self.dqn.validate()
+
+
+PRESETS: dict[str, SvfConfig] = {
+    # The original script's budget: 2M environment steps.
+    "paper": SvfConfig(dqn=DQNConfig(total_steps=2_000_000, chunk_steps=100_000)),
+    # A few minutes on 2 cores, used by the demo and the tests.
+    "quick": SvfConfig(dqn=DQNConfig(total_steps=300_000, chunk_steps=50_000), eval_episodes=200),
+}
+
+
+def preset(name: str, **overrides) -> SvfConfig:
+    """A named preset (`quick` or `paper`) with top-level fields replaced."""
+    if name not in PRESETS:
+        raise unknown("preset", name, PRESETS)
+    return replace(PRESETS[name], **overrides)
+
+
+def supervised_loss(spec: SafetySpec, num: int, coef: float) -> Callable[[QNetwork, jax.Array], jax.Array]:
+    """coef * mean over unsafe box samples of V(s)^2 (rejection sampling from the state box)."""
+
+    def loss(net: QNetwork, key: jax.Array) -> jax.Array:
+        s = spec.sample_box(key, num)
+        unsafe = jax.vmap(spec.is_unsafe)(s).astype(jnp.float32)
+        v = jax.vmap(net.value)(s)
+        return coef * jnp.sum(unsafe * v**2) / jnp.maximum(jnp.sum(unsafe), 1.0)
+
+    return loss
+
+
+@dataclass
+class TrainResult:
+    """Trained Q-networks stacked over seeds, the per-chunk metrics of every seed, and the wall time."""
+
+    q: QNetwork
+    metrics: list[dict]
+    seeds: list[int]
+    wall_time: float
+    steps: int
+
+    def seed_network(self, i: int) -> QNetwork:
+        return jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, self.q)
+
+
+def learner(config: SvfConfig) -> DQN:
+    env = make_jax(config.train_env_id)
+    aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef) if config.supervised else None
+    return DQN(zero_one(env), config.dqn, aux_loss=aux)
+
+
+def train(config: SvfConfig, seeds: Sequence[int], progress: Callable[[int, int], None] | None = None) -> TrainResult:
+    """Train one Q-network per seed, all seeds vmapped in one jitted scan; `progress(done, total)` between chunks."""
+    config.validate()
+    dqn = learner(config)
+    c = config.dqn
+    n_chunks = max(1, math.ceil(c.iterations / c.chunk_iterations))
+    per_chunk = c.iterations // n_chunks
+    keys = jnp.stack([jax.random.key(s) for s in seeds])
+    state = jax.vmap(dqn.init)(keys)
+    run = eqx.filter_jit(jax.vmap(lambda st: dqn.run_chunk(st, per_chunk)))
+    metrics, start = [], time.perf_counter()
+    for i in range(n_chunks):
+        state, m = run(state)
+        m = jax.device_get(m)
+        step = (i + 1) * per_chunk * c.num_envs
+        if step > c.learning_starts and not np.all(np.isfinite(m["td_loss"])):
+            raise BarraxError(f"training diverged on {config.train_env_id} at step {step}: TD loss {m['td_loss']}")
+        for j, seed in enumerate(seeds):
+            metrics.append({"seed": seed, "step": step, "wall_time": time.perf_counter() - start, **{k: float(v[j]) for k, v in m.items()}})
+        if progress is not None:
+            progress(i + 1, n_chunks)
+    jax.block_until_ready(state.params)
+    return TrainResult(state.params, metrics, list(seeds), time.perf_counter() - start, n_chunks * per_chunk * c.num_envs)
+
+
+def evaluate(config: SvfConfig, q: QNetwork, key: jax.Array, record: bool = False) -> dict:
+    """Metrics of one Q-network on the true dynamics, from the diverse initial states.
+
+    Filtered episodes with a uniformly random and with the bang-bang nominal policy, the greedy policy's rollout
+    length, coverage of the state box, and validity(alpha) on the random-filtered state distribution.
+    """
+    env: SafeEnv = make_jax(config.eval_env_id)
+    cert = ValueCertificate(q, config.threshold)
+    shield = cert.filter()
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    n = config.eval_episodes
+    horizon = env.spec.horizon
+    random_ep = rollout(env, Uniform(env.action_space), k1, n, shield, record_states=True)
+    bang_ep = rollout(env, BangBang(), k2, n, shield)
+    greedy_ep = rollout(env, Deterministic(q.safe_action), k3, n, record_states=True)
+    states = random_ep.states.reshape(-1, env.spec.dim)
+    mask = random_ep.alive.reshape(-1)
+    out = {
+        "filtered_random": summarize(random_ep, horizon, env.id),
+        "filtered_bang_bang": summarize(bang_ep, horizon, env.id),
+        "greedy": summarize(greedy_ep, horizon, env.id),
+        "coverage": float(coverage(cert, env.spec, k4, config.coverage_samples)),
+        f"validity_{config.validity_alpha:g}": float(validity(cert, env, states, config.validity_alpha, mask)),
+        "validity_0.1": float(validity(cert, env, states, 0.1, mask)),
+        "threshold": config.threshold,
+    }
+    if record:
+        out["_episodes"] = {"filtered_random": random_ep, "greedy": greedy_ep}
+    return out

@@ -1,0 +1,147 @@
+"""SVF runs: write a trained certificate as a run directory, and restore it with `barrax.load`."""
+
+from __future__ import annotations
+
+import io
+import platform
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .. import __version__
+from .._config import from_dict, to_dict
+from .._errors import BarraxError
+from ..envs import make_jax
+from ..report import figures, tables
+from ..rl import QNetwork
+from ..runs import FORMAT_VERSION, RunWriter, read_metrics
+from .certificate import ValueCertificate
+from .online import SvfConfig, learner
+
+
+class SvfRun:
+    """A restored SVF run: certificate h = max_a Q - R, greedy policy, and the value-threshold filter."""
+
+    method = "svf"
+
+    def __init__(self, run_dir: Path | None, config: SvfConfig, q: QNetwork, seed: int):
+        self.run_dir, self.config, self.q, self.seed = run_dir, config, q, seed
+        self.env_id = config.env
+        self.cert = ValueCertificate(q, config.threshold)
+        self.safety_filter = self.cert.filter()
+        self._h = jax.jit(_batched(self.cert))
+        self._pi = jax.jit(_batched(q.safe_action))
+        self._filter = eqx.filter_jit(self.safety_filter.__call__)
+
+    def certificate(self, obs) -> jax.Array:
+        """h(obs) >= 0 means certified safe; batched over leading axes of `obs`."""
+        return self._h(jnp.asarray(obs, jnp.float32))
+
+    def policy(self, obs) -> jax.Array:
+        """The certificate's safe (greedy) action; batched over leading axes."""
+        return self._pi(jnp.asarray(obs, jnp.float32))
+
+    def filter(self, key, obs, nominal_action):
+        """`(action, info)`: the nominal action unless Q(obs, nominal) < R, then the safe action."""
+        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.int32))
+
+    @property
+    def metrics(self) -> list[dict]:
+        return read_metrics(self.run_dir) if self.run_dir else []
+
+
+def _batched(fn):
+    def call(obs):
+        flat = obs.reshape(-1, obs.shape[-1])
+        return jax.vmap(fn)(flat).reshape(obs.shape[:-1])
+
+    return call
+
+
+def _record(config: SvfConfig, seed: int) -> dict:
+    return {
+        "format": FORMAT_VERSION,
+        "method": "svf",
+        "seed": seed,
+        "config": to_dict(config),
+        "barrax_version": __version__,
+        "jax_version": jax.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def save(
+    out: Path | str,
+    config: SvfConfig,
+    q: QNetwork,
+    seed: int,
+    train_metrics: list[dict],
+    evaluation: dict,
+    wall_time: float,
+    overwrite: bool = False,
+) -> Path:
+    """Write the run directory (atomically, as a whole): config, metrics, checkpoint, eval, figures, report."""
+    env = make_jax(config.eval_env_id)
+    with RunWriter(out, overwrite) as w:
+        w.json("config.json", _record(config, seed))
+        w.jsonl("metrics.jsonl", train_metrics)
+        buf = io.BytesIO()
+        eqx.tree_serialise_leaves(buf, q)
+        w.path("checkpoint.eqx").write_bytes(buf.getvalue())
+        w.json("eval.json", {k: v for k, v in evaluation.items() if not k.startswith("_")})
+        cert = ValueCertificate(q, config.threshold)
+        figures.certificate_slices({"h": cert}, env.spec, w.path("figures/certificate.png"))
+        figures.training_curves(train_metrics, ["episode_length", "td_loss", "violations"], w.path("figures/training.png"))
+        w.text("report.md", report(config, seed, evaluation, wall_time))
+        return w.commit()
+
+
+def metric_rows(evaluation: dict, alpha: float) -> list[tuple[str, str]]:
+    fr, fb, gr = evaluation["filtered_random"], evaluation["filtered_bang_bang"], evaluation["greedy"]
+    return [
+        ("filtered episode length, random nominal", f"{fr['length_mean']:.1f} ± {fr['length_std']:.1f}"),
+        ("filtered episodes reaching the horizon, random nominal", f"{100 * fr['full_length_fraction']:.1f} %"),
+        ("filter passthrough, random nominal", f"{fr['passthrough']:.3f}"),
+        ("filtered episode length, bang-bang nominal", f"{fb['length_mean']:.1f} ± {fb['length_std']:.1f}"),
+        ("filter passthrough, bang-bang nominal", f"{fb['passthrough']:.3f}"),
+        (f"validity({alpha:g}) on the filtered state distribution", f"{evaluation[f'validity_{alpha:g}']:.4f}"),
+        ("validity(0.1) on the filtered state distribution", f"{evaluation['validity_0.1']:.4f}"),
+        ("coverage (state box fraction with h >= 0)", f"{evaluation['coverage']:.4f}"),
+        ("greedy policy rollout length", f"{gr['length_mean']:.1f}"),
+        ("evaluation violations (all policies)", f"{int(fr['violations'] + fb['violations'] + gr['violations'])}"),
+    ]
+
+
+def report(config: SvfConfig, seed: int, evaluation: dict, wall_time: float) -> str:
+    n = config.eval_episodes
+    rows = metric_rows(evaluation, config.validity_alpha)
+    return (
+        f"# Safe value function on {config.env} (seed {seed})\n\n"
+        f"DQN on the zero-one safety reward, {config.dqn.total_steps:,} environment steps, bounding "
+        f"{'on' if config.dqn.bounded else 'off'}, supervision {'on' if config.supervised else 'off'}, training starts "
+        f"{'diverse' if config.diverse_starts else 'gymnasium default'}. Training took {wall_time:.1f} s.\n\n"
+        f"Certificate h(s) = max_a Q(s, a) - R with R = {config.threshold:g}. Every number below is measured on the true "
+        f"dynamics of `{config.eval_env_id}`, {n} episodes per policy.\n\n"
+        + tables.markdown(["metric", "value"], rows)
+        + "\n![certificate](figures/certificate.png)\n\n![training](figures/training.png)\n"
+    )
+
+
+def restore(run_dir: Path, record: dict) -> SvfRun:
+    """Rebuild an `SvfRun` from its directory (called by `barrax.load`)."""
+    config = from_dict(SvfConfig, record["config"], f"{run_dir}/config.json:config")
+    config.validate()
+    skeleton = learner(config).network(jax.random.key(0))
+    ckpt = run_dir / "checkpoint.eqx"
+    if not ckpt.is_file():
+        raise BarraxError(f"{run_dir} has no checkpoint.eqx")
+    try:
+        q = eqx.tree_deserialise_leaves(ckpt, skeleton)
+    except Exception as e:  # equinox raises several types for truncated or mismatched files
+        raise BarraxError(f"{ckpt} is corrupt or does not match its config.json: {type(e).__name__}: {e}") from None
+    leaves = jax.tree.leaves(eqx.filter(q, eqx.is_array))
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in leaves):
+        raise BarraxError(f"{ckpt} holds NaN or inf weights")
+    return SvfRun(run_dir, config, q, int(record.get("seed", 0)))
