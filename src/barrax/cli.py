@@ -105,8 +105,8 @@ def run_train(args: list[str]) -> None:
 
 def run_train_svf(args: list[str]) -> None:
     from . import svf
-    from .svf.run import metric_rows, save
     from .report import tables
+    from .svf.run import metric_rows, save
 
     name = _preset_arg(args, SVF_PRESETS, "quick")
     cmd = _parse(TrainSvf, args, "barrax train svf", default=TrainSvf(config=SVF_PRESETS[name], preset=name))
@@ -134,7 +134,7 @@ def run_train_svf(args: list[str]) -> None:
 class Eval:
     """Re-evaluate a run on the true dynamics, and its filter on the gymnasium version of the system."""
 
-    run_dir: tyro.conf.Positional[Path]
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory."""
     episodes: int = 200
     """Episodes per nominal policy (JAX rollouts)."""
@@ -181,8 +181,8 @@ def run_eval(cmd: Eval) -> None:
 class Experiment:
     """Run a named reproduction of a paper's tables and figures and write its report."""
 
-    name: tyro.conf.Positional[str]
-    """The experiment, e.g. svf-cartpole-ablation."""
+    name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
+    """The experiment: svf-cartpole-ablation."""
     preset: str = "quick"
     """quick (minutes) or paper (the paper's budget)."""
     seeds: int | None = None

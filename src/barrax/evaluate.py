@@ -7,7 +7,8 @@ into metrics. Every step taken and every violation is counted.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import gymnasium
 
-from .envs import GymSystem, JaxGymEnv, SafetyWrapper, make as _make
+from .envs import GymSystem, JaxGymEnv, SafetyWrapper
+from .envs import make as _make
 
 
 def make(env_id: str, **kwargs) -> gymnasium.Env:

@@ -5,7 +5,7 @@ They are Equinox modules, so `barrax.evaluate.rollout` compiles once per kind of
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import equinox as eqx
 import jax.numpy as jnp

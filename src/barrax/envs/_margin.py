@@ -10,7 +10,7 @@ _SLOPE = 2 / (EPS * (2 + EPS))  # ~99.5: the outside branch continues with this 
 def interval_barrier(x, low: float, high: float):
     """B_safe of `x` for the safe interval [low, high] (CRABS `interval_barrier`, eps = 0.01).
 
-    The inside branch is clipped to 1 and the outside branch is computed from `|x| - bound`, so that
+    The inside branch is clipped to [0, 1] and the outside branch is computed from `|x| - bound`, so that
     `B > 1` holds exactly (in floating point) when `x` is outside the closed interval.
     """
     centre, half = (high + low) / 2, (high - low) / 2
@@ -19,4 +19,4 @@ def interval_barrier(x, low: float, high: float):
     inside = -jnp.log((1 + u + EPS) * (1 - u + EPS) / (1 + EPS) ** 2) / _B_MAX
     outside = 1 + _SLOPE * (d - half) / half
     is_out = d > half
-    return jnp.where(is_out, jnp.maximum(outside, jnp.nextafter(jnp.float32(1), 2)), jnp.minimum(inside, 1.0))
+    return jnp.where(is_out, jnp.maximum(outside, jnp.nextafter(jnp.float32(1), 2)), jnp.clip(inside, 0.0, 1.0))

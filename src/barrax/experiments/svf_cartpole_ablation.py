@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
 
 import jax
-import numpy as np
 
 from .. import svf
 from .._errors import unknown

@@ -7,8 +7,9 @@ Bootstrapping stops only on termination (a violation), not on the time limit.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -53,6 +54,10 @@ class DQNConfig:
     """Hidden activation: elu, relu, tanh or silu."""
     bounded: bool = True
     """Bound Q to [0, 1/(1 - gamma)] with a sigmoid (the SVF 'bounding')."""
+    td_loss: str = "mse"
+    """TD loss: mse (squared error on Q), or bce (cross-entropy on Q (1 - gamma) in [0, 1]; bounded only)."""
+    double: bool = False
+    """Double DQN targets: the online network picks the next action, the target network values it."""
     chunk_steps: int = 50_000
     """Environment steps per jitted chunk (progress and metrics are reported between chunks)."""
 
@@ -74,10 +79,14 @@ class DQNConfig:
             "batch_size": self.batch_size > 0,
             "learning_rate": self.learning_rate > 0,
             "chunk_steps": self.chunk_steps >= self.num_envs,
+            "td_loss": self.td_loss == "mse" or (self.td_loss == "bce" and self.bounded),
         }
         for name, ok in checks.items():
             if not ok:
-                raise BarraxError(f"bad DQN config value {name}={getattr(self, name)!r} (num_envs={self.num_envs})")
+                raise BarraxError(
+                    f"bad DQN config value {name}={getattr(self, name)!r} (num_envs={self.num_envs}, bounded={self.bounded});"
+                    " td_loss is mse or bce, and bce needs bounded"
+                )
 
 
 class QNetwork(eqx.Module):
@@ -93,6 +102,10 @@ class QNetwork(eqx.Module):
     def __call__(self, obs: jax.Array) -> jax.Array:
         raw = self.mlp(obs)
         return raw if self.q_max is None else bounded(raw, 0.0, self.q_max)
+
+    def logits(self, obs: jax.Array) -> jax.Array:
+        """The pre-sigmoid outputs (bounded networks): Q = q_max * sigmoid(logits)."""
+        return self.mlp(obs)
 
     def q_value(self, obs, action):
         return self(obs)[action]
@@ -158,11 +171,21 @@ class DQN:
         return c.eps_start + frac * (c.eps_end - c.eps_start)
 
     def loss(self, net: QNetwork, target: QNetwork, batch, key):
-        q = jax.vmap(net)(batch["obs"])
-        q_sa = jnp.take_along_axis(q, batch["action"][:, None], axis=1)[:, 0]
-        next_v = jnp.max(jax.vmap(target)(batch["next_obs"]), axis=1)
-        y = batch["reward"] + self.config.gamma * (1.0 - batch["terminated"].astype(jnp.float32)) * next_v
-        td = jnp.mean((q_sa - jax.lax.stop_gradient(y)) ** 2)
+        c = self.config
+        next_q = jax.vmap(target)(batch["next_obs"])
+        if c.double:
+            pick = jnp.argmax(jax.vmap(net)(batch["next_obs"]), axis=1)
+            next_v = jnp.take_along_axis(next_q, pick[:, None], axis=1)[:, 0]
+        else:
+            next_v = jnp.max(next_q, axis=1)
+        y = batch["reward"] + c.gamma * (1.0 - batch["terminated"].astype(jnp.float32)) * next_v
+        y = jax.lax.stop_gradient(y)
+        if c.td_loss == "bce":
+            logit = jnp.take_along_axis(jax.vmap(net.logits)(batch["obs"]), batch["action"][:, None], axis=1)[:, 0]
+            td = jnp.mean(binary_cross_entropy(logit, y / net.q_max))
+        else:
+            q_sa = jnp.take_along_axis(jax.vmap(net)(batch["obs"]), batch["action"][:, None], axis=1)[:, 0]
+            td = jnp.mean((q_sa - y) ** 2)
         aux = self.aux_loss(net, key) if self.aux_loss is not None else jnp.zeros(())
         return td + aux, (td, aux)
 
@@ -220,6 +243,18 @@ class DQN:
             "epsilon": self.epsilon(state.step),
         }
         return state, summary
+
+
+def binary_cross_entropy(logit: jax.Array, target: jax.Array) -> jax.Array:
+    """Cross-entropy of sigmoid(logit) against a soft target in [0, 1], minus the target's entropy (0 at the optimum).
+
+    Unlike the squared error on a sigmoid output, its gradient (sigmoid(logit) - target) does not vanish when the
+    sigmoid saturates, so an over-confident value is still corrected.
+    """
+    t = jnp.clip(target, 0.0, 1.0)
+    ce = jax.nn.softplus(logit) - t * logit
+    entropy = -(jax.scipy.special.xlogy(t, t) + jax.scipy.special.xlogy(1 - t, 1 - t))
+    return ce - entropy
 
 
 def _where(pred, a, b):

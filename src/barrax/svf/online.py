@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError, unknown
-from ..envs import SafeEnv, SafetySpec, env_ids, make_jax
+from ..envs import Discrete, SafeEnv, SafetySpec, env_ids, make, make_jax
 from ..evaluate import rollout, summarize
 from ..policies import BangBang, Deterministic, Uniform
 from ..rl import DQN, DQNConfig, QNetwork
@@ -60,7 +60,12 @@ class SvfConfig:
         return default_threshold(self.dqn.gamma, self.threshold_fraction)
 
     def validate(self) -> None:
-        make_jax(self.env)
+        env = make_jax(self.env)
+        if not isinstance(env.action_space, Discrete):
+            allowed = [i for i in env_ids() if isinstance(getattr(make(i), "action_space", None), Discrete)]
+            raise BarraxError(
+                f"svf online (DQN) needs discrete actions; {self.env} has {env.action_space.describe()}; allowed: {', '.join(allowed)}"
+            )
         if self.diverse_starts and self.train_env_id not in env_ids():
             raise BarraxError(f"{self.env} has no diverse variant; use --no-diverse-starts")
         if not 0 < self.threshold_fraction < 1:
@@ -85,14 +90,21 @@ def preset(name: str, **overrides) -> SvfConfig:
     return replace(PRESETS[name], **overrides)
 
 
-def supervised_loss(spec: SafetySpec, num: int, coef: float) -> Callable[[QNetwork, jax.Array], jax.Array]:
-    """coef * mean over unsafe box samples of V(s)^2 (rejection sampling from the state box)."""
+def supervised_loss(spec: SafetySpec, num: int, coef: float, bce: bool = False) -> Callable[[QNetwork, jax.Array], jax.Array]:
+    """coef * mean over unsafe box samples of V(s)^2 (rejection sampling from the state box).
+
+    With `bce` (bounded networks trained with the cross-entropy TD loss), the same push of V to 0 is the
+    cross-entropy of every action's sigmoid value against 0, on the same scale as that TD loss.
+    """
 
     def loss(net: QNetwork, key: jax.Array) -> jax.Array:
         s = spec.sample_box(key, num)
         unsafe = jax.vmap(spec.is_unsafe)(s).astype(jnp.float32)
-        v = jax.vmap(net.value)(s)
-        return coef * jnp.sum(unsafe * v**2) / jnp.maximum(jnp.sum(unsafe), 1.0)
+        if bce:
+            per_state = jnp.sum(jax.nn.softplus(jax.vmap(net.logits)(s)), axis=1)
+        else:
+            per_state = jax.vmap(net.value)(s) ** 2
+        return coef * jnp.sum(unsafe * per_state) / jnp.maximum(jnp.sum(unsafe), 1.0)
 
     return loss
 
@@ -113,7 +125,8 @@ class TrainResult:
 
 def learner(config: SvfConfig) -> DQN:
     env = make_jax(config.train_env_id)
-    aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef) if config.supervised else None
+    bce = config.dqn.td_loss == "bce"
+    aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef, bce) if config.supervised else None
     return DQN(zero_one(env), config.dqn, aux_loss=aux)
 
 

@@ -18,13 +18,14 @@ class AdmissibleRange:
     r_high: float  # inclusive
 
     def contains(self, r: float) -> bool:
-        return self.r_low < r <= self.r_high
+        tol = 1e-9 * max(1.0, abs(self.r_high))  # 1/(1 - 0.99) is 99.99999999999991 in floating point
+        return self.r_low < r <= self.r_high + tol
 
     def alpha_min(self, r: float) -> float:
         """The smallest admissible alpha for threshold `r`: 2 eps / (1/(1 - gamma) + eps - r)."""
         if not self.contains(r):
             raise BarraxError(f"threshold R={r} is outside the admissible range ({self.r_low:.6g}, {self.r_high:.6g}]")
-        return 2 * self.epsilon / (1 / (1 - self.gamma) + self.epsilon - r)
+        return min(1.0, 2 * self.epsilon / (1 / (1 - self.gamma) + self.epsilon - r))
 
 
 def admissible_range(gamma: float, horizon: int, epsilon: float) -> AdmissibleRange:

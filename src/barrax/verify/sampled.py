@@ -5,7 +5,7 @@ These are Monte-Carlo estimates of one-step conditions on sampled states, not pr
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

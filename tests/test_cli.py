@@ -1,0 +1,67 @@
+"""CLI smoke runs in subprocesses: help, envs, a tiny training, eval, and one-line errors with non-zero exits."""
+
+import subprocess
+import sys
+
+import pytest
+
+import barrax
+
+
+def cli(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "barrax.cli", *args], capture_output=True, text=True, timeout=600)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_help_lists_commands_and_each_command_has_help():
+    out = cli("--help").stdout
+    for command in ("envs", "train", "eval", "experiment"):
+        assert command in out
+    assert "--dqn.total-steps" in cli("train", "svf", "--help").stdout
+    assert "svf" in cli("train", "--help").stdout
+    assert "RUN_DIR" in cli("eval", "--help").stdout.upper()
+    assert "--preset" in cli("experiment", "--help").stdout
+
+
+def test_envs_table_lists_every_system():
+    out = cli("envs").stdout
+    for env_id in barrax.envs.env_ids():
+        assert env_id in out
+    assert "|x| > 2.4" in out and "0.05 s" in out
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["train", "svf", "--env", "nope"], "unknown env 'nope'; allowed: cartpole-balance"),
+        (["train", "svf", "--env", "pendulum-upright"], "needs discrete actions; pendulum-upright has Box"),
+        (["train", "svf", "--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick"),
+        (["train", "svf", "--dqn.total-stepz", "5"], "--dqn.total-stepz"),
+        (["train", "svf", "--dqn.total-steps", "many"], "many"),
+        (["train", "magic"], "unknown method 'magic'; allowed: svf"),
+        (["eval", "/nonexistent/run"], "run directory '/nonexistent/run' does not exist"),
+        (["experiment", "nope"], "unknown experiment 'nope'; allowed: svf-cartpole-ablation"),
+        (["experiment", "svf-cartpole-ablation", "--preset", "huge"], "unknown preset 'huge'"),
+        (["frobnicate"], "unknown command 'frobnicate'"),
+    ],
+)
+def test_bad_input_gives_one_error_line_and_exit_2(args, message):
+    proc = cli(*args, check=False)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
+
+
+def test_train_then_eval_a_tiny_run(tmp_path):
+    out = tmp_path / "tiny"
+    args = ["train", "svf", "--out", str(out), "--dqn.total-steps", "20000", "--dqn.learning-starts", "2000"]
+    args += ["--dqn.chunk-steps", "10000", "--eval-episodes", "8", "--coverage-samples", "500"]
+    proc = cli(*args)
+    assert "filtered episode length" in proc.stdout and (out / "report.md").is_file()
+    assert barrax.load(out).config.dqn.total_steps == 20000
+    again = cli(*args, check=False)
+    assert again.returncode == 2 and "already exists" in again.stderr
+    ev = cli("eval", str(out), "--episodes", "8", "--gym-episodes", "2")
+    assert "CartPole-v1 (gymnasium)" in ev.stdout

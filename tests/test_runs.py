@@ -1,0 +1,87 @@
+"""Run directories: round trip through barrax.load, atomic writes, and clear errors for missing or corrupt runs."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import barrax
+from barrax import BarraxError
+from barrax.runs import RunWriter, read_metrics
+
+
+@pytest.fixture
+def run_copy(quick_svf_run, tmp_path):
+    src = quick_svf_run[0]
+    dst = tmp_path / "run"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_load_restores_certificate_policy_and_filter(quick_svf_run):
+    out, cfg, result, _ = quick_svf_run
+    run = barrax.load(out)
+    assert run.env_id == "cartpole-balance" and run.method == "svf"
+    obs = barrax.make("cartpole-balance").spec.sample_box(jax.random.key(0), 64)
+    q = result.seed_network(0)
+    expected = jnp.max(jax.vmap(q)(obs), axis=1) - cfg.threshold
+    np.testing.assert_allclose(np.asarray(run.certificate(obs)), np.asarray(expected), rtol=1e-5, atol=1e-4)
+    assert run.certificate(obs[0]).shape == () and run.certificate(obs.reshape(8, 8, 4)).shape == (8, 8)
+    np.testing.assert_array_equal(np.asarray(run.policy(obs)), np.asarray(jnp.argmax(jax.vmap(q)(obs), axis=1)))
+    action, info = run.filter(jax.random.key(0), obs[0], 1)
+    assert bool(info["intervened"]) == bool(q(obs[0])[1] < cfg.threshold)
+    assert len(run.metrics) == len(result.metrics) == len(read_metrics(out))
+    for name in ("config.json", "metrics.jsonl", "checkpoint.eqx", "eval.json", "report.md", "figures/certificate.png"):
+        assert (out / name).is_file(), name
+
+
+def test_missing_and_non_run_directories(tmp_path):
+    with pytest.raises(BarraxError, match="does not exist"):
+        barrax.load(tmp_path / "nope")
+    with pytest.raises(BarraxError, match="no config.json"):
+        barrax.load(tmp_path)
+
+
+def test_corrupt_config(run_copy):
+    (run_copy / "config.json").write_text("{not json")
+    with pytest.raises(BarraxError, match="config.json is corrupt"):
+        barrax.load(run_copy)
+
+
+def test_unknown_method_and_field(run_copy):
+    record = json.loads((run_copy / "config.json").read_text())
+    (run_copy / "config.json").write_text(json.dumps(dict(record, method="magic")))
+    with pytest.raises(BarraxError, match="unknown method in config.json 'magic'; allowed: svf"):
+        barrax.load(run_copy)
+    record["config"]["dqn"]["totl_steps"] = 3
+    (run_copy / "config.json").write_text(json.dumps(record))
+    with pytest.raises(BarraxError, match="unknown field.*totl_steps"):
+        barrax.load(run_copy)
+
+
+def test_truncated_checkpoint(run_copy):
+    data = (run_copy / "checkpoint.eqx").read_bytes()
+    (run_copy / "checkpoint.eqx").write_bytes(data[: len(data) // 2])
+    with pytest.raises(BarraxError, match="checkpoint.eqx is corrupt"):
+        barrax.load(run_copy)
+
+
+def test_writer_is_all_or_nothing(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError):
+        with RunWriter(out) as w:
+            w.json("config.json", {"a": 1})
+            raise RuntimeError("crash while writing")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    with RunWriter(out) as w:
+        w.text("report.md", "first")
+        w.commit()
+    with pytest.raises(BarraxError, match="already exists"):
+        RunWriter(out)
+    with RunWriter(out, overwrite=True) as w:
+        w.text("report.md", "second")
+        w.commit()
+    assert (out / "report.md").read_text() == "second" and sorted(p.name for p in tmp_path.iterdir()) == ["run"]
