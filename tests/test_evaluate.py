@@ -69,7 +69,9 @@ class _NanCartPole(CartPole):
 
 def test_nan_dynamics_give_a_clear_error():
     base = barrax.make("cartpole-balance")
-    env = _NanCartPole(id="nan-cartpole", spec=base.spec, action_space=base.action_space, observation_space=base.observation_space)
+    env = _NanCartPole(
+        id="nan-cartpole", spec=base.spec, action_space=base.action_space, observation_space=base.observation_space
+    )
     eps = rollout(env, Uniform(env.action_space), jax.random.key(0), 32)
     with pytest.raises(barrax.BarraxError, match="nan-cartpole produced NaN"):
         summarize(eps, 500, env.id)
@@ -106,7 +108,10 @@ def test_rollout_gym_on_gymnasium_cartpole_with_shield():
         def safe_action(self, obs):
             return jnp.where(obs[2] + 0.5 * obs[3] > 0, 1, 0).astype(jnp.int32)  # a stabilising feedback
 
-    env = ShieldWrapper(SafetyWrapper(gymnasium.make("CartPole-v1"), barrax.make("cartpole-balance").spec.is_unsafe), ValueThresholdFilter(Critic(), 1.0))
+    env = ShieldWrapper(
+        SafetyWrapper(gymnasium.make("CartPole-v1"), barrax.make("cartpole-balance").spec.is_unsafe),
+        ValueThresholdFilter(Critic(), 1.0),
+    )
     eps = rollout_gym(env, Uniform(barrax.make("cartpole-balance").action_space), 3, seed=0)
     s = summarize(eps, 500)
     assert s["passthrough"] == 0.0 and env.interventions == env.steps == int(s["steps"])

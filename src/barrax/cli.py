@@ -45,7 +45,9 @@ def _parse(cls, args: list[str], prog: str, default=None):
 
 def _preset_arg(args: list[str], allowed, default: str) -> str:
     for i, a in enumerate(args):
-        value = args[i + 1] if a == "--preset" and i + 1 < len(args) else a.split("=", 1)[1] if a.startswith("--preset=") else None
+        value = (
+            args[i + 1] if a == "--preset" and i + 1 < len(args) else a.split("=", 1)[1] if a.startswith("--preset=") else None
+        )
         if value is not None:
             if value not in allowed:
                 raise unknown("preset", value, allowed)
@@ -54,7 +56,13 @@ def _preset_arg(args: list[str], allowed, default: str) -> str:
 
 
 def _progress():
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} chunks"), TimeElapsedColumn(), console=console)
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} chunks"),
+        TimeElapsedColumn(),
+        console=console,
+    )
 
 
 # --- barrax envs ------------------------------------------------------------------------------------------------
@@ -95,8 +103,10 @@ class TrainSvf:
 def run_train(args: list[str]) -> None:
     methods = {"svf": run_train_svf}
     if not args or args[0] in ("-h", "--help"):
-        print("usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf    safe value function (DQN, zero-one reward)\n\n"
-              "`barrax train METHOD --help` lists the method's options.")
+        print(
+            "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf    safe value function (DQN, zero-one reward)\n\n"
+            "`barrax train METHOD --help` lists the method's options."
+        )
         return
     if args[0] not in methods:
         raise unknown("method", args[0], methods)
@@ -123,7 +133,12 @@ def run_train_svf(args: list[str]) -> None:
     q = result.seed_network(0)
     evaluation = svf.evaluate(cfg, q, jax.random.key(cmd.seed + 10_000))
     out = save(cmd.out, cfg, q, cmd.seed, result.metrics, evaluation, result.wall_time, cmd.overwrite)
-    tables.show(f"svf on {cfg.eval_env_id} ({cfg.eval_episodes} episodes per policy)", ["metric", "value"], metric_rows(evaluation, cfg.validity_alpha), _out())
+    tables.show(
+        f"svf on {cfg.eval_env_id} ({cfg.eval_episodes} episodes per policy)",
+        ["metric", "value"],
+        metric_rows(evaluation, cfg.validity_alpha),
+        _out(),
+    )
     console.print(f"run written to {out} (report: {out / 'report.md'})")
 
 
@@ -167,7 +182,9 @@ def run_eval(cmd: Eval) -> None:
         system = make(run.env_id)
         gym_id = system.reference_gym_id or run.env_id
         base = SafetyWrapper(gymnasium.make(gym_id), system.spec.is_unsafe) if system.reference_gym_id else gym.make(gym_id)
-        eps = rollout_gym(ShieldWrapper(base, run.safety_filter, seed=cmd.seed), Uniform(system.action_space), cmd.gym_episodes, seed=cmd.seed)
+        eps = rollout_gym(
+            ShieldWrapper(base, run.safety_filter, seed=cmd.seed), Uniform(system.action_space), cmd.gym_episodes, seed=cmd.seed
+        )
         s = summarize(eps, system.spec.horizon, gym_id)
         rows.append((f"{gym_id} (gymnasium): filtered random length, {cmd.gym_episodes} episodes", f"{s['length_mean']:.1f}"))
         rows.append((f"{gym_id} (gymnasium): passthrough", f"{s['passthrough']:.3f}"))

@@ -26,13 +26,15 @@ def test_jax_env_passes_gymnasium_env_checker(env_id):
 def test_jax_gym_env_reports_violation_and_cost():
     env = barrax.gym.make("cartpole-balance")
     env.reset(seed=0)
-    for t in range(500):
+    steps = 0
+    while steps < 500:
         _, _, terminated, truncated, info = env.step(1)  # always push right: the pole falls
+        steps += 1
         assert set(info) == {"unsafe", "cost"}
         if terminated:
             assert info["unsafe"] and info["cost"] == 1.0
             break
-    assert terminated and t < 100
+    assert terminated and steps < 100
 
 
 @pytest.mark.parametrize("system_id", ["hopper", "walker2d"])
@@ -45,7 +47,7 @@ def test_mujoco_systems_are_black_box_gym_envs_with_predicate(system_id):
     obs, info = env.reset(seed=0)
     assert info["unsafe"] is False
     rng = np.random.default_rng(0)
-    for t in range(system.horizon):
+    for _ in range(system.horizon):
         obs, _, terminated, truncated, info = env.step(rng.uniform(-1, 1, system.action_dim).astype(np.float32))
         assert info["unsafe"] == bool(system.is_unsafe(obs))
         if terminated or truncated:

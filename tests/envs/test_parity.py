@@ -38,7 +38,7 @@ def test_cartpole_episodes_match_gymnasium_step_by_step():
         gym_env = gymnasium.make("CartPole-v1")
         obs, _ = gym_env.reset(seed=episode)
         state = barrax.envs.EnvState(jnp.asarray(obs), jnp.int32(0))
-        for t in range(500):
+        for _ in range(500):
             a = int(rng.integers(2))
             obs, r, terminated, truncated, _ = gym_env.step(a)
             state, r_ours, done, info = env.step(jax.random.key(0), state, jnp.int32(a))
@@ -47,7 +47,7 @@ def test_cartpole_episodes_match_gymnasium_step_by_step():
             assert float(r_ours) == r
             if terminated or truncated:
                 break
-        assert t < 499 or truncated
+        assert terminated or truncated
 
 
 @pytest.mark.parametrize("env_id", ["pendulum-upright", "pendulum-tilt"])

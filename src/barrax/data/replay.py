@@ -29,7 +29,10 @@ def empty(capacity: int, example: dict[str, jax.Array]) -> Replay:
 def add_batch(buffer: Replay, batch: dict[str, jax.Array]) -> Replay:
     """Write `n` transitions at the write position; `capacity` must be a multiple of `n` (no wrap inside a batch)."""
     n = next(iter(batch.values())).shape[0]
-    data = {k: jax.lax.dynamic_update_slice_in_dim(buffer.data[k], batch[k].astype(buffer.data[k].dtype), buffer.pos, 0) for k in buffer.data}
+    data = {
+        k: jax.lax.dynamic_update_slice_in_dim(buffer.data[k], batch[k].astype(buffer.data[k].dtype), buffer.pos, 0)
+        for k in buffer.data
+    }
     cap = buffer.capacity
     return Replay(data, (buffer.pos + n) % cap, jnp.minimum(buffer.size + n, cap))
 

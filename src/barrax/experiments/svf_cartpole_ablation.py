@@ -93,9 +93,16 @@ def run(
             w.path("figures/fig5_state_coverage.png"),
         )
         lengths = {label: [ev["filtered_random"]["length_mean"] for ev in results[label]] for label in SETTINGS}
-        figures.episode_lengths(lengths, env.spec.horizon, w.path("figures/fig6_filtered_length.png"), "filtered episode length (mean per seed)")
+        figures.episode_lengths(
+            lengths, env.spec.horizon, w.path("figures/fig6_filtered_length.png"), "filtered episode length (mean per seed)"
+        )
         bang = {label: [ev["filtered_bang_bang"]["length_mean"] for ev in results[label]] for label in SETTINGS}
-        figures.episode_lengths(bang, env.spec.horizon, w.path("figures/fig6b_filtered_length_bang_bang.png"), "filtered episode length, bang-bang nominal")
+        figures.episode_lengths(
+            bang,
+            env.spec.horizon,
+            w.path("figures/fig6b_filtered_length_bang_bang.png"),
+            "filtered episode length, bang-bang nominal",
+        )
         figures.training_curves(
             [dict(m, seed=f"{m['setting']}") for m in curves if m["seed"] == seed_list[0]],
             ["episode_length", "td_loss", "violations"],
@@ -204,5 +211,3 @@ def summary_rows(out: Path) -> list[list[str]]:
 
 
 __all__ = ["HEADERS", "NAME", "PRESETS", "SETTINGS", "run", "summary_rows"]
-
-

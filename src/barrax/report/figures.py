@@ -32,9 +32,7 @@ def slice_pairs(spec: SafetySpec) -> list[tuple[int, int]]:
     return [(i, i + 1) for i in range(0, spec.dim - 1, 2)]
 
 
-def certificate_slices(
-    certificates: Mapping[str, Callable], spec: SafetySpec, path: Path, resolution: int = 101
-) -> Path:
+def certificate_slices(certificates: Mapping[str, Callable], spec: SafetySpec, path: Path, resolution: int = 101) -> Path:
     """h over 2-D slices of the state box (other coordinates at 0), one row per certificate (SVF Fig. 7).
 
     Filled contours of h; the certified set h >= 0 is outlined dotted, the unsafe set solid.

@@ -63,9 +63,8 @@ class SvfConfig:
         env = make_jax(self.env)
         if not isinstance(env.action_space, Discrete):
             allowed = [i for i in env_ids() if isinstance(getattr(make(i), "action_space", None), Discrete)]
-            raise BarraxError(
-                f"svf online (DQN) needs discrete actions; {self.env} has {env.action_space.describe()}; allowed: {', '.join(allowed)}"
-            )
+            space = env.action_space.describe()
+            raise BarraxError(f"svf online (DQN) needs discrete actions; {self.env} has {space}; allowed: {', '.join(allowed)}")
         if self.diverse_starts and self.train_env_id not in env_ids():
             raise BarraxError(f"{self.env} has no diverse variant; use --no-diverse-starts")
         if not 0 < self.threshold_fraction < 1:
@@ -148,7 +147,9 @@ def train(config: SvfConfig, seeds: Sequence[int], progress: Callable[[int, int]
         if step > c.learning_starts and not np.all(np.isfinite(m["td_loss"])):
             raise BarraxError(f"training diverged on {config.train_env_id} at step {step}: TD loss {m['td_loss']}")
         for j, seed in enumerate(seeds):
-            metrics.append({"seed": seed, "step": step, "wall_time": time.perf_counter() - start, **{k: float(v[j]) for k, v in m.items()}})
+            metrics.append(
+                {"seed": seed, "step": step, "wall_time": time.perf_counter() - start, **{k: float(v[j]) for k, v in m.items()}}
+            )
         if progress is not None:
             progress(i + 1, n_chunks)
     jax.block_until_ready(state.params)
