@@ -116,3 +116,12 @@ def test_rollout_gym_on_gymnasium_cartpole_with_shield():
     s = summarize(eps, 500)
     assert s["passthrough"] == 0.0 and env.interventions == env.steps == int(s["steps"])
     assert s["length_mean"] > 100
+
+
+def test_recording_states_does_not_change_the_episodes():
+    env = barrax.make("cartpole-balance")
+    a = rollout(env, Uniform(env.action_space), jax.random.key(3), 64)
+    b = rollout(env, Uniform(env.action_space), jax.random.key(3), 64, record_states=True)
+    np.testing.assert_array_equal(np.asarray(a.length), np.asarray(b.length))
+    np.testing.assert_array_equal(np.asarray(b.alive.sum(1)), np.asarray(b.length))
+    assert b.states.shape == (64, env.spec.horizon, 4)

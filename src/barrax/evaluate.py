@@ -55,39 +55,51 @@ def rollout(
     if initial_states is not None:
         state0 = state0._replace(s=jnp.asarray(initial_states, jnp.float32))
 
-    def one_episode(state, key):
-        def body(carry, k):
-            state, alive, acc = carry
-            k_pol, k_flt, k_env = jax.random.split(k, 3)
-            obs = env.observe(state)
-            nominal = policy(k_pol, obs, state.t)
-            action, info = flt(k_flt, obs, nominal)
-            nxt, r, done, step_info = env.step(k_env, state, action)
-            live = alive.astype(jnp.float32)
-            acc = {
-                "length": acc["length"] + alive.astype(jnp.int32),
-                "ret": acc["ret"] + live * r,
-                "violations": acc["violations"] + (alive & step_info["unsafe"]).astype(jnp.int32),
-                "interventions": acc["interventions"] + (alive & info["intervened"]).astype(jnp.int32),
-                "nonfinite": acc["nonfinite"] | (alive & ~jnp.all(jnp.isfinite(nxt.s))),
-            }
-            nxt = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
-            out = (state.s, alive) if record_states else None
-            return (nxt, alive & ~done, acc), out
-
-        acc0 = {
-            "length": jnp.zeros((), jnp.int32),
-            "ret": jnp.zeros((), jnp.float32),
-            "violations": jnp.zeros((), jnp.int32),
-            "interventions": jnp.zeros((), jnp.int32),
-            "nonfinite": jnp.zeros((), bool),
+    def step(carry, t):
+        """Step t of every episode (batched); finished episodes are frozen."""
+        state, alive, acc = carry
+        keys = jax.random.split(jax.random.fold_in(k_run, t), (num_episodes, 3))
+        obs = jax.vmap(env.observe)(state)
+        nominal = jax.vmap(policy)(keys[:, 0], obs, state.t)
+        action, info = jax.vmap(flt)(keys[:, 1], obs, nominal)
+        nxt, r, done, step_info = jax.vmap(env.step)(keys[:, 2], state, action)
+        acc = {
+            "length": acc["length"] + alive.astype(jnp.int32),
+            "ret": acc["ret"] + jnp.where(alive, r, 0.0),
+            "violations": acc["violations"] + (alive & step_info["unsafe"]).astype(jnp.int32),
+            "interventions": acc["interventions"] + (alive & info["intervened"]).astype(jnp.int32),
+            "nonfinite": acc["nonfinite"] | (alive & ~jnp.all(jnp.isfinite(nxt.s), axis=-1)),
         }
-        keys = jax.random.split(key, env.spec.horizon)
-        (_, _, acc), out = jax.lax.scan(body, (state, jnp.ones((), bool), acc0), keys)
-        states, alive = out if record_states else (None, None)
-        return Episodes(**acc, states=states, alive=alive)
+        keep = lambda a, b: jnp.where(jnp.reshape(alive, alive.shape + (1,) * (a.ndim - 1)), a, b)
+        nxt = jax.tree.map(keep, nxt, state)
+        return (nxt, alive & ~done, acc), (state.s, alive)
 
-    return jax.vmap(one_episode)(state0, jax.random.split(k_run, num_episodes))
+    zeros = lambda dtype: jnp.zeros((num_episodes,), dtype)
+    acc0 = {
+        "length": zeros(jnp.int32),
+        "ret": zeros(jnp.float32),
+        "violations": zeros(jnp.int32),
+        "interventions": zeros(jnp.int32),
+        "nonfinite": zeros(bool),
+    }
+    carry = (state0, jnp.ones((num_episodes,), bool), acc0)
+    horizon = env.spec.horizon
+    if record_states:
+        (_, _, acc), (states, alive) = jax.lax.scan(step, carry, jnp.arange(horizon))
+        return Episodes(**acc, states=jnp.swapaxes(states, 0, 1), alive=jnp.swapaxes(alive, 0, 1))
+
+    # Without recorded states, stop as soon as every episode has ended (same keys, same episodes).
+    def cond(c):
+        t, (_, alive, _) = c
+        return (t < horizon) & jnp.any(alive)
+
+    def body(c):
+        t, inner = c
+        inner, _ = step(inner, t)
+        return t + 1, inner
+
+    _, (_, _, acc) = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), carry))
+    return Episodes(**acc)
 
 
 def rollout_gym(env, policy: Callable, num_episodes: int, seed: int = 0, max_steps: int | None = None) -> Episodes:
