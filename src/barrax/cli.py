@@ -114,32 +114,19 @@ def run_train(args: list[str]) -> None:
 
 
 def run_train_svf(args: list[str]) -> None:
-    from . import svf
     from .report import tables
-    from .svf.run import metric_rows, save
+    from .svf import train_run
+    from .svf.run import metric_rows
 
     name = _preset_arg(args, SVF_PRESETS, "quick")
     cmd = _parse(TrainSvf, args, "barrax train svf", default=TrainSvf(config=SVF_PRESETS[name], preset=name))
     cfg = cmd.config
-    cfg.validate()
-    if cmd.out.exists() and not cmd.overwrite:
-        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
     with _progress() as bar:
         task = bar.add_task(f"svf {cfg.train_env_id} seed {cmd.seed}", total=None)
-        result = svf.train(cfg, [cmd.seed], progress=lambda i, n: bar.update(task, completed=i, total=n))
-    console.print(f"trained {result.steps:,} steps in {result.wall_time:.1f} s; evaluating on the true dynamics ...")
-    import jax
-
-    q = result.seed_network(0)
-    evaluation = svf.evaluate(cfg, q, jax.random.key(cmd.seed + 10_000))
-    out = save(cmd.out, cfg, q, cmd.seed, result.metrics, evaluation, result.wall_time, cmd.overwrite)
-    tables.show(
-        f"svf on {cfg.eval_env_id} ({cfg.eval_episodes} episodes per policy)",
-        ["metric", "value"],
-        metric_rows(evaluation, cfg.validity_alpha),
-        _out(),
-    )
-    console.print(f"run written to {out} (report: {out / 'report.md'})")
+        run, evaluation = train_run(cfg, cmd.seed, cmd.out, cmd.overwrite, lambda i, n: bar.update(task, completed=i, total=n))
+    title = f"svf on {cfg.eval_env_id}: trained {evaluation['train_steps']:,} steps in {evaluation['train_wall_time']:.0f} s"
+    tables.show(title, ["metric", "value"], metric_rows(evaluation, cfg.validity_alpha), _out())
+    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
 
 
 # --- barrax eval --------------------------------------------------------------------------------------------------

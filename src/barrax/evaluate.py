@@ -35,7 +35,6 @@ def _no_filter(key, obs, action):
     return action, {"intervened": jnp.zeros((), bool)}
 
 
-@eqx.filter_jit
 def rollout(
     env: SafeEnv,
     policy: Callable,
@@ -47,8 +46,19 @@ def rollout(
 ) -> Episodes:
     """Run `num_episodes` episodes of `policy(key, obs, t)`, optionally through `safety_filter`, in parallel.
 
-    Episodes start from `env.reset` (or from `initial_states`, shape (N, d)) and run to a violation or the horizon.
+    Episodes start from `env.reset` (or from `initial_states`, shape (num_episodes, d)) and run to a violation or
+    the horizon. Compiles once per env, kind of policy and filter, and episode count.
     """
+    num_episodes = int(num_episodes)
+    if num_episodes < 1:
+        raise BarraxError(f"num_episodes must be >= 1, got {num_episodes}")
+    if initial_states is not None and jnp.shape(initial_states) != (num_episodes, env.spec.dim):
+        raise BarraxError(f"initial_states must have shape ({num_episodes}, {env.spec.dim}), got {jnp.shape(initial_states)}")
+    return _rollout(env, policy, key, num_episodes, safety_filter, bool(record_states), initial_states)
+
+
+@eqx.filter_jit
+def _rollout(env, policy, key, num_episodes, safety_filter, record_states, initial_states) -> Episodes:
     flt = safety_filter if safety_filter is not None else _no_filter
     k_reset, k_run = jax.random.split(key)
     state0 = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))

@@ -27,6 +27,6 @@ def test_filter_decision_and_certificate_sign():
 
 def test_bounded_q_stays_in_zero_to_one_over_one_minus_gamma():
     q = QNetwork(4, 2, DQNConfig(gamma=0.99, bounded=True), key=jax.random.key(0))
-    q = eqx.tree_at(lambda m: m.mlp.layers[-1].bias, q, jnp.asarray([1e3, -1e3]))
+    q = eqx.tree_at(lambda m: m.mlps[0].layers[-1].bias, q, jnp.asarray([1e3, -1e3]))
     values = jax.vmap(q)(jax.random.normal(jax.random.key(1), (100, 4)) * 100)
     assert float(values.min()) >= 0.0 and float(values.max()) <= 100.0 + 1e-4

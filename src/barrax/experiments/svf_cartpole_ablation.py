@@ -20,13 +20,13 @@ from ..svf.run import save as save_run
 
 NAME = "svf-cartpole-ablation"
 
-# label -> (bounded, supervised, diverse starts); labels as in the original code's plots.
+# label -> (bounded, supervised, training starts); labels as in the original code's plots.
 SETTINGS = {
-    "MLP": (False, False, True),
-    "MLP_SUP": (False, True, True),
-    "SIGMOID": (True, False, True),
-    "SIGMOID_SUP": (True, True, True),
-    "NOEXP": (True, True, False),
+    "MLP": (False, False, "diverse"),
+    "MLP_SUP": (False, True, "diverse"),
+    "SIGMOID": (True, False, "diverse"),
+    "SIGMOID_SUP": (True, True, "diverse"),
+    "NOEXP": (True, True, "default"),
 }
 
 
@@ -40,8 +40,10 @@ PRESETS = {"quick": Preset("quick", 3), "paper": Preset("paper", 5)}
 
 
 def setting_config(base: svf.SvfConfig, label: str) -> svf.SvfConfig:
-    bounded, supervised, diverse = SETTINGS[label]
-    return replace(base, supervised=supervised, diverse_starts=diverse, dqn=replace(base.dqn, bounded=bounded))
+    """The base config with the setting's bounding, supervision and starts (unbounded critics use the MSE TD loss)."""
+    bounded, supervised, starts = SETTINGS[label]
+    td_loss = base.dqn.td_loss if bounded else "mse"
+    return replace(base, supervised=supervised, starts=starts, dqn=replace(base.dqn, bounded=bounded, td_loss=td_loss))
 
 
 def run(
@@ -96,6 +98,11 @@ def run(
         figures.episode_lengths(
             lengths, env.spec.horizon, w.path("figures/fig6_filtered_length.png"), "filtered episode length (mean per seed)"
         )
+        figures.threshold_sweep(
+            {label: [ev["sweep"] for ev in results[label]] for label in SETTINGS},
+            w.path("figures/fig4_threshold_sweep.png"),
+            env.spec.horizon,
+        )
         bang = {label: [ev["filtered_bang_bang"]["length_mean"] for ev in results[label]] for label in SETTINGS}
         figures.episode_lengths(
             bang,
@@ -111,6 +118,20 @@ def run(
         )
         w.text("report.md", report(preset, base, seed_list, results, wall))
         return w.commit()
+
+
+def sweep_table(results: dict) -> tuple[list[str], list[list[str]]]:
+    """% of random-filtered episodes reaching the horizon (passthrough) per setting and threshold."""
+    fractions = [r["fraction"] for r in next(iter(results.values()))[0]["sweep"]]
+    rows = []
+    for label, evs in results.items():
+        row = [label]
+        for i in range(len(fractions)):
+            full = [100 * e["sweep"][i]["full_length_fraction"] for e in evs]
+            passthrough = [e["sweep"][i]["passthrough"] for e in evs]
+            row.append(f"{tables.mean_std(full)} % ({tables.mean_std(passthrough, 2)})")
+        rows.append(row)
+    return ["setting", *[f"R = {f:g}/(1 - gamma)" for f in fractions]], rows
 
 
 def table_rows(results: dict) -> list[list[str]]:
@@ -165,6 +186,13 @@ Settings: MLP (no bounding, no supervision), MLP_SUP (supervision only), SIGMOID
 NOEXP (both, trained from gymnasium's default initial states instead of diverse ones).
 
 {tables.markdown(HEADERS, table_rows(results))}
+Threshold sweep: % of random-filtered episodes that reach 500 steps, and (in brackets) the filter passthrough, for
+thresholds R above the paper's default (Theorem IV.2 needs R > (1 - gamma^H)/(1 - gamma) + eps, H the longest time an
+irrecoverable state takes to fail, so a system with slow failures needs a larger R):
+
+{tables.markdown(*sweep_table(results))}
+![Fig. 4](figures/fig4_threshold_sweep.png)
+
 - *filtered length*: steps before a violation (max 500) of the nominal policy passed through the filter
   "if Q(s, a_nominal) < R take argmax_a Q"; *random* is a uniformly random nominal policy, *bang-bang* the original
   code's (left while t mod 400 < 200, else right).

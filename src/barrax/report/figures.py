@@ -115,3 +115,23 @@ def training_curves(metrics: Sequence[dict], keys: Sequence[str], path: Path, gr
         ax.set_title(key.replace("_", " "))
     axes[0][0].legend(fontsize=7)
     return _save(fig, path)
+
+
+def threshold_sweep(sweeps: Mapping[str, Sequence[Sequence[dict]]], path: Path, horizon: int) -> Path:
+    """Filtered episode length and filter passthrough against the threshold R (SVF Fig. 4), mean ± std over seeds.
+
+    `sweeps[label]` holds, per seed, rows with `fraction`, `length_mean` and `passthrough`.
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for label, per_seed in sweeps.items():
+        frac = np.asarray([r["fraction"] for r in per_seed[0]])
+        for ax, key in zip(axes, ("length_mean", "passthrough")):
+            v = np.asarray([[r[key] for r in rows] for rows in per_seed])
+            ax.errorbar(frac, v.mean(0), yerr=v.std(0), marker="o", capsize=3, label=label)
+    axes[0].set_ylabel("filtered episode length [steps]")
+    axes[0].axhline(horizon, color="gray", linestyle="--", linewidth=1)
+    axes[1].set_ylabel("filter passthrough")
+    for ax in axes:
+        ax.set_xlabel("threshold R x (1 - gamma)")
+    axes[1].legend(fontsize=8)
+    return _save(fig, path)

@@ -58,6 +58,8 @@ class DQNConfig:
     """TD loss: mse (squared error on Q), or bce (cross-entropy on Q (1 - gamma) in [0, 1]; bounded only)."""
     double: bool = False
     """Double DQN targets: the online network picks the next action, the target network values it."""
+    heads: int = 1
+    """Independent Q-networks; Q is their minimum (clipped double Q for heads = 2), each trained on its target."""
     chunk_steps: int = 50_000
     """Environment steps per jitted chunk (progress and metrics are reported between chunks)."""
 
@@ -77,6 +79,7 @@ class DQNConfig:
             "target_update_every": self.target_update_every >= self.num_envs,
             "gamma": 0 <= self.gamma < 1,
             "batch_size": self.batch_size > 0,
+            "heads": self.heads >= 1,
             "learning_rate": self.learning_rate > 0,
             "chunk_steps": self.chunk_steps >= self.num_envs,
             "td_loss": self.td_loss == "mse" or (self.td_loss == "bce" and self.bounded),
@@ -90,22 +93,27 @@ class DQNConfig:
 
 
 class QNetwork(eqx.Module):
-    """Q(obs, .) for discrete actions; optionally bounded to [0, q_max] by a sigmoid."""
+    """Q(obs, .) for discrete actions: the minimum over `heads` MLPs, optionally bounded to [0, q_max] by a sigmoid."""
 
-    mlp: MLP
+    mlps: tuple[MLP, ...]
     q_max: float | None = eqx.field(static=True)
 
     def __init__(self, obs_dim: int, num_actions: int, config: DQNConfig, *, key: jax.Array):
-        self.mlp = MLP(obs_dim, num_actions, config.hidden, config.activation, key=key)
+        keys = jax.random.split(key, config.heads)
+        self.mlps = tuple(MLP(obs_dim, num_actions, config.hidden, config.activation, key=k) for k in keys)
         self.q_max = 1.0 / (1.0 - config.gamma) if config.bounded else None
 
-    def __call__(self, obs: jax.Array) -> jax.Array:
-        raw = self.mlp(obs)
+    def logits(self, obs: jax.Array) -> jax.Array:
+        """Every head's raw outputs, shape (heads, actions); bounded networks: Q = q_max * sigmoid(logits)."""
+        return jnp.stack([mlp(obs) for mlp in self.mlps])
+
+    def head_values(self, obs: jax.Array) -> jax.Array:
+        """Every head's Q(obs, .), shape (heads, actions)."""
+        raw = self.logits(obs)
         return raw if self.q_max is None else bounded(raw, 0.0, self.q_max)
 
-    def logits(self, obs: jax.Array) -> jax.Array:
-        """The pre-sigmoid outputs (bounded networks): Q = q_max * sigmoid(logits)."""
-        return self.mlp(obs)
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        return jnp.min(self.head_values(obs), axis=0)
 
     def q_value(self, obs, action):
         return self(obs)[action]
@@ -180,12 +188,11 @@ class DQN:
             next_v = jnp.max(next_q, axis=1)
         y = batch["reward"] + c.gamma * (1.0 - batch["terminated"].astype(jnp.float32)) * next_v
         y = jax.lax.stop_gradient(y)
+        pick = lambda x: jnp.take_along_axis(x, batch["action"][:, None, None], axis=2)[:, :, 0]  # (batch, heads)
         if c.td_loss == "bce":
-            logit = jnp.take_along_axis(jax.vmap(net.logits)(batch["obs"]), batch["action"][:, None], axis=1)[:, 0]
-            td = jnp.mean(binary_cross_entropy(logit, y / net.q_max))
+            td = jnp.mean(binary_cross_entropy(pick(jax.vmap(net.logits)(batch["obs"])), y[:, None] / net.q_max))
         else:
-            q_sa = jnp.take_along_axis(jax.vmap(net)(batch["obs"]), batch["action"][:, None], axis=1)[:, 0]
-            td = jnp.mean((q_sa - y) ** 2)
+            td = jnp.mean((pick(jax.vmap(net.head_values)(batch["obs"])) - y[:, None]) ** 2)
         aux = self.aux_loss(net, key) if self.aux_loss is not None else jnp.zeros(())
         return td + aux, (td, aux)
 

@@ -3,12 +3,14 @@
 from .certificate import ValueCertificate, default_threshold
 from .online import PRESETS, SvfConfig, TrainResult, evaluate, preset, supervised_loss, train
 from .reward import ZeroOneReward, zero_one
+from .run import SvfRun, train_run
 from .theory import AdmissibleRange, admissible_range
 
 __all__ = [
     "PRESETS",
     "AdmissibleRange",
     "SvfConfig",
+    "SvfRun",
     "TrainResult",
     "ValueCertificate",
     "ZeroOneReward",
@@ -18,5 +20,6 @@ __all__ = [
     "preset",
     "supervised_loss",
     "train",
+    "train_run",
     "zero_one",
 ]

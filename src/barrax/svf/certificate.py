@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 
 from ..filters import ValueThresholdFilter
 from ..rl import QNetwork
@@ -20,7 +21,7 @@ class ValueCertificate(eqx.Module):
 
     def filter(self) -> ValueThresholdFilter:
         """The paper's filter: take the nominal action unless Q(s, a_nominal) < R, then argmax_a Q."""
-        return ValueThresholdFilter(self.q, self.threshold)
+        return ValueThresholdFilter(self.q, jnp.asarray(self.threshold, jnp.float32))  # an array: no recompile per R
 
 
 def default_threshold(gamma: float, fraction: float = 0.5) -> float:

@@ -28,8 +28,9 @@ class SvfConfig:
 
     env: str = "cartpole-balance"
     """The system (discrete actions, JAX dynamics)."""
-    diverse_starts: bool = True
-    """Train from the system's diverse initial states (`<env>-diverse`, x0 ~ U(-2, 2)); False is the NOEXP ablation."""
+    starts: str = "diverse"
+    """Training initial states: default (the system's), diverse (`<env>-diverse`, the paper's x0 ~ U(-2, 2)), or box
+    (uniform over the safe states of the state box, so that TD targets reach the irrecoverable states)."""
     supervised: bool = True
     """Add the supervised loss that pushes V to 0 on unsafe states drawn from the state box."""
     supervised_coef: float = 1.0
@@ -46,10 +47,12 @@ class SvfConfig:
     """Box samples for the coverage estimate."""
     validity_alpha: float = 0.9
     """alpha of the reported validity(alpha): h(s') >= (1 - alpha) h(s)."""
+    sweep_fractions: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 0.95, 0.98)
+    """Thresholds R = fraction / (1 - gamma) of the evaluation's threshold sweep (random nominal policy)."""
 
     @property
     def train_env_id(self) -> str:
-        return f"{self.env}-diverse" if self.diverse_starts else self.env
+        return f"{self.env}-diverse" if self.starts == "diverse" else self.env
 
     @property
     def eval_env_id(self) -> str:
@@ -65,13 +68,48 @@ class SvfConfig:
             allowed = [i for i in env_ids() if isinstance(getattr(make(i), "action_space", None), Discrete)]
             space = env.action_space.describe()
             raise BarraxError(f"svf online (DQN) needs discrete actions; {self.env} has {space}; allowed: {', '.join(allowed)}")
-        if self.diverse_starts and self.train_env_id not in env_ids():
-            raise BarraxError(f"{self.env} has no diverse variant; use --no-diverse-starts")
+        if self.starts not in STARTS:
+            raise unknown("starts", self.starts, STARTS)
+        if self.starts == "diverse" and self.train_env_id not in env_ids():
+            raise BarraxError(f"{self.env} has no diverse variant; use --starts default or --starts box")
         if not 0 < self.threshold_fraction < 1:
             raise BarraxError(f"threshold_fraction must be in (0, 1), got {self.threshold_fraction}")
         if self.eval_episodes < 1 or self.supervised_samples < 1 or self.coverage_samples < 1:
             raise BarraxError("eval_episodes, supervised_samples and coverage_samples must be >= 1")
         self.dqn.validate()
+
+
+STARTS = ("default", "diverse", "box")
+
+
+def threshold_sweep(config: SvfConfig, q: QNetwork, env: SafeEnv, key: jax.Array) -> list[dict]:
+    """Filtered random-policy episodes for each R in `config.sweep_fractions` (same episodes' keys for every R)."""
+    rows = []
+    for fraction in config.sweep_fractions:
+        shield = ValueCertificate(q, fraction / (1 - config.dqn.gamma)).filter()
+        s = summarize(rollout(env, Uniform(env.action_space), key, config.eval_episodes, shield), env.spec.horizon, env.id)
+        rows.append({"fraction": fraction, **{k: s[k] for k in ("length_mean", "full_length_fraction", "passthrough")}})
+    return rows
+
+
+def box_starts(env: SafeEnv) -> SafeEnv:
+    """`env` with episodes starting uniformly over the safe states of its state box (unsafe draws are redrawn)."""
+    spec = env.spec
+
+    def sample(key):
+        draws = spec.sample_box(key, 64)
+        safe = ~jax.vmap(spec.is_unsafe)(draws)
+        fallback = spec.sample_initial(jax.random.fold_in(key, 1))
+        return jnp.where(jnp.any(safe), draws[jnp.argmax(safe)], fallback)
+
+    box = "[" + ", ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(spec.box_low, spec.box_high)) + "]"
+    return replace(env, id=f"{env.id}-box-starts", spec=replace(spec, sample_initial=sample, initial_set=f"safe states of {box}"))
+
+
+def training_env(config: SvfConfig) -> SafeEnv:
+    """The system the learner interacts with: the config's env with its training initial states."""
+    env = make_jax(config.train_env_id)
+    return box_starts(env) if config.starts == "box" else env
 
 
 PRESETS: dict[str, SvfConfig] = {
@@ -99,10 +137,10 @@ def supervised_loss(spec: SafetySpec, num: int, coef: float, bce: bool = False) 
     def loss(net: QNetwork, key: jax.Array) -> jax.Array:
         s = spec.sample_box(key, num)
         unsafe = jax.vmap(spec.is_unsafe)(s).astype(jnp.float32)
-        if bce:
-            per_state = jnp.sum(jax.nn.softplus(jax.vmap(net.logits)(s)), axis=1)
-        else:
-            per_state = jax.vmap(net.value)(s) ** 2
+        if bce:  # every head and action: cross-entropy against 0
+            per_state = jnp.mean(jnp.sum(jax.nn.softplus(jax.vmap(net.logits)(s)), axis=2), axis=1)
+        else:  # every head's V
+            per_state = jnp.mean(jnp.max(jax.vmap(net.head_values)(s), axis=2) ** 2, axis=1)
         return coef * jnp.sum(unsafe * per_state) / jnp.maximum(jnp.sum(unsafe), 1.0)
 
     return loss
@@ -123,7 +161,7 @@ class TrainResult:
 
 
 def learner(config: SvfConfig) -> DQN:
-    env = make_jax(config.train_env_id)
+    env = training_env(config)
     bce = config.dqn.td_loss == "bce"
     aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef, bce) if config.supervised else None
     return DQN(zero_one(env), config.dqn, aux_loss=aux)
@@ -181,6 +219,7 @@ def evaluate(config: SvfConfig, q: QNetwork, key: jax.Array, record: bool = Fals
         f"validity_{config.validity_alpha:g}": float(validity(cert, env, states, config.validity_alpha, mask)),
         "validity_0.1": float(validity(cert, env, states, 0.1, mask)),
         "threshold": config.threshold,
+        "sweep": threshold_sweep(config, q, env, jax.random.fold_in(key, 7)),
     }
     if record:
         out["_episodes"] = {"filtered_random": random_ep, "greedy": greedy_ep}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import platform
+from collections.abc import Callable
 from pathlib import Path
 
 import equinox as eqx
@@ -18,7 +19,7 @@ from ..report import figures, tables
 from ..rl import QNetwork
 from ..runs import FORMAT_VERSION, RunWriter, read_metrics
 from .certificate import ValueCertificate
-from .online import SvfConfig, learner
+from .online import SvfConfig, evaluate, learner, train
 
 
 class SvfRun:
@@ -94,8 +95,27 @@ def save(
         cert = ValueCertificate(q, config.threshold)
         figures.certificate_slices({"h": cert}, env.spec, w.path("figures/certificate.png"))
         figures.training_curves(train_metrics, ["episode_length", "td_loss", "violations"], w.path("figures/training.png"))
+        figures.threshold_sweep({"h": [evaluation["sweep"]]}, w.path("figures/threshold_sweep.png"), env.spec.horizon)
         w.text("report.md", report(config, seed, evaluation, wall_time))
         return w.commit()
+
+
+def train_run(
+    config: SvfConfig,
+    seed: int = 0,
+    out: Path | str = "runs/svf",
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[SvfRun, dict]:
+    """Train one seed, evaluate it on the true dynamics, write the run directory; returns the run and its metrics."""
+    config.validate()
+    if Path(out).exists() and not overwrite:
+        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
+    result = train(config, [seed], progress=progress)
+    q = result.seed_network(0)
+    evaluation = evaluate(config, q, jax.random.key(seed + 10_000))
+    path = save(out, config, q, seed, result.metrics, evaluation, result.wall_time, overwrite)
+    return SvfRun(path, config, q, seed), dict(evaluation, train_wall_time=result.wall_time, train_steps=result.steps)
 
 
 def metric_rows(evaluation: dict, alpha: float) -> list[tuple[str, str]]:
@@ -114,6 +134,13 @@ def metric_rows(evaluation: dict, alpha: float) -> list[tuple[str, str]]:
     ]
 
 
+def sweep_rows(evaluation: dict) -> list[tuple[str, str, str, str]]:
+    return [
+        (f"{r['fraction']:g}", f"{r['length_mean']:.1f}", f"{100 * r['full_length_fraction']:.1f} %", f"{r['passthrough']:.3f}")
+        for r in evaluation["sweep"]
+    ]
+
+
 def report(config: SvfConfig, seed: int, evaluation: dict, wall_time: float) -> str:
     n = config.eval_episodes
     rows = metric_rows(evaluation, config.validity_alpha)
@@ -121,11 +148,14 @@ def report(config: SvfConfig, seed: int, evaluation: dict, wall_time: float) -> 
         f"# Safe value function on {config.env} (seed {seed})\n\n"
         f"DQN on the zero-one safety reward, {config.dqn.total_steps:,} environment steps, bounding "
         f"{'on' if config.dqn.bounded else 'off'}, supervision {'on' if config.supervised else 'off'}, training starts "
-        f"{'diverse' if config.diverse_starts else 'gymnasium default'}. Training took {wall_time:.1f} s.\n\n"
+        f"{config.starts}. Training took {wall_time:.1f} s.\n\n"
         f"Certificate h(s) = max_a Q(s, a) - R with R = {config.threshold:g}. Every number below is measured on the true "
         f"dynamics of `{config.eval_env_id}`, {n} episodes per policy.\n\n"
         + tables.markdown(["metric", "value"], rows)
-        + "\n![certificate](figures/certificate.png)\n\n![training](figures/training.png)\n"
+        + "\nThreshold sweep (random nominal policy through the filter with R = fraction / (1 - gamma)):\n\n"
+        + tables.markdown(["R (1 - gamma)", "filtered length", "% reaching the horizon", "passthrough"], sweep_rows(evaluation))
+        + "\n![certificate](figures/certificate.png)\n\n![sweep](figures/threshold_sweep.png)\n"
+        + "\n![training](figures/training.png)\n"
     )
 
 

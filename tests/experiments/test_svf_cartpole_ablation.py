@@ -1,0 +1,32 @@
+"""The ablation experiment end to end on a tiny budget: every setting trained, evaluated, reported, loadable."""
+
+from dataclasses import replace
+
+import barrax
+from barrax import svf
+from barrax.experiments import svf_cartpole_ablation as exp
+
+
+def test_tiny_ablation_writes_report_figures_and_runs(tmp_path):
+    base = svf.preset("quick")
+    base = replace(
+        base,
+        eval_episodes=8,
+        coverage_samples=500,
+        sweep_fractions=(0.5, 0.9),
+        dqn=replace(base.dqn, total_steps=20_000, learning_starts=2_000, chunk_steps=10_000),
+    )
+    calls = []
+    out = exp.run("quick", tmp_path / "ablation", seeds=2, base=base, progress=lambda *a: calls.append(a))
+    report = (out / "report.md").read_text()
+    for label in exp.SETTINGS:
+        assert f"| {label} |" in report
+        for seed in (0, 1):
+            run = barrax.load(out / "runs" / f"{label}-seed{seed}")
+            bounded, supervised, starts = exp.SETTINGS[label]
+            assert (run.config.dqn.bounded, run.config.supervised, run.config.starts) == (bounded, supervised, starts)
+    for fig in ("fig4_threshold_sweep", "fig5_state_coverage", "fig6_filtered_length", "fig7_certificate_slices", "training"):
+        assert (out / "figures" / f"{fig}.png").stat().st_size > 10_000
+    assert "R = 0.9/(1 - gamma)" in report and "Deviations" in report
+    assert {c[0] for c in calls} == set(exp.SETTINGS)
+    assert len(exp.summary_rows(out)) == len(exp.SETTINGS)
