@@ -23,8 +23,9 @@ def test_tiny_ablation_writes_report_figures_and_runs(tmp_path):
         assert f"| {label} |" in report
         for seed in (0, 1):
             run = barrax.load(out / "runs" / f"{label}-seed{seed}")
-            bounded, supervised, starts = exp.SETTINGS[label]
+            bounded, supervised, starts, heads = exp.SETTINGS[label]
             assert (run.config.dqn.bounded, run.config.supervised, run.config.starts) == (bounded, supervised, starts)
+            assert run.config.dqn.heads == (heads or 2)
     for fig in ("fig4_threshold_sweep", "fig5_state_coverage", "fig6_filtered_length", "fig7_certificate_slices", "training"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 10_000
     assert "R = 0.9/(1 - gamma)" in report and "Deviations" in report

@@ -66,11 +66,11 @@ def train(config, seed=0):
     return dqn, state, metrics
 
 
-@pytest.mark.parametrize("bounded,td_loss", [(False, "mse"), (True, "mse"), (True, "bce")])
-def test_learns_probe_values_and_bootstraps_through_the_time_limit(bounded, td_loss):
+@pytest.mark.parametrize("bounded,heads", [(False, 1), (True, 1), (True, 2)])
+def test_learns_probe_values_and_bootstraps_through_the_time_limit(bounded, heads):
     from dataclasses import replace
 
-    dqn, state, _ = train(replace(CONFIG, bounded=bounded, td_loss=td_loss))
+    dqn, state, _ = train(replace(CONFIG, bounded=bounded, heads=heads))
     obs = jnp.linspace(-0.5, 0.5, 11)[:, None]
     q = np.asarray(jax.vmap(state.params)(obs))
     assert np.all(q[:, 0] > 9.5), q[:, 0]  # truncation treated as termination would give about 8
@@ -103,9 +103,21 @@ def test_bad_configs_are_rejected():
 
     with pytest.raises(BarraxError, match="buffer_size=5005"):
         DQN(zero_one(probe()), replace(CONFIG, buffer_size=5005))
-    with pytest.raises(BarraxError, match="td_loss='bce'"):
-        DQN(zero_one(probe()), replace(CONFIG, bounded=False, td_loss="bce"))
+    with pytest.raises(BarraxError, match="heads=0"):
+        DQN(zero_one(probe()), replace(CONFIG, heads=0))
     with pytest.raises(BarraxError, match="discrete actions"):
         import barrax
 
         DQN(barrax.make("pendulum-upright"), CONFIG)
+
+
+def test_q_is_the_minimum_of_the_heads():
+    from dataclasses import replace
+
+    from barrax.rl import QNetwork
+
+    q = QNetwork(1, 2, replace(CONFIG, heads=3), key=jax.random.key(0))
+    obs = jnp.linspace(-1, 1, 7)[:, None]
+    heads = jax.vmap(q.head_values)(obs)
+    assert heads.shape == (7, 3, 2)
+    np.testing.assert_allclose(np.asarray(jax.vmap(q)(obs)), np.asarray(heads.min(axis=1)))

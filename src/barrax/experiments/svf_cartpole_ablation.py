@@ -20,13 +20,15 @@ from ..svf.run import save as save_run
 
 NAME = "svf-cartpole-ablation"
 
-# label -> (bounded, supervised, training starts); labels as in the original code's plots.
+# label -> (bounded, supervised, training starts, Q heads or None for the preset's); the first five labels are the
+# original code's; SIGMOID_SUP_1HEAD is the paper's single-head DQN, to measure our two-head change.
 SETTINGS = {
-    "MLP": (False, False, "diverse"),
-    "MLP_SUP": (False, True, "diverse"),
-    "SIGMOID": (True, False, "diverse"),
-    "SIGMOID_SUP": (True, True, "diverse"),
-    "NOEXP": (True, True, "default"),
+    "MLP": (False, False, "diverse", None),
+    "MLP_SUP": (False, True, "diverse", None),
+    "SIGMOID": (True, False, "diverse", None),
+    "SIGMOID_SUP": (True, True, "diverse", None),
+    "NOEXP": (True, True, "default", None),
+    "SIGMOID_SUP_1HEAD": (True, True, "diverse", 1),
 }
 
 
@@ -40,10 +42,10 @@ PRESETS = {"quick": Preset("quick", 3), "paper": Preset("paper", 5)}
 
 
 def setting_config(base: svf.SvfConfig, label: str) -> svf.SvfConfig:
-    """The base config with the setting's bounding, supervision and starts (unbounded critics use the MSE TD loss)."""
-    bounded, supervised, starts = SETTINGS[label]
-    td_loss = base.dqn.td_loss if bounded else "mse"
-    return replace(base, supervised=supervised, starts=starts, dqn=replace(base.dqn, bounded=bounded, td_loss=td_loss))
+    """The base config with the setting's bounding, supervision, starts and number of Q heads."""
+    bounded, supervised, starts, heads = SETTINGS[label]
+    dqn = replace(base.dqn, bounded=bounded, heads=heads or base.dqn.heads)
+    return replace(base, supervised=supervised, starts=starts, dqn=dqn)
 
 
 def run(
@@ -183,7 +185,8 @@ true dynamics of `{base.eval_env_id}` (diverse initial states, x0 ~ U(-2, 2)): {
 mean ± std over seeds. Total wall time {wall:.0f} s on this machine.
 
 Settings: MLP (no bounding, no supervision), MLP_SUP (supervision only), SIGMOID (bounding only), SIGMOID_SUP (both),
-NOEXP (both, trained from gymnasium's default initial states instead of diverse ones).
+NOEXP (both, trained from gymnasium's default initial states instead of diverse ones), all with {base.dqn.heads} Q heads
+(Q = their minimum); SIGMOID_SUP_1HEAD is SIGMOID_SUP with the paper's single Q-network.
 
 {tables.markdown(HEADERS, table_rows(results))}
 Threshold sweep: % of random-filtered episodes that reach 500 steps, and (in brackets) the filter passthrough, for
@@ -221,6 +224,8 @@ Fig. 6: filtered episode length per setting (mean per seed).
 
 ## Deviations from the paper and the original code
 
+- Two Q heads, each trained towards r + gamma max_a' min_heads Q_target(s', a'), and Q = min over the heads (clipped
+  double Q) in every setting but SIGMOID_SUP_1HEAD, which is the paper's DQN.
 - {base.dqn.num_envs} environments are stepped in parallel and one gradient update is made per {base.dqn.num_envs}
   environment steps (the original: one environment, `train_frequency` = 10). Steps, epsilon schedule, buffer,
   target-update period and learning start are counted in environment steps as in the original.

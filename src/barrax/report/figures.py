@@ -39,7 +39,9 @@ def certificate_slices(certificates: Mapping[str, Callable], spec: SafetySpec, p
     """
     pairs = slice_pairs(spec)
     names = list(certificates)
-    fig, axes = plt.subplots(len(names), len(pairs), figsize=(4.2 * len(pairs), 3.4 * len(names)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(names), len(pairs), figsize=(4.4 * len(pairs), 3.3 * len(names)), squeeze=False, layout="constrained"
+    )
     for row, name in enumerate(names):
         h = jax.jit(jax.vmap(certificates[name]))
         for col, (i, j) in enumerate(pairs):
@@ -52,7 +54,7 @@ def certificate_slices(certificates: Mapping[str, Callable], spec: SafetySpec, p
             values = np.asarray(h(jnp.asarray(states))).reshape(gi.shape)
             unsafe = np.asarray(jax.vmap(spec.is_unsafe)(jnp.asarray(states))).reshape(gi.shape)
             lim = max(float(np.abs(values).max()), 1e-6)
-            im = ax.contourf(gi, gj, values, levels=21, cmap="RdBu", vmin=-lim, vmax=lim)
+            im = ax.contourf(gi, gj, values, levels=np.linspace(-lim, lim, 21), cmap="RdBu")
             if values.min() < 0 < values.max():
                 ax.contour(gi, gj, values, levels=[0.0], colors="k", linestyles=":", linewidths=1.5)
             if unsafe.any() and not unsafe.all():
@@ -61,7 +63,7 @@ def certificate_slices(certificates: Mapping[str, Callable], spec: SafetySpec, p
             ax.set_ylabel(spec.label(j))
             ax.set_title(f"{name}: h({spec.state_names[i]}, {spec.state_names[j]})", fontsize=9)
             fig.colorbar(im, ax=ax)
-    fig.suptitle("certificate h over state slices (dotted: h = 0; solid: unsafe boundary)", fontsize=10)
+    fig.suptitle("certificate h over state slices, other coordinates 0 (dotted: h = 0; solid: unsafe boundary)", fontsize=10)
     return _save(fig, path)
 
 
@@ -70,7 +72,7 @@ def state_coverage(
 ) -> Path:
     """Visited states of several policies projected on two coordinates (SVF Fig. 5); values: (states, alive)."""
     i, j = dims
-    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    fig, ax = plt.subplots(figsize=(5.5, 4.2), layout="constrained")
     rng = np.random.default_rng(0)
     for name, (states, alive) in trajectories.items():
         pts = np.asarray(states).reshape(-1, spec.dim)[np.asarray(alive).reshape(-1)]
@@ -105,7 +107,7 @@ def episode_lengths(lengths: Mapping[str, Sequence[float]], horizon: int, path: 
 
 def training_curves(metrics: Sequence[dict], keys: Sequence[str], path: Path, group: str = "seed") -> Path:
     """Per-seed curves of `keys` against environment steps."""
-    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False, layout="constrained")
     groups = sorted({m[group] for m in metrics})
     for ax, key in zip(axes[0], keys):
         for g in groups:
@@ -122,7 +124,7 @@ def threshold_sweep(sweeps: Mapping[str, Sequence[Sequence[dict]]], path: Path, 
 
     `sweeps[label]` holds, per seed, rows with `fraction`, `length_mean` and `passthrough`.
     """
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), layout="constrained")
     for label, per_seed in sweeps.items():
         frac = np.asarray([r["fraction"] for r in per_seed[0]])
         for ax, key in zip(axes, ("length_mean", "passthrough")):

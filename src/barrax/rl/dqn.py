@@ -54,10 +54,6 @@ class DQNConfig:
     """Hidden activation: elu, relu, tanh or silu."""
     bounded: bool = True
     """Bound Q to [0, 1/(1 - gamma)] with a sigmoid (the SVF 'bounding')."""
-    td_loss: str = "mse"
-    """TD loss: mse (squared error on Q), or bce (cross-entropy on Q (1 - gamma) in [0, 1]; bounded only)."""
-    double: bool = False
-    """Double DQN targets: the online network picks the next action, the target network values it."""
     heads: int = 1
     """Independent Q-networks; Q is their minimum (clipped double Q for heads = 2), each trained on its target."""
     chunk_steps: int = 50_000
@@ -82,14 +78,10 @@ class DQNConfig:
             "heads": self.heads >= 1,
             "learning_rate": self.learning_rate > 0,
             "chunk_steps": self.chunk_steps >= self.num_envs,
-            "td_loss": self.td_loss == "mse" or (self.td_loss == "bce" and self.bounded),
         }
         for name, ok in checks.items():
             if not ok:
-                raise BarraxError(
-                    f"bad DQN config value {name}={getattr(self, name)!r} (num_envs={self.num_envs}, bounded={self.bounded});"
-                    " td_loss is mse or bce, and bce needs bounded"
-                )
+                raise BarraxError(f"bad DQN config value {name}={getattr(self, name)!r} (num_envs={self.num_envs})")
 
 
 class QNetwork(eqx.Module):
@@ -103,13 +95,9 @@ class QNetwork(eqx.Module):
         self.mlps = tuple(MLP(obs_dim, num_actions, config.hidden, config.activation, key=k) for k in keys)
         self.q_max = 1.0 / (1.0 - config.gamma) if config.bounded else None
 
-    def logits(self, obs: jax.Array) -> jax.Array:
-        """Every head's raw outputs, shape (heads, actions); bounded networks: Q = q_max * sigmoid(logits)."""
-        return jnp.stack([mlp(obs) for mlp in self.mlps])
-
     def head_values(self, obs: jax.Array) -> jax.Array:
         """Every head's Q(obs, .), shape (heads, actions)."""
-        raw = self.logits(obs)
+        raw = jnp.stack([mlp(obs) for mlp in self.mlps])
         return raw if self.q_max is None else bounded(raw, 0.0, self.q_max)
 
     def __call__(self, obs: jax.Array) -> jax.Array:
@@ -180,19 +168,10 @@ class DQN:
 
     def loss(self, net: QNetwork, target: QNetwork, batch, key):
         c = self.config
-        next_q = jax.vmap(target)(batch["next_obs"])
-        if c.double:
-            pick = jnp.argmax(jax.vmap(net)(batch["next_obs"]), axis=1)
-            next_v = jnp.take_along_axis(next_q, pick[:, None], axis=1)[:, 0]
-        else:
-            next_v = jnp.max(next_q, axis=1)
+        next_v = jnp.max(jax.vmap(target)(batch["next_obs"]), axis=1)  # the target heads' minimum, maximised
         y = batch["reward"] + c.gamma * (1.0 - batch["terminated"].astype(jnp.float32)) * next_v
-        y = jax.lax.stop_gradient(y)
-        pick = lambda x: jnp.take_along_axis(x, batch["action"][:, None, None], axis=2)[:, :, 0]  # (batch, heads)
-        if c.td_loss == "bce":
-            td = jnp.mean(binary_cross_entropy(pick(jax.vmap(net.logits)(batch["obs"])), y[:, None] / net.q_max))
-        else:
-            td = jnp.mean((pick(jax.vmap(net.head_values)(batch["obs"])) - y[:, None]) ** 2)
+        q_sa = jnp.take_along_axis(jax.vmap(net.head_values)(batch["obs"]), batch["action"][:, None, None], axis=2)[:, :, 0]
+        td = jnp.mean((q_sa - jax.lax.stop_gradient(y)[:, None]) ** 2)  # every head towards the same target
         aux = self.aux_loss(net, key) if self.aux_loss is not None else jnp.zeros(())
         return td + aux, (td, aux)
 
@@ -250,18 +229,6 @@ class DQN:
             "epsilon": self.epsilon(state.step),
         }
         return state, summary
-
-
-def binary_cross_entropy(logit: jax.Array, target: jax.Array) -> jax.Array:
-    """Cross-entropy of sigmoid(logit) against a soft target in [0, 1], minus the target's entropy (0 at the optimum).
-
-    Unlike the squared error on a sigmoid output, its gradient (sigmoid(logit) - target) does not vanish when the
-    sigmoid saturates, so an over-confident value is still corrected.
-    """
-    t = jnp.clip(target, 0.0, 1.0)
-    ce = jax.nn.softplus(logit) - t * logit
-    entropy = -(jax.scipy.special.xlogy(t, t) + jax.scipy.special.xlogy(1 - t, 1 - t))
-    return ce - entropy
 
 
 def _where(pred, a, b):

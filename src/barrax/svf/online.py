@@ -29,8 +29,7 @@ class SvfConfig:
     env: str = "cartpole-balance"
     """The system (discrete actions, JAX dynamics)."""
     starts: str = "diverse"
-    """Training initial states: default (the system's), diverse (`<env>-diverse`, the paper's x0 ~ U(-2, 2)), or box
-    (uniform over the safe states of the state box, so that TD targets reach the irrecoverable states)."""
+    """Training initial states: default (the system's) or diverse (`<env>-diverse`, the paper's x0 ~ U(-2, 2))."""
     supervised: bool = True
     """Add the supervised loss that pushes V to 0 on unsafe states drawn from the state box."""
     supervised_coef: float = 1.0
@@ -71,7 +70,7 @@ class SvfConfig:
         if self.starts not in STARTS:
             raise unknown("starts", self.starts, STARTS)
         if self.starts == "diverse" and self.train_env_id not in env_ids():
-            raise BarraxError(f"{self.env} has no diverse variant; use --starts default or --starts box")
+            raise BarraxError(f"{self.env} has no diverse variant; use --starts default")
         if not 0 < self.threshold_fraction < 1:
             raise BarraxError(f"threshold_fraction must be in (0, 1), got {self.threshold_fraction}")
         if self.eval_episodes < 1 or self.supervised_samples < 1 or self.coverage_samples < 1:
@@ -79,7 +78,7 @@ class SvfConfig:
         self.dqn.validate()
 
 
-STARTS = ("default", "diverse", "box")
+STARTS = ("default", "diverse")
 
 
 def threshold_sweep(config: SvfConfig, q: QNetwork, env: SafeEnv, key: jax.Array) -> list[dict]:
@@ -92,31 +91,13 @@ def threshold_sweep(config: SvfConfig, q: QNetwork, env: SafeEnv, key: jax.Array
     return rows
 
 
-def box_starts(env: SafeEnv) -> SafeEnv:
-    """`env` with episodes starting uniformly over the safe states of its state box (unsafe draws are redrawn)."""
-    spec = env.spec
-
-    def sample(key):
-        draws = spec.sample_box(key, 64)
-        safe = ~jax.vmap(spec.is_unsafe)(draws)
-        fallback = spec.sample_initial(jax.random.fold_in(key, 1))
-        return jnp.where(jnp.any(safe), draws[jnp.argmax(safe)], fallback)
-
-    box = "[" + ", ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(spec.box_low, spec.box_high)) + "]"
-    return replace(env, id=f"{env.id}-box-starts", spec=replace(spec, sample_initial=sample, initial_set=f"safe states of {box}"))
-
-
-def training_env(config: SvfConfig) -> SafeEnv:
-    """The system the learner interacts with: the config's env with its training initial states."""
-    env = make_jax(config.train_env_id)
-    return box_starts(env) if config.starts == "box" else env
-
-
+# Both presets use the original script's DQN hyperparameters with two Q heads (clipped double Q, Q = min of the
+# heads), which made the filter markedly safer than the paper's single head (see the ablation report).
 PRESETS: dict[str, SvfConfig] = {
     # The original script's budget: 2M environment steps.
-    "paper": SvfConfig(dqn=DQNConfig(total_steps=2_000_000, chunk_steps=100_000)),
+    "paper": SvfConfig(dqn=DQNConfig(total_steps=2_000_000, heads=2, chunk_steps=100_000)),
     # A few minutes on 2 cores, used by the demo and the tests.
-    "quick": SvfConfig(dqn=DQNConfig(total_steps=300_000, chunk_steps=50_000), eval_episodes=200),
+    "quick": SvfConfig(dqn=DQNConfig(total_steps=300_000, heads=2, chunk_steps=50_000)),
 }
 
 
@@ -127,20 +108,13 @@ def preset(name: str, **overrides) -> SvfConfig:
     return replace(PRESETS[name], **overrides)
 
 
-def supervised_loss(spec: SafetySpec, num: int, coef: float, bce: bool = False) -> Callable[[QNetwork, jax.Array], jax.Array]:
-    """coef * mean over unsafe box samples of V(s)^2 (rejection sampling from the state box).
-
-    With `bce` (bounded networks trained with the cross-entropy TD loss), the same push of V to 0 is the
-    cross-entropy of every action's sigmoid value against 0, on the same scale as that TD loss.
-    """
+def supervised_loss(spec: SafetySpec, num: int, coef: float) -> Callable[[QNetwork, jax.Array], jax.Array]:
+    """coef * mean over unsafe box samples of V(s)^2 (rejection sampling from the state box), for every head."""
 
     def loss(net: QNetwork, key: jax.Array) -> jax.Array:
         s = spec.sample_box(key, num)
         unsafe = jax.vmap(spec.is_unsafe)(s).astype(jnp.float32)
-        if bce:  # every head and action: cross-entropy against 0
-            per_state = jnp.mean(jnp.sum(jax.nn.softplus(jax.vmap(net.logits)(s)), axis=2), axis=1)
-        else:  # every head's V
-            per_state = jnp.mean(jnp.max(jax.vmap(net.head_values)(s), axis=2) ** 2, axis=1)
+        per_state = jnp.mean(jnp.max(jax.vmap(net.head_values)(s), axis=2) ** 2, axis=1)
         return coef * jnp.sum(unsafe * per_state) / jnp.maximum(jnp.sum(unsafe), 1.0)
 
     return loss
@@ -161,9 +135,8 @@ class TrainResult:
 
 
 def learner(config: SvfConfig) -> DQN:
-    env = training_env(config)
-    bce = config.dqn.td_loss == "bce"
-    aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef, bce) if config.supervised else None
+    env = make_jax(config.train_env_id)
+    aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef) if config.supervised else None
     return DQN(zero_one(env), config.dqn, aux_loss=aux)
 
 
