@@ -12,6 +12,8 @@ import barrax
 from barrax import BarraxError
 from barrax.runs import RunWriter, read_metrics
 
+pytestmark = pytest.mark.xdist_group("quick_svf_run")
+
 
 @pytest.fixture
 def run_copy(quick_svf_run, tmp_path):

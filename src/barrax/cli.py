@@ -121,6 +121,9 @@ def run_train_svf(args: list[str]) -> None:
     name = _preset_arg(args, SVF_PRESETS, "quick")
     cmd = _parse(TrainSvf, args, "barrax train svf", default=TrainSvf(config=SVF_PRESETS[name], preset=name))
     cfg = cmd.config
+    cfg.validate()  # before the progress bar, so that a bad value is the only line printed
+    if cmd.out.exists() and not cmd.overwrite:
+        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
     with _progress() as bar:
         task = bar.add_task(f"svf {cfg.train_env_id} seed {cmd.seed}", total=None)
         run, evaluation = train_run(cfg, cmd.seed, cmd.out, cmd.overwrite, lambda i, n: bar.update(task, completed=i, total=n))

@@ -2,10 +2,13 @@
 
 import jax
 import numpy as np
+import pytest
 
 import barrax
 from barrax.evaluate import rollout, summarize
 from barrax.policies import Uniform
+
+pytestmark = pytest.mark.xdist_group("quick_svf_run")
 
 
 def test_quick_preset_filter_keeps_a_random_policy_safe(quick_svf_run):
