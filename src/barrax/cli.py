@@ -198,6 +198,8 @@ class Experiment:
     """Report directory (default: runs/experiments/NAME-PRESET)."""
     overwrite: bool = False
     """Replace `out` if it exists."""
+    only: tuple[str, ...] = ()
+    """Run only these settings of the experiment (e.g. SIGMOID_SUP); default: all."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -222,7 +224,7 @@ def run_experiment(cmd: Experiment) -> None:
                 tasks[label] = bar.add_task(label, total=n)
             bar.update(tasks[label], completed=i)
 
-        path = exp.run(cmd.preset, out, seeds=cmd.seeds, overwrite=cmd.overwrite, progress=progress)
+        path = exp.run(cmd.preset, out, seeds=cmd.seeds, overwrite=cmd.overwrite, progress=progress, only=cmd.only)
     tables.show(cmd.name, exp.HEADERS, exp.summary_rows(path), _out())
     console.print(f"report written to {path / 'report.md'}")
 

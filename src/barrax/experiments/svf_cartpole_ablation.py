@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -55,17 +55,22 @@ def run(
     base: svf.SvfConfig | None = None,
     overwrite: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
+    only: Sequence[str] = (),
 ) -> Path:
-    """Train every setting on `seeds` seeds (vmapped), evaluate on the true dynamics, write the report."""
+    """Train every setting (or those in `only`) on `seeds` seeds (vmapped), evaluate on the true dynamics, report."""
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)
+    for label in only:
+        if label not in SETTINGS:
+            raise unknown("setting", label, SETTINGS)
+    labels = [label for label in SETTINGS if not only or label in only]
     p = PRESETS[preset]
     base = base or svf.preset(p.base)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
     results, episodes, certs, curves = {}, {}, {}, []
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
-        for label in SETTINGS:
+        for label in labels:
             cfg = setting_config(base, label)
             res = svf.train(cfg, seed_list, progress=(lambda i, n, label=label: progress(label, i, n)) if progress else None)
             curves += [dict(m, setting=label) for m in res.metrics]
@@ -87,7 +92,7 @@ def run(
         w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results})
         w.jsonl("metrics.jsonl", curves)
         figures.certificate_slices(certs, env.spec, w.path("figures/fig7_certificate_slices.png"))
-        ep = episodes["SIGMOID_SUP"]
+        ep = episodes["SIGMOID_SUP" if "SIGMOID_SUP" in episodes else labels[0]]
         figures.state_coverage(
             {
                 "safety-filtered random policy": (ep["filtered_random"].states, ep["filtered_random"].alive),
@@ -96,16 +101,16 @@ def run(
             env.spec,
             w.path("figures/fig5_state_coverage.png"),
         )
-        lengths = {label: [ev["filtered_random"]["length_mean"] for ev in results[label]] for label in SETTINGS}
+        lengths = {label: [ev["filtered_random"]["length_mean"] for ev in results[label]] for label in labels}
         figures.episode_lengths(
             lengths, env.spec.horizon, w.path("figures/fig6_filtered_length.png"), "filtered episode length (mean per seed)"
         )
         figures.threshold_sweep(
-            {label: [ev["sweep"] for ev in results[label]] for label in SETTINGS},
+            {label: [ev["sweep"] for ev in results[label]] for label in labels},
             w.path("figures/fig4_threshold_sweep.png"),
             env.spec.horizon,
         )
-        bang = {label: [ev["filtered_bang_bang"]["length_mean"] for ev in results[label]] for label in SETTINGS}
+        bang = {label: [ev["filtered_bang_bang"]["length_mean"] for ev in results[label]] for label in labels}
         figures.episode_lengths(
             bang,
             env.spec.horizon,
