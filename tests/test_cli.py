@@ -64,4 +64,4 @@ def test_train_then_eval_a_tiny_run(tmp_path):
     again = cli(*args, check=False)
     assert again.returncode == 2 and "already exists" in again.stderr
     ev = cli("eval", str(out), "--episodes", "8", "--gym-episodes", "2")
-    assert "CartPole-v1 (gymnasium)" in ev.stdout
+    assert "CartPole-v1 (gymnasium, its own starts)" in ev.stdout

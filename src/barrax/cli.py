@@ -176,7 +176,12 @@ def run_eval(cmd: Eval) -> None:
             ShieldWrapper(base, run.safety_filter, seed=cmd.seed), Uniform(system.action_space), cmd.gym_episodes, seed=cmd.seed
         )
         s = summarize(eps, system.spec.horizon, gym_id)
-        rows.append((f"{gym_id} (gymnasium): filtered random length, {cmd.gym_episodes} episodes", f"{s['length_mean']:.1f}"))
+        rows.append(
+            (
+                f"{gym_id} (gymnasium, its own starts): filtered random length, {cmd.gym_episodes} episodes",
+                f"{s['length_mean']:.1f}",
+            )
+        )
         rows.append((f"{gym_id} (gymnasium): passthrough", f"{s['passthrough']:.3f}"))
     tables.show(f"{cmd.run_dir}: {run.method} on {cfg.eval_env_id}", ["metric", "value"], rows, _out())
 
