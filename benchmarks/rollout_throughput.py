@@ -1,4 +1,4 @@
-"""Rollout throughput: jitted, vmapped JAX CartPole vs gymnasium's Python step loop, same MLP policy.
+"""Rollout throughput: jitted, vmapped JAX systems vs gymnasium's Python step loop, same MLP policy.
 
 Prints environment steps per second of both and their ratio. Only steps actually taken count (the JAX scan runs
 to the horizon with finished episodes masked, and that masked work is not counted).
@@ -53,6 +53,28 @@ def numpy_policy(mlp: MLP):
     return act
 
 
+class Torque(eqx.Module):
+    """Pendulum policy: torque = 2 tanh(MLP(obs))."""
+
+    mlp: MLP
+
+    def __call__(self, obs):
+        return 2.0 * jnp.tanh(self.mlp(obs))
+
+
+def numpy_torque(mlp: MLP):
+    ws = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in mlp.layers]
+
+    def act(obs):  # gymnasium's Pendulum observation is (cos, sin, theta_dot); ours is (theta, theta_dot)
+        x = np.array([np.arctan2(obs[1], obs[0]), obs[2]], np.float32)
+        for w, b in ws[:-1]:
+            x = np.tanh(w @ x + b)
+        w, b = ws[-1]
+        return (2.0 * np.tanh(w @ x + b)).astype(np.float32)
+
+    return act
+
+
 def jax_steps_per_second(env, policy, episodes: int, repeats: int = 3) -> tuple[float, float]:
     jax.block_until_ready(rollout(env, policy, jax.random.key(0), episodes))  # compile
     best, mean_len = 0.0, 0.0
@@ -65,11 +87,12 @@ def jax_steps_per_second(env, policy, episodes: int, repeats: int = 3) -> tuple[
     return best, mean_len
 
 
-def gym_steps_per_second(act, episodes: int) -> tuple[float, float]:
-    env = gymnasium.make("CartPole-v1")
+def gym_steps_per_second(env, act, episodes: int, init=None) -> tuple[float, float]:
     steps, start = 0, time.perf_counter()
     for e in range(episodes):
         obs, _ = env.reset(seed=e)
+        if init is not None:
+            obs = init(env)
         done = False
         while not done:
             obs, _, terminated, truncated, _ = env.step(act(obs))
@@ -83,16 +106,29 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1024)
     parser.add_argument("--gym-episodes", type=int, default=40)
     args = parser.parse_args()
-    env = barrax.make("cartpole-balance")
-    for name, mlp in [
-        ("balancing MLP", balancing_mlp(jax.random.key(0))),
-        ("random MLP", MLP(4, 2, (64, 64), "tanh", key=jax.random.key(1))),
-    ]:
-        jax_sps, jax_len = jax_steps_per_second(env, Deterministic(Argmax(mlp)), args.episodes)
-        gym_sps, gym_len = gym_steps_per_second(numpy_policy(mlp), args.gym_episodes)
+    cartpole, pendulum = barrax.make("cartpole-balance"), barrax.make("pendulum-upright")
+
+    def pendulum_start(env):  # the task's fixed start (0.3, -0.9), as barrax's pendulum-upright
+        env.unwrapped.state = np.array([0.3, -0.9])
+        return env.unwrapped._get_obs()
+
+    def pendulum_unsafe(obs):
+        return abs(np.arctan2(obs[1], obs[0])) > 1.5
+
+    balancing, random_cp = balancing_mlp(jax.random.key(0)), MLP(4, 2, (64, 64), "tanh", key=jax.random.key(1))
+    random_pd = MLP(2, 1, (64, 64), "tanh", key=jax.random.key(2))
+    pendulum_gym = barrax.envs.SafetyWrapper(gymnasium.make("Pendulum-v1", max_episode_steps=200), pendulum_unsafe)
+    cases = [
+        ("CartPole, balancing MLP", cartpole, Argmax(balancing), gymnasium.make("CartPole-v1"), numpy_policy(balancing), None),
+        ("CartPole, random MLP", cartpole, Argmax(random_cp), gymnasium.make("CartPole-v1"), numpy_policy(random_cp), None),
+        ("Pendulum, random MLP", pendulum, Torque(random_pd), pendulum_gym, numpy_torque(random_pd), pendulum_start),
+    ]
+    for name, env, policy, gym_env, act, init in cases:
+        jax_sps, jax_len = jax_steps_per_second(env, Deterministic(policy), args.episodes)
+        gym_sps, gym_len = gym_steps_per_second(gym_env, act, args.gym_episodes, init)
         print(
-            f"{name:14s} JAX {args.episodes} parallel episodes: {jax_sps:12,.0f} steps/s (mean length {jax_len:5.1f}) | "
-            f"gymnasium loop: {gym_sps:9,.0f} steps/s (mean length {gym_len:5.1f}) | ratio {jax_sps / gym_sps:7.1f}x"
+            f"{name:24s} JAX, {args.episodes} parallel episodes: {jax_sps:11,.0f} steps/s (mean length {jax_len:5.1f}) | "
+            f"gymnasium loop: {gym_sps:8,.0f} steps/s (mean length {gym_len:5.1f}) | ratio {jax_sps / gym_sps:6.1f}x"
         )
 
 
