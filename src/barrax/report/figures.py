@@ -114,7 +114,7 @@ def training_curves(metrics: Sequence[dict], keys: Sequence[str], path: Path, gr
             rows = [m for m in metrics if m[group] == g]
             ax.plot([m["step"] for m in rows], [m[key] for m in rows], label=f"{group} {g}")
         ax.set_xlabel("environment steps")
-        ax.set_title(key.replace("_", " "))
+        ax.set_title(f"training: {key.replace('_', ' ')} per chunk", fontsize=10)
     axes[0][0].legend(fontsize=7)
     return _save(fig, path)
 
