@@ -205,13 +205,12 @@ class DQN:
         copy = (step // c.target_update_every) != (state.step // c.target_update_every)
         target = _where(copy, params, state.target)
 
-        ended = done
         metrics = {
             "td_loss": jnp.where(learn, td, jnp.nan),
             "aux_loss": jnp.where(learn, aux, jnp.nan),
-            "episodes": jnp.sum(ended),
+            "episodes": jnp.sum(done),
             "violations": jnp.sum(info["unsafe"]),
-            "ended_length": jnp.sum(jnp.where(ended, nxt.t, 0)),
+            "ended_length": jnp.sum(jnp.where(done, nxt.t, 0)),
         }
         return DQNState(params, target, opt_state, buffer, env_state, key, step), metrics
 
