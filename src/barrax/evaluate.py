@@ -116,6 +116,7 @@ def rollout_gym(env, policy: Callable, num_episodes: int, seed: int = 0, max_ste
     """Episodes of `policy(key, obs, t)` on a gymnasium env whose `info` has `unsafe` (e.g. `barrax.gym.make`).
 
     To filter the policy, wrap the env in `barrax.filters.ShieldWrapper`; its interventions are counted here.
+    `max_steps` cuts episodes of envs that have no time limit of their own.
     """
     key = jax.random.key(seed)
     fields = {k: [] for k in ("length", "ret", "violations", "interventions", "nonfinite")}

@@ -9,7 +9,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._spaces import Box, Discrete
 
@@ -121,7 +120,3 @@ class SafeEnv(abc.ABC):
             "unsafe set": self.spec.unsafe_set,
             "reward": self.description,
         }
-
-
-def as_tuple(x) -> tuple[float, ...]:
-    return tuple(float(v) for v in np.asarray(x, np.float64))

@@ -46,9 +46,6 @@ class Box:
             key, self.shape, jnp.float32, jnp.asarray(self.low, jnp.float32), jnp.asarray(self.high, jnp.float32)
         )
 
-    def clip(self, x: jax.Array) -> jax.Array:
-        return jnp.clip(x, jnp.asarray(self.low, jnp.float32), jnp.asarray(self.high, jnp.float32))
-
     def candidates(self, num: int = 21) -> jax.Array:
         """A grid of `num` actions per dimension (1-D boxes) or the box's corners and centre (higher dims)."""
         low, high = np.asarray(self.low, np.float32), np.asarray(self.high, np.float32)
