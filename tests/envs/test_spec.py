@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import barrax
-from barrax.envs import SafeEnv, interval_barrier
+from barrax.envs import SafeEnv, box_obstacle_margin, interval_barrier
 
 JAX_IDS = [i for i in barrax.envs.env_ids() if isinstance(barrax.make(i), SafeEnv)]
 
@@ -55,6 +55,24 @@ def test_interval_barrier_is_zero_at_centre_one_on_boundary(x, half):
     assert float(interval_barrier(jnp.float32(0), -half, half)) == pytest.approx(0, abs=1e-6)
     assert float(interval_barrier(half, -half, half)) == pytest.approx(1, abs=1e-5)
     assert float(interval_barrier(np.nextafter(half, np.float32(np.inf)), -half, half)) > 1
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    x=st.lists(st.floats(-10, 10, width=32), min_size=2, max_size=2),
+    low=st.lists(st.floats(-5, 5, width=32), min_size=2, max_size=2),
+    width=st.lists(st.floats(0.125, 5, width=32), min_size=2, max_size=2),
+)
+def test_box_obstacle_margin_exceeds_one_exactly_on_the_closed_box(x, low, width):
+    flush = lambda v: np.where(np.abs(v) < np.finfo(np.float32).tiny, np.float32(0), v)  # XLA on CPU flushes subnormals
+    x, low = flush(np.array(x, np.float32)), flush(np.array(low, np.float32))
+    high = (low + np.array(width, np.float32)).astype(np.float32)
+    m = float(box_obstacle_margin(jnp.asarray(x), tuple(low), tuple(high)))
+    assert (m > 1) == bool(np.all((low <= x) & (x <= high))) and m >= 0
+    assert float(box_obstacle_margin(jnp.asarray(high), tuple(low), tuple(high))) == pytest.approx(1, abs=1e-6)
+    outside = np.nextafter(high, np.float32(np.inf))  # one ulp out on both coordinates: m = exp(-distance in half-widths)
+    want = np.exp(-np.linalg.norm((outside.astype(np.float64) - high) / ((high.astype(np.float64) - low) / 2)))
+    assert float(box_obstacle_margin(jnp.asarray(outside), tuple(low), tuple(high))) == pytest.approx(want, rel=1e-6)
 
 
 @pytest.mark.parametrize("env_id", ["cartpole-balance", "pendulum-upright"])

@@ -2,12 +2,14 @@
 
 from ._base import EnvState, SafeEnv, SafetySpec
 from ._gym import JaxGymEnv, SafetyWrapper
-from ._margin import interval_barrier
+from ._margin import box_obstacle_margin, interval_barrier
 from ._spaces import Box, Discrete
 from .cartpole import CartPole
+from .inverted_pendulum import InvertedPendulum
 from .mujoco import GymSystem
 from .pendulum import Pendulum
 from .registry import env_ids, make, make_jax, summaries
+from .sde2d import Sde2d
 
 __all__ = [
     "Box",
@@ -15,11 +17,14 @@ __all__ = [
     "Discrete",
     "EnvState",
     "GymSystem",
+    "InvertedPendulum",
     "JaxGymEnv",
     "Pendulum",
     "SafeEnv",
     "SafetySpec",
     "SafetyWrapper",
+    "Sde2d",
+    "box_obstacle_margin",
     "env_ids",
     "interval_barrier",
     "make",

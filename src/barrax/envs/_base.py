@@ -93,8 +93,12 @@ class SafeEnv(abc.ABC):
 
     def step(self, key: jax.Array, state: EnvState, action: jax.Array) -> tuple[EnvState, jax.Array, jax.Array, dict[str, Any]]:
         """One step: `(next_state, reward, done, info)`; `info` has `unsafe`, `cost`, `terminated`, `truncated`."""
-        del key  # deterministic systems; stochastic ones override step
-        s_next = self.dynamics(state.s, action).astype(jnp.float32)
+        del key  # deterministic systems; stochastic ones override step and call `_finish_step`
+        return self._finish_step(state, action, self.dynamics(state.s, action))
+
+    def _finish_step(self, state: EnvState, action: jax.Array, s_next: jax.Array) -> tuple[EnvState, jax.Array, jax.Array, dict]:
+        """The rest of `step` once the next physical state is known: reward, violation (terminates), horizon."""
+        s_next = s_next.astype(jnp.float32)
         unsafe = self.spec.is_unsafe(s_next)
         r = self.reward(state.s, action, s_next).astype(jnp.float32)
         if self.violation_reward is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium
 import jax.numpy as jnp
@@ -42,22 +43,28 @@ class GymSystem:
     action_dim: int
     unsafe_set: str
     description: str = ""
+    gym_kwargs: tuple[tuple[str, Any], ...] = (("terminate_when_unhealthy", False),)
+    """`gymnasium.make` keyword arguments, as (name, value) pairs: by default, switch off gymnasium's termination."""
+    wrap: Callable[[gymnasium.Env], gymnasium.Env] | None = None
+    """Applied inside the `SafetyWrapper`, e.g. for a task's reward or to drop a termination `gym_kwargs` can't."""
+    action_high: float = 1.0
+    initial_set: str = "reset (noise 5e-3)"
 
     def make_gym(self, **kwargs) -> gymnasium.Env:
-        env = gymnasium.make(self.gym_id, terminate_when_unhealthy=False, max_episode_steps=self.horizon, **kwargs)
-        return SafetyWrapper(env, self.is_unsafe)
+        env = gymnasium.make(self.gym_id, max_episode_steps=self.horizon, **{**dict(self.gym_kwargs), **kwargs})
+        return SafetyWrapper(self.wrap(env) if self.wrap else env, self.is_unsafe)
 
     def summary(self) -> dict[str, str]:
         return {
             "id": self.id,
             "kind": "gymnasium (black box)",
             "state": f"{self.obs_dim}: {self.gym_id} observation",
-            "actions": f"Box([-1, 1]^{self.action_dim})",
+            "actions": f"Box([{-self.action_high:g}, {self.action_high:g}]^{self.action_dim})",
             "horizon": str(self.horizon),
             "dt": f"{self.dt:g} s",
-            "initial set": f"{self.gym_id} reset (noise 5e-3)",
+            "initial set": f"{self.gym_id} {self.initial_set}",
             "unsafe set": self.unsafe_set,
-            "reward": f"{self.gym_id}'s",
+            "reward": self.description or f"{self.gym_id}'s",
         }
 
 

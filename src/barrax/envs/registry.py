@@ -7,16 +7,23 @@ from collections.abc import Callable
 from .._errors import unknown
 from ._base import SafeEnv
 from .cartpole import make_cartpole_balance
+from .inverted_pendulum import make_inverted_pendulum, make_inverted_pendulum_mujoco
 from .mujoco import HOPPER, WALKER2D, GymSystem
 from .pendulum import make_pendulum
+from .sde2d import make_sde2d
 
 _REGISTRY: dict[str, Callable[[], SafeEnv | GymSystem]] = {
     "cartpole-balance": lambda: make_cartpole_balance(diverse=False),
     "cartpole-balance-diverse": lambda: make_cartpole_balance(diverse=True),
+    "cartpole-move": lambda: make_inverted_pendulum("move"),
+    "cartpole-swing": lambda: make_inverted_pendulum("swing"),
     "pendulum-upright": lambda: make_pendulum("upright"),
     "pendulum-tilt": lambda: make_pendulum("tilt"),
+    "sde2d": make_sde2d,
     "hopper": lambda: HOPPER,
     "walker2d": lambda: WALKER2D,
+    "cartpole-move-mujoco": lambda: make_inverted_pendulum_mujoco("move"),
+    "cartpole-swing-mujoco": lambda: make_inverted_pendulum_mujoco("swing"),
 }
 _CACHE: dict[str, SafeEnv | GymSystem] = {}
 
