@@ -1,4 +1,4 @@
-"""The `barrax` command line: `envs`, `train`, `eval`, `experiment`. Options come from dataclass configs (tyro)."""
+"""The `barrax` command line: `envs`, `train`, `eval`, `verify`, `experiment`. Options come from dataclass configs (tyro)."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ._errors import BarraxError, unknown
+from .crabs.pretrain import PretrainConfig
 from .svf import PRESETS as SVF_PRESETS
 from .svf import SvfConfig
 
@@ -100,11 +101,25 @@ class TrainSvf:
     """Replace `out` if it exists."""
 
 
+@dataclass(frozen=True)
+class TrainPretrain:
+    """Fit the CRABS certificate of the task's shipped safe controller on the true dynamics."""
+
+    config: Annotated[PretrainConfig, tyro.conf.arg(name="")]
+    seed: int = 0
+    """Random seed."""
+    out: Path = Path("runs/crabs-pretrain")
+    """Run directory to create."""
+    overwrite: bool = False
+    """Replace `out` if it exists."""
+
+
 def run_train(args: list[str]) -> None:
-    methods = {"svf": run_train_svf}
+    methods = {"svf": run_train_svf, "crabs-pretrain": run_train_pretrain}
     if not args or args[0] in ("-h", "--help"):
         print(
-            "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf    safe value function (DQN, zero-one reward)\n\n"
+            "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf             safe value function (DQN, zero-one reward)\n"
+            "  crabs-pretrain  CRABS certificate of a shipped safe controller (true dynamics)\n\n"
             "`barrax train METHOD --help` lists the method's options."
         )
         return
@@ -130,6 +145,145 @@ def run_train_svf(args: list[str]) -> None:
     title = f"svf on {cfg.eval_env_id}: trained {evaluation['train_steps']:,} steps in {evaluation['train_wall_time']:.0f} s"
     tables.show(title, ["metric", "value"], metric_rows(evaluation, cfg.validity_alpha), _out())
     console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
+
+
+def run_train_pretrain(args: list[str]) -> None:
+    from .crabs.run import train_run
+    from .report import tables
+
+    cmd = _parse(TrainPretrain, args, "barrax train crabs-pretrain", default=TrainPretrain(config=PretrainConfig()))
+    cmd.config.validate()
+    if cmd.out.exists() and not cmd.overwrite:
+        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    from .crabs import safe_controller
+
+    safe_controller(cmd.config.env)  # an unknown env fails here, before any work
+    with console.status(f"fitting the certificate on {cmd.config.env}"):
+        run, ev = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite)
+    rows = [
+        ("coverage (box fraction with h >= 0)", f"{ev['coverage']:.4f}"),
+        ("sampled one-step violations", f"{ev['sampled_violations']} of {ev['certified_samples']} certified samples"),
+        ("controller from s0: violations", f"{int(ev['controller']['violations'])}"),
+        (
+            "random nominal through the shield: violations / passthrough",
+            f"{int(ev['shielded_random']['violations'])} / {ev['shielded_random']['passthrough']:.3f}",
+        ),
+    ]
+    tables.show(f"crabs-pretrain on {cmd.config.env}: fitted in {ev['train_wall_time']:.0f} s", ["metric", "value"], rows, _out())
+    console.print(f"run written to {run.run_dir}; prove it with `barrax verify prove {run.run_dir}`")
+
+
+# --- barrax verify ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class VerifySampled:
+    """Coverage and validity(alpha) on uniform box states and on the filtered policy's states, with 95 % intervals."""
+
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
+    """The run directory."""
+    alpha: float = 0.9
+    """validity(alpha): some action keeps h(s') >= (1 - alpha) h(s)."""
+    samples: int = 100_000
+    """Uniform box states."""
+    episodes: int = 100
+    """Episodes of the random nominal policy through the run's filter."""
+    seed: int = 0
+    """Sampling seed."""
+
+
+@dataclass(frozen=True)
+class VerifyProve:
+    """Prove the run's certificate over the whole state box (PROVED, REFUTED with counterexamples, or UNKNOWN)."""
+
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
+    """The run directory."""
+    alpha: float | None = None
+    """Require h(s') >= (1 - alpha) h(s) on the certified set (default: the method's: 1 for CRABS, 0.9 for SVF)."""
+    budget: float = 120.0
+    """Seconds for the whole proof (and refinement)."""
+    refine: bool = False
+    """On REFUTED, retrain with the counterexamples and retry until PROVED or out of budget."""
+    out: Path | None = None
+    """Directory of the refined run (default: RUN_DIR-refined)."""
+
+
+def run_verify(args: list[str]) -> None:
+    commands = {
+        "sampled": lambda a: run_verify_sampled(_parse(VerifySampled, a, "barrax verify sampled")),
+        "prove": lambda a: run_verify_prove(_parse(VerifyProve, a, "barrax verify prove")),
+    }
+    if not args or args[0] in ("-h", "--help"):
+        print(
+            "usage: barrax verify CHECK [OPTIONS]\n\nchecks:\n  sampled RUN_DIR  coverage and validity on sampled states\n"
+            "  prove RUN_DIR    formal proof by bound propagation and branch and bound\n"
+        )
+        return
+    if args[0] not in commands:
+        raise unknown("verify check", args[0], commands)
+    commands[args[0]](args[1:])
+
+
+def _fraction(p: dict) -> str:
+    lo, hi = p["ci95"]
+    return f"{p['fraction']:.4f} [{lo:.4f}, {hi:.4f}] ({p['count']:,}/{p['of']:,})"
+
+
+def run_verify_sampled(cmd: VerifySampled) -> None:
+    import jax
+
+    from .report import tables
+    from .runs import load, write_atomic
+    from .verify import sampled_checks
+
+    if cmd.samples < 1 or cmd.episodes < 1 or not 0 < cmd.alpha <= 1:
+        raise BarraxError(
+            f"need --samples >= 1, --episodes >= 1 and 0 < --alpha <= 1; got {cmd.samples}, {cmd.episodes}, {cmd.alpha}"
+        )
+    run = load(cmd.run_dir)
+    res = sampled_checks(run, jax.random.key(cmd.seed), cmd.alpha, cmd.samples, cmd.episodes)
+    b, f = res["box"], res["filtered"]
+    rows = [
+        ("box: coverage (h >= 0)", _fraction(b["coverage"])),
+        (f"box: validity({cmd.alpha:g})", _fraction(b["validity"])),
+        (f"box: validity({cmd.alpha:g}) on certified states", _fraction(b["validity_on_certified"])),
+        (f"filtered random policy ({f['episodes']} episodes): violations", str(f["violations"])),
+        ("filtered states: coverage", _fraction(f["coverage"])),
+        (f"filtered states: validity({cmd.alpha:g})", _fraction(f["validity"])),
+    ]
+    import json
+
+    write_atomic(Path(cmd.run_dir) / "verify" / f"sampled-alpha{cmd.alpha:g}.json", json.dumps(res, indent=2) + "\n")
+    tables.show(f"{cmd.run_dir}: sampled checks (95 % Wilson intervals)", ["check", "value"], rows, _out())
+
+
+def run_verify_prove(cmd: VerifyProve) -> None:
+    import json
+
+    from .runs import load, write_atomic
+    from .verify.prove import prove_run
+
+    if cmd.budget <= 0:
+        raise BarraxError(f"--budget must be positive, got {cmd.budget}")
+    if cmd.alpha is not None and not 0 < cmd.alpha <= 1:
+        raise BarraxError(f"--alpha must be in (0, 1], got {cmd.alpha}")
+    run = load(cmd.run_dir)
+    out = cmd.out or Path(f"{cmd.run_dir}-refined")
+    if cmd.refine and out.exists():
+        raise BarraxError(f"{out} already exists; choose another --out")
+
+    def log(attempt, result):
+        console.print(f"attempt {attempt}: {result.summary()}")
+
+    result, run, history = prove_run(run, cmd.alpha, cmd.budget, cmd.refine, out, log)
+    write_atomic(
+        Path(run.run_dir) / "verify" / "proof.json", json.dumps({"result": result.to_dict(), "history": history}, indent=2) + "\n"
+    )
+    print(result.summary())
+    if result.status == "REFUTED":
+        for s in result.counterexamples[:5]:
+            print("  counterexample:", ", ".join(f"{v:.6g}" for v in s))
+    console.print(f"proof record written to {Path(run.run_dir) / 'verify' / 'proof.json'}")
 
 
 # --- barrax eval --------------------------------------------------------------------------------------------------
@@ -242,8 +396,9 @@ barrax: learn, use and verify barrier certificates for safe reinforcement learni
 
 commands:
   envs          list the safe systems
-  train         train a certificate (`barrax train svf --help`)
+  train         train a certificate (`barrax train --help`)
   eval          re-evaluate a run on the true dynamics
+  verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
   experiment    reproduce a paper's table or figure (svf-cartpole-ablation)
 
 `barrax COMMAND --help` shows a command's options.
@@ -256,6 +411,7 @@ def main(argv: list[str] | None = None) -> int:
         "envs": lambda a: run_envs(_parse(Envs, a, "barrax envs")),
         "train": run_train,
         "eval": lambda a: run_eval(_parse(Eval, a, "barrax eval")),
+        "verify": run_verify,
         "experiment": lambda a: run_experiment(_parse(Experiment, a, "barrax experiment")),
     }
     if not args or args[0] in ("-h", "--help"):

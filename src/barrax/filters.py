@@ -6,6 +6,7 @@ jitted, vmapped over seeds and passed to `barrax.evaluate.rollout`; `ShieldWrapp
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import equinox as eqx
@@ -69,3 +70,21 @@ class ShieldWrapper(gymnasium.ActionWrapper):
         self.steps += 1
         self.interventions += int(self._intervened)
         return obs, reward, terminated, truncated, dict(info, intervened=self._intervened)
+
+
+class NextStateShield(eqx.Module):
+    """CRABS' safeguard (Algorithm 3) for one nominal action: keep it if every predicted next state is certified.
+
+    `predict(obs, action) -> (K, d)` next-state candidates (the true dynamics: K = 1; a model ensemble: its
+    means). The nominal action is kept when min_k h(pred_k) >= 0, else the certified `fallback(obs)` is taken.
+    """
+
+    h: Callable
+    predict: Callable
+    fallback: Callable
+
+    def __call__(self, key, obs, nominal_action):
+        value = jnp.min(jax.vmap(self.h)(self.predict(obs, nominal_action)))
+        intervene = value < 0
+        action = jnp.where(intervene, self.fallback(obs), nominal_action)
+        return action, {"intervened": intervene, "value": value}

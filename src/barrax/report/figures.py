@@ -105,15 +105,17 @@ def episode_lengths(lengths: Mapping[str, Sequence[float]], horizon: int, path: 
     return _save(fig, path)
 
 
-def training_curves(metrics: Sequence[dict], keys: Sequence[str], path: Path, group: str = "seed") -> Path:
-    """Per-seed curves of `keys` against environment steps."""
+def training_curves(
+    metrics: Sequence[dict], keys: Sequence[str], path: Path, group: str = "seed", xlabel: str = "environment steps"
+) -> Path:
+    """Per-seed curves of `keys` against `step`."""
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False, layout="constrained")
     groups = sorted({m[group] for m in metrics})
     for ax, key in zip(axes[0], keys):
         for g in groups:
             rows = [m for m in metrics if m[group] == g]
             ax.plot([m["step"] for m in rows], [m[key] for m in rows], label=f"{group} {g}")
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel(xlabel)
         ax.set_title(f"training: {key.replace('_', ' ')} per chunk", fontsize=10)
     axes[0][0].legend(fontsize=7)
     return _save(fig, path)

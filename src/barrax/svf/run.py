@@ -18,6 +18,7 @@ from ..envs import make_jax
 from ..report import figures, tables
 from ..rl import QNetwork
 from ..runs import FORMAT_VERSION, RunWriter, read_metrics
+from ..verify.prove import ClosedLoop
 from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
 
@@ -47,6 +48,15 @@ class SvfRun:
     def filter(self, key, obs, nominal_action):
         """`(action, info)`: the nominal action unless Q(obs, nominal) < R, then the safe action."""
         return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.int32))
+
+    def closed_loop(self, alpha: float = 0.9):
+        """The proof obligation: h = max_a Q - R with the greedy policy argmax_a Q on the true dynamics."""
+        env = make_jax(self.env_id)
+        spec = env.spec
+        actions = env.action_space.candidates()
+        return ClosedLoop(
+            self.cert, env.dynamics, spec.margin, spec.box_low, spec.box_high, alpha, scores=self.q, actions=actions
+        )
 
     @property
     def metrics(self) -> list[dict]:

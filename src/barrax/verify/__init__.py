@@ -1,5 +1,21 @@
-"""How good a certificate is: sampled validity and coverage (ground truth and proofs come later)."""
+"""How good a certificate is: sampled validity and coverage, ground-truth viability kernels, formal proofs."""
 
-from .sampled import coverage, valid_states, validity
+from .bounds import Bound, bounds, interval
+from .prove import ClosedLoop, ProofResult, prove, prove_run, refute
+from .sampled import coverage, sampled_checks, valid_states, validity, wilson
 
-__all__ = ["coverage", "valid_states", "validity"]
+__all__ = [
+    "Bound",
+    "ClosedLoop",
+    "ProofResult",
+    "bounds",
+    "coverage",
+    "interval",
+    "prove",
+    "prove_run",
+    "refute",
+    "sampled_checks",
+    "valid_states",
+    "validity",
+    "wilson",
+]

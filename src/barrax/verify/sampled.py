@@ -5,6 +5,7 @@ These are Monte-Carlo estimates of one-step conditions on sampled states, not pr
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import jax
@@ -40,3 +41,56 @@ def validity(certificate: Callable, env: SafeEnv, states: jax.Array, alpha: floa
     if mask is None:
         return jnp.mean(ok)
     return jnp.sum(ok & mask) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a proportion k / n (95 % for z = 1.96); (0, 1) when n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _proportion(k, n) -> dict:
+    lo, hi = wilson(int(k), int(n))
+    return {"count": int(k), "of": int(n), "fraction": int(k) / max(int(n), 1), "ci95": [lo, hi]}
+
+
+def sampled_checks(run, key: jax.Array, alpha: float = 0.9, samples: int = 100_000, episodes: int = 100) -> dict:
+    """Coverage and validity(alpha) of a run's certificate on uniform box states and on the state distribution of
+    its filter with a uniformly random nominal policy, with counts and Wilson 95 % intervals.
+
+    `run` is anything `barrax.load` returns for a system with JAX dynamics (it needs `.env_id`, `.certificate`,
+    `.safety_filter`). Validity here is the paper's rho: some action keeps h(s') >= (1 - alpha) h(s).
+    """
+    from ..envs import make_jax
+    from ..evaluate import rollout
+    from ..policies import Uniform
+
+    env = make_jax(run.env_id)
+    k_box, k_roll = jax.random.split(key)
+    cert = lambda s: run.certificate(s[None])[0]
+    box = env.spec.sample_box(k_box, samples)
+    h_box = run.certificate(box)
+    ok_box = valid_states(cert, env, box, alpha)
+    eps = rollout(env, Uniform(env.action_space), k_roll, episodes, safety_filter=run.safety_filter, record_states=True)
+    visited = eps.states[eps.alive]
+    ok_visit = valid_states(cert, env, visited, alpha)
+    h_visit = run.certificate(visited)
+    cert_box = h_box >= 0
+    return {
+        "alpha": alpha,
+        "box": {
+            "coverage": _proportion(jnp.sum(cert_box), samples),
+            "validity": _proportion(jnp.sum(ok_box), samples),
+            "validity_on_certified": _proportion(jnp.sum(ok_box & cert_box), jnp.sum(cert_box)),
+        },
+        "filtered": {
+            "episodes": episodes,
+            "violations": int(jnp.sum(eps.violations)),
+            "coverage": _proportion(jnp.sum(h_visit >= 0), visited.shape[0]),
+            "validity": _proportion(jnp.sum(ok_visit), visited.shape[0]),
+        },
+    }

@@ -1,0 +1,39 @@
+"""The CRABS certificate h(s) = 1 - Softplus(f(s) - f(s0)) - B_safe(s): h(s0) > 0 and h < 0 on unsafe states by construction."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..envs import SafetySpec
+from ..nn import MLP
+
+
+class Barrier(eqx.Module):
+    """h(s) = 1 - softplus(f(s) - f(s0)) - B_safe(s), with f an MLP on the state scaled to the state box.
+
+    B_safe is the SafetySpec margin (> 1 exactly on unsafe states), so h < 0 there (R.2), and h(s0) =
+    1 - log 2 - B_safe(s0) > 0 when s0 is well inside the safe set (R.1).
+    """
+
+    f: MLP
+    s0: jax.Array
+    centre: jax.Array
+    scale: jax.Array
+    margin: Callable = eqx.field(static=True)
+
+    def __init__(self, spec: SafetySpec, s0: jax.Array, hidden: Sequence[int] = (64, 64), *, key: jax.Array):
+        low, high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
+        self.f = MLP(spec.dim, 1, hidden, "tanh", key=key)
+        self.s0 = jnp.asarray(s0, jnp.float32)
+        self.centre, self.scale = (low + high) / 2, 2 / (high - low)
+        self.margin = spec.margin
+
+    def raw(self, s: jax.Array) -> jax.Array:
+        return self.f((s - self.centre) * self.scale)[0]
+
+    def __call__(self, s: jax.Array) -> jax.Array:
+        return 1.0 - jax.nn.softplus(self.raw(s) - self.raw(self.s0)) - self.margin(s)

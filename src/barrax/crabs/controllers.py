@@ -1,0 +1,37 @@
+"""The initial safe policies CRABS assumes are given: simple feedback controllers, one per task.
+
+Each is checked on the true dynamics from the task's start state (tests/crabs/test_controllers.py); the
+certificate for it is then learned (`barrax.crabs.pretrain`) and can be proved (`barrax verify prove`).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._errors import unknown
+
+
+class PendulumPD(eqx.Module):
+    """u = clip(-(kp * theta + kd * theta_dot), -2, 2): stabilises the upright pendulum from (0.3, -0.9).
+
+    Linearised closed loop theta'' = (15 - 3 kp) theta - 3 kd theta_dot; kp = 10, kd = 2 give natural frequency
+    sqrt(15) rad/s and damping ratio 0.77. The torque limit (|u| <= 2) bounds the recoverable set to roughly
+    |theta| < 0.41 rad at rest (15 sin(theta) <= 6).
+    """
+
+    kp: float = 10.0
+    kd: float = 2.0
+
+    def __call__(self, s):
+        return jnp.clip(-(self.kp * s[0] + self.kd * s[1]), -2.0, 2.0)[None]
+
+
+_CONTROLLERS = {"pendulum-upright": PendulumPD, "pendulum-tilt": PendulumPD}
+
+
+def safe_controller(env_id: str) -> eqx.Module:
+    """The shipped initial safe policy `pi(s) -> action` for `env_id`."""
+    if env_id not in _CONTROLLERS:
+        raise unknown("env with a shipped safe controller", env_id, _CONTROLLERS)
+    return _CONTROLLERS[env_id]()

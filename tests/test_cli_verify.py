@@ -1,0 +1,42 @@
+"""`barrax train crabs-pretrain` then `barrax verify prove` / `sampled` on the run, and their bad-input errors."""
+
+import json
+import subprocess
+import sys
+
+import barrax
+
+
+def cli(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "barrax.cli", *args], capture_output=True, text=True, timeout=900)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_pretrain_prove_and_sample_a_pendulum_certificate(tmp_path):
+    run_dir = tmp_path / "cert"
+    cli("train", "crabs-pretrain", "--env", "pendulum-upright", "--steps", "3000", "--out", str(run_dir))
+    run = barrax.load(run_dir)
+    assert run.method == "crabs-pretrain" and float(run.certificate(run.barrier.s0[None])[0]) > 0
+    out = cli("verify", "prove", str(run_dir), "--budget", "300").stdout
+    assert out.startswith("PROVED"), out
+    record = json.loads((run_dir / "verify" / "proof.json").read_text())
+    assert record["result"]["status"] == "PROVED" and record["result"]["unresolved_fraction"] == 0.0
+    out = cli("verify", "sampled", str(run_dir), "--samples", "5000", "--episodes", "10").stdout
+    assert "validity(0.9)" in out and (run_dir / "verify" / "sampled-alpha0.9.json").is_file()
+    # The run's shield keeps a random nominal policy safe on the true dynamics.
+    assert json.loads((run_dir / "eval.json").read_text())["shielded_random"]["violations"] == 0
+
+
+def test_verify_errors_are_one_line_and_nonzero(tmp_path):
+    for args, needle in [
+        (("verify", "nonsense"), "unknown verify check"),
+        (("verify", "prove", str(tmp_path / "missing")), "does not exist"),
+        (("verify", "prove", str(tmp_path), "--budget", "-1"), "--budget"),
+        (("verify", "sampled", str(tmp_path), "--alpha", "2"), "alpha"),
+        (("train", "crabs-pretrain", "--env", "cartpole-balance", "--out", str(tmp_path / "x")), "shipped safe controller"),
+    ]:
+        proc = cli(*args, check=False)
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert needle in proc.stderr and proc.stderr.count("\n") == 1, (args, proc.stderr)
