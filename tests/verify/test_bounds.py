@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import barrax
 from barrax._errors import BarraxError
 from barrax.envs import interval_barrier
-from barrax.verify.bounds import bounds, interval
+from barrax.verify.bounds import batched_bounds, bounds, interval
 
 _MLP_TANH = eqx.nn.MLP(2, 1, 32, 2, activation=jnp.tanh, key=jax.random.key(1))
 _MLP_RELU = eqx.nn.MLP(2, 3, 32, 2, activation=jax.nn.relu, key=jax.random.key(2))
@@ -50,7 +50,6 @@ def _samples(lo, hi, n=512, seed=0):
     return jnp.asarray(np.vstack([corners, rand, (lo + hi) / 2]), jnp.float32)
 
 
-_jit_bounds = jax.jit(lambda fn, lo, hi, linear: bounds(fn, lo, hi, linear=linear), static_argnums=(0, 3))
 _jit_values = jax.jit(lambda fn, xs: jax.vmap(fn)(xs), static_argnums=0)
 
 
@@ -65,7 +64,8 @@ def test_bounds_contain_every_sampled_value(name, centre, radius, linear):
     fn = FUNCTIONS[name]
     lo = np.asarray(centre, np.float32) - np.asarray(radius, np.float32)
     hi = np.asarray(centre, np.float32) + np.asarray(radius, np.float32)
-    b = _jit_bounds(fn, jnp.asarray(lo), jnp.asarray(hi), linear)
+    # The prover's path: rules jitted one primitive at a time (one jit of a whole system's bounds compiles for minutes).
+    b = jax.tree.map(lambda c: c[0], batched_bounds(fn, jnp.asarray(lo)[None], jnp.asarray(hi)[None], linear=linear))
     xs = _samples(lo, hi)
     ys = _jit_values(fn, xs)
     for out_b, y in zip(jax.tree.leaves(b, is_leaf=lambda x: hasattr(x, "lo")), [ys]):
@@ -79,6 +79,17 @@ def test_bounds_contain_every_sampled_value(name, centre, radius, linear):
         assert bool(jnp.all(y >= lower - 1e-5 * (1 + jnp.abs(y)))) and bool(jnp.all(y <= upper + 1e-5 * (1 + jnp.abs(y))))
 
 
+@pytest.mark.parametrize("name", ["sin", "mlp_tanh", "angle_normalize"])
+def test_traced_and_batched_bounds_agree(name):
+    fn = FUNCTIONS[name]
+    lo = jnp.asarray([[-0.3, 0.2], [0.7, -1.0], [0.79, 1.4]])
+    hi = lo + jnp.asarray([0.05, 0.2])
+    batched = batched_bounds(fn, lo, hi)
+    traced = jax.jit(jax.vmap(lambda a, c: bounds(fn, a, c)))(lo, hi)
+    np.testing.assert_allclose(batched.lo, traced.lo, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(batched.hi, traced.hi, rtol=1e-5, atol=1e-5)
+
+
 def test_linear_maps_are_exact_and_dependencies_cancel():
     w = jnp.asarray([[2.0, -3.0], [0.5, 1.0]])
     lo, hi = jnp.asarray([-1.0, 0.0]), jnp.asarray([1.0, 2.0])
@@ -90,7 +101,7 @@ def test_linear_maps_are_exact_and_dependencies_cancel():
     # x - x: zero width with linear bounds, the interval rule alone cannot see it.
     lin = interval(lambda s: s[0] * 3 - 3 * s[0], lo, hi)
     ibp = interval(lambda s: s[0] * 3 - 3 * s[0], lo, hi, linear=False)
-    assert float(lin[1] - lin[0]) < 1e-5
+    assert float(lin[1] - lin[0]) < 1e-4  # only the documented rounding slack (1e-6 relative per operation) remains
     np.testing.assert_allclose(ibp, (-6.0, 6.0), atol=1e-4)
 
 

@@ -748,7 +748,7 @@ def _batched_dispatch(ctx: _Ctx, prim, params, same, ins):
     return fn(ctx.radius, *ins)
 
 
-def batched_bounds(fn: Callable, lo, hi) -> Any:
+def batched_bounds(fn: Callable, lo, hi, *, linear: bool = True) -> Any:
     """`bounds` for a batch of boxes `lo`, `hi` of shape (B, d), evaluated primitive by primitive (not traceable).
 
     Each primitive's rule is jitted and vmapped over the batch once per signature, so a new batch of the same
@@ -760,8 +760,8 @@ def batched_bounds(fn: Callable, lo, hi) -> Any:
     n, d = lo.shape
     closed, out_tree = jax.make_jaxpr(fn, return_shape=True)(jax.ShapeDtypeStruct((d,), jnp.float32))
     ctx = _Ctx((hi - lo) / 2)
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=jnp.float32), (n, d, d))
-    x = Bound(lo, hi, eye, (lo + hi) / 2, eye, (lo + hi) / 2)
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=jnp.float32) * linear, (n, d, d))
+    x = Bound(lo, hi, eye, (lo + hi) / 2 if linear else lo, eye, (lo + hi) / 2 if linear else hi)
     outs = _eval_jaxpr(ctx, closed.jaxpr, closed.consts, [x], _batched_dispatch)
     lifted = []
     for o in outs:
