@@ -193,6 +193,22 @@ class VerifySampled:
 
 
 @dataclass(frozen=True)
+class VerifyKernel:
+    """The viability kernel of a system (hj-reachability on a grid, cached), its figure and its rollout cross-check."""
+
+    env_id: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="ENV_ID")]
+    """The system (JAX dynamics, 2-D or 4-D)."""
+    grid: tuple[int, ...] = ()
+    """Grid points per state coordinate (default: the system's)."""
+    recompute: bool = False
+    """Ignore the cache."""
+    out: Path | None = None
+    """Where to write the figure and summary (default: runs/kernels/ENV_ID)."""
+    seed: int = 0
+    """Seed of the rollout cross-check."""
+
+
+@dataclass(frozen=True)
 class VerifyProve:
     """Prove the run's certificate over the whole state box (PROVED, REFUTED with counterexamples, or UNKNOWN)."""
 
@@ -211,11 +227,13 @@ class VerifyProve:
 def run_verify(args: list[str]) -> None:
     commands = {
         "sampled": lambda a: run_verify_sampled(_parse(VerifySampled, a, "barrax verify sampled")),
+        "kernel": lambda a: run_verify_kernel(_parse(VerifyKernel, a, "barrax verify kernel")),
         "prove": lambda a: run_verify_prove(_parse(VerifyProve, a, "barrax verify prove")),
     }
     if not args or args[0] in ("-h", "--help"):
         print(
             "usage: barrax verify CHECK [OPTIONS]\n\nchecks:\n  sampled RUN_DIR  coverage and validity on sampled states\n"
+            "  kernel ENV_ID    ground-truth viability kernel (hj-reachability)\n"
             "  prove RUN_DIR    formal proof by bound propagation and branch and bound\n"
         )
         return
@@ -255,6 +273,45 @@ def run_verify_sampled(cmd: VerifySampled) -> None:
 
     write_atomic(Path(cmd.run_dir) / "verify" / f"sampled-alpha{cmd.alpha:g}.json", json.dumps(res, indent=2) + "\n")
     tables.show(f"{cmd.run_dir}: sampled checks (95 % Wilson intervals)", ["check", "value"], rows, _out())
+
+
+def run_verify_kernel(cmd: VerifyKernel) -> None:
+    import json
+
+    import jax
+
+    from .envs import make_jax
+    from .report import tables
+    from .runs import write_atomic
+    from .verify import kernel as kern
+
+    env = make_jax(cmd.env_id)
+    if cmd.grid and len(cmd.grid) != env.spec.dim:
+        raise BarraxError(f"--grid needs {env.spec.dim} sizes for {cmd.env_id}, got {len(cmd.grid)}")
+    with console.status(f"viability kernel of {cmd.env_id}"):
+        k = kern.viability_kernel(env, tuple(cmd.grid) or None, recompute=cmd.recompute)
+        check = kern.cross_check(env, k, jax.random.key(cmd.seed))
+    out = cmd.out or Path("runs/kernels") / cmd.env_id
+    kern.kernel_figure(k, env, out / "kernel.png")
+    summary = {
+        "env": cmd.env_id,
+        "grid": list(k.shape),
+        "volume_fraction": k.volume_fraction,
+        "converged_time": k.converged_time,
+        "wall_time": k.wall_time,
+        "cross_check": check,
+    }
+    write_atomic(out / "kernel.json", json.dumps(summary, indent=2, default=float) + "\n")
+    rows = [
+        ("grid", " x ".join(map(str, k.shape))),
+        ("kernel volume fraction of the box", f"{k.volume_fraction:.4f}"),
+        ("converged backward time", f"{k.converged_time:.2f} s"),
+        ("compute time (0 if cached)", f"{k.wall_time:.1f} s"),
+        ("cross-check: kernel states (V > 0.05) no tried control kept safe", f"{check['inside']['failures']} / {check['inside']['n']}"),
+        ("cross-check: outside states (V < -0.05) some control kept safe", f"{check['outside']['kept_safe']} / {check['outside']['n']}"),
+    ]
+    tables.show(f"viability kernel of {cmd.env_id}", ["quantity", "value"], rows, _out())
+    console.print(f"figure and summary written to {out}")
 
 
 def run_verify_prove(cmd: VerifyProve) -> None:
