@@ -307,8 +307,8 @@ def run_verify_kernel(cmd: VerifyKernel) -> None:
         ("kernel volume fraction of the box", f"{k.volume_fraction:.4f}"),
         ("converged backward time", f"{k.converged_time:.2f} s"),
         ("compute time (0 if cached)", f"{k.wall_time:.1f} s"),
-        ("cross-check: kernel states (V > 0.05) no tried control kept safe", f"{check['inside']['failures']} / {check['inside']['n']}"),
-        ("cross-check: outside states (V < -0.05) some control kept safe", f"{check['outside']['kept_safe']} / {check['outside']['n']}"),
+        ("cross-check: kernel states (V > 0.05) lost", f"{check['inside']['failures']} / {check['inside']['n']}"),
+        ("cross-check: outside states (V < -0.05) kept safe", f"{check['outside']['kept_safe']} / {check['outside']['n']}"),
     ]
     tables.show(f"viability kernel of {cmd.env_id}", ["quantity", "value"], rows, _out())
     console.print(f"figure and summary written to {out}")
