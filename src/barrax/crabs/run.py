@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
+from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
@@ -35,14 +36,6 @@ from .pretrain import PretrainConfig, fit
 METHOD = "crabs-pretrain"
 
 
-def _batched(fn):
-    def call(obs):
-        flat = obs.reshape(-1, obs.shape[-1])
-        return jax.vmap(fn)(flat).reshape(obs.shape[:-1] + jnp.shape(jax.eval_shape(fn, flat[0])))
-
-    return call
-
-
 class PretrainRun:
     """A restored `crabs-pretrain` run."""
 
@@ -55,8 +48,8 @@ class PretrainRun:
         self.env = make_jax(config.env)
         self.controller = safe_controller(config.env)
         self.safety_filter = NextStateShield(barrier, lambda s, a: self.env.dynamics(s, a)[None], self.controller)
-        self._h = jax.jit(_batched(barrier))
-        self._pi = jax.jit(_batched(self.controller))
+        self._h = jax.jit(over_leading_axes(barrier))
+        self._pi = jax.jit(over_leading_axes(self.controller))
         self._filter = eqx.filter_jit(self.safety_filter.__call__)
 
     def certificate(self, obs) -> jax.Array:

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import __version__
+from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
@@ -33,8 +34,8 @@ class SvfRun:
         self.env_id = config.env
         self.cert = ValueCertificate(q, config.threshold)
         self.safety_filter = self.cert.filter()
-        self._h = jax.jit(_batched(self.cert))
-        self._pi = jax.jit(_batched(q.safe_action))
+        self._h = jax.jit(over_leading_axes(self.cert))
+        self._pi = jax.jit(over_leading_axes(q.safe_action))
         self._filter = eqx.filter_jit(self.safety_filter.__call__)
 
     def certificate(self, obs) -> jax.Array:
@@ -61,14 +62,6 @@ class SvfRun:
     @property
     def metrics(self) -> list[dict]:
         return read_metrics(self.run_dir) if self.run_dir else []
-
-
-def _batched(fn):
-    def call(obs):
-        flat = obs.reshape(-1, obs.shape[-1])
-        return jax.vmap(fn)(flat).reshape(obs.shape[:-1])
-
-    return call
 
 
 def _record(config: SvfConfig, seed: int) -> dict:
