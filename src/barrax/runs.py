@@ -117,6 +117,24 @@ def read_metrics(run_dir: Path | str) -> list[dict]:
     return rows
 
 
+def read_checkpoint(run_dir: Path, skeleton):
+    """The `checkpoint.eqx` of a run deserialised into `skeleton`'s structure; clear errors if missing, corrupt or NaN."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    ckpt = Path(run_dir) / "checkpoint.eqx"
+    if not ckpt.is_file():
+        raise BarraxError(f"{run_dir} has no checkpoint.eqx")
+    try:
+        model = eqx.tree_deserialise_leaves(ckpt, skeleton)
+    except Exception as e:  # equinox raises several types for truncated or mismatched files
+        raise BarraxError(f"{ckpt} is corrupt or does not match its config.json: {type(e).__name__}: {e}") from None
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(model, eqx.is_array))):
+        raise BarraxError(f"{ckpt} holds NaN or inf weights")
+    return model
+
+
 def load(run_dir: Path | str):
     """Restore a run: an object with `.certificate(obs)`, `.policy(obs)`, `.filter(key, obs, a)` and `.env_id`."""
     record = read_record(run_dir)

@@ -27,7 +27,7 @@ from ..evaluate import rollout, summarize
 from ..filters import NextStateShield
 from ..policies import Deterministic, Uniform
 from ..report import figures, tables
-from ..runs import FORMAT_VERSION, RunWriter, read_metrics
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
 from .controllers import safe_controller
@@ -194,14 +194,6 @@ def restore(run_dir: Path, record: dict) -> PretrainRun:
     config.validate()
     env = make_jax(config.env)
     skeleton = Barrier(env.spec, env.reset(jax.random.key(0)).s, config.hidden, key=jax.random.key(0))
-    ckpt = run_dir / "checkpoint.eqx"
-    if not ckpt.is_file():
-        raise BarraxError(f"{run_dir} has no checkpoint.eqx")
-    try:
-        barrier = eqx.tree_deserialise_leaves(ckpt, skeleton)
-    except Exception as e:  # equinox raises several types for truncated or mismatched files
-        raise BarraxError(f"{ckpt} is corrupt or does not match its config.json: {type(e).__name__}: {e}") from None
-    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(barrier, eqx.is_array))):
-        raise BarraxError(f"{ckpt} holds NaN or inf weights")
+    barrier = read_checkpoint(run_dir, skeleton)
     states = np.asarray(record.get("refine_states", []), np.float32).reshape(-1, env.spec.dim)
     return PretrainRun(run_dir, config, barrier, int(record.get("seed", 0)), states)

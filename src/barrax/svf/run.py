@@ -18,7 +18,7 @@ from .._errors import BarraxError
 from ..envs import make_jax
 from ..report import figures, tables
 from ..rl import QNetwork
-from ..runs import FORMAT_VERSION, RunWriter, read_metrics
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from ..verify.prove import ClosedLoop
 from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
@@ -167,14 +167,5 @@ def restore(run_dir: Path, record: dict) -> SvfRun:
     config = from_dict(SvfConfig, record["config"], f"{run_dir}/config.json:config")
     config.validate()
     skeleton = learner(config).network(jax.random.key(0))
-    ckpt = run_dir / "checkpoint.eqx"
-    if not ckpt.is_file():
-        raise BarraxError(f"{run_dir} has no checkpoint.eqx")
-    try:
-        q = eqx.tree_deserialise_leaves(ckpt, skeleton)
-    except Exception as e:  # equinox raises several types for truncated or mismatched files
-        raise BarraxError(f"{ckpt} is corrupt or does not match its config.json: {type(e).__name__}: {e}") from None
-    leaves = jax.tree.leaves(eqx.filter(q, eqx.is_array))
-    if not all(bool(jnp.all(jnp.isfinite(x))) for x in leaves):
-        raise BarraxError(f"{ckpt} holds NaN or inf weights")
+    q = read_checkpoint(run_dir, skeleton)
     return SvfRun(run_dir, config, q, int(record.get("seed", 0)))
