@@ -405,7 +405,7 @@ class Experiment:
     """Run a named reproduction of a paper's tables and figures and write its report."""
 
     name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
-    """The experiment: svf-cartpole-ablation."""
+    """The experiment: svf-cartpole-ablation or verify-table."""
     preset: str = "quick"
     """quick (minutes) or paper (the paper's budget)."""
     seeds: int | None = None
@@ -415,7 +415,7 @@ class Experiment:
     overwrite: bool = False
     """Replace `out` if it exists."""
     only: tuple[str, ...] = ()
-    """Run only these settings of the experiment (e.g. SIGMOID_SUP); default: all."""
+    """Run only these settings or cells of the experiment (e.g. SIGMOID_SUP, svf/cartpole-balance); default: all."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -456,7 +456,7 @@ commands:
   train         train a certificate (`barrax train --help`)
   eval          re-evaluate a run on the true dynamics
   verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
-  experiment    reproduce a paper's table or figure (svf-cartpole-ablation)
+  experiment    reproduce a paper's table or figure (svf-cartpole-ablation, verify-table)
 
 `barrax COMMAND --help` shows a command's options.
 """

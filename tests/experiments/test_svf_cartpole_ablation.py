@@ -7,7 +7,8 @@ from barrax import svf
 from barrax.experiments import svf_cartpole_ablation as exp
 
 
-def test_tiny_ablation_writes_report_figures_and_runs(tmp_path):
+def test_tiny_ablation_writes_report_figures_and_runs(tmp_path, monkeypatch):
+    monkeypatch.setenv("BARRAX_CACHE", str(tmp_path / "cache"))
     base = svf.preset("quick")
     base = replace(
         base,
@@ -17,7 +18,9 @@ def test_tiny_ablation_writes_report_figures_and_runs(tmp_path):
         dqn=replace(base.dqn, total_steps=20_000, learning_starts=2_000, chunk_steps=10_000),
     )
     calls = []
-    out = exp.run("quick", tmp_path / "ablation", seeds=2, base=base, progress=lambda *a: calls.append(a))
+    out = exp.run(
+        "quick", tmp_path / "ablation", seeds=2, base=base, progress=lambda *a: calls.append(a), kernel_grid=(9, 9, 9, 9)
+    )
     report = (out / "report.md").read_text()
     for label in exp.SETTINGS:
         assert f"| {label} |" in report
@@ -31,3 +34,17 @@ def test_tiny_ablation_writes_report_figures_and_runs(tmp_path):
     assert "R = 0.9/(1 - gamma)" in report and "Deviations" in report
     assert {c[0] for c in calls} == set(exp.SETTINGS)
     assert len(exp.summary_rows(out)) == len(exp.SETTINGS)
+    # Every certificate is scored against the cart-pole kernel; the scores are what `compare` gives for it.
+    assert "viability kernel of `cartpole-balance`" in report and "soundness" in report
+    import json
+
+    from barrax.verify import kernel as kern
+
+    scores = json.loads((out / "results.json").read_text())["kernel"]["scores"]
+    assert set(scores) == {f"{label}-seed{s}" for label in exp.SETTINGS for s in (0, 1)}
+    k = kern.viability_kernel("cartpole-balance", (9, 9, 9, 9))
+    run = barrax.load(out / "runs" / "SIGMOID_SUP-seed0")
+    expected = kern.compare(k, run.certificate)
+    assert scores["SIGMOID_SUP-seed0"]["soundness"] == expected["soundness"]
+    assert scores["SIGMOID_SUP-seed0"]["coverage"] == expected["coverage"]
+    assert (out / "figures" / "kernel_cartpole-balance_SIGMOID_SUP-seed0.png").stat().st_size > 10_000

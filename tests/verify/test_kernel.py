@@ -96,6 +96,17 @@ def test_schemes_and_stopping_rules_agree_on_the_pendulum(kernel, env):
     assert kernel.kernel_stable_time <= kernel.converged_time
 
 
+def test_discrete_scheme_agrees_and_is_exact_on_the_rollouts(kernel, env):
+    """Dynamic programming on the discrete-time map: the same kernel as the PDE, and no kernel state is lost."""
+    dp = K.solve_kernel(env, SHAPE, K.KernelSettings(scheme="discrete", num_actions=5, stop="kernel", stable_time=1.0))
+    assert dp.converged and dp.settings["scheme"] == "discrete"
+    assert np.mean((dp.values > 0) == (kernel.values > 0)) > 0.97
+    assert np.all(dp.values <= np.asarray(K.target(env, dp.grid)) + 1e-6)  # V = min over the future of l
+    r = K.cross_check(env, dp, jax.random.key(1), n=300, margin=0.05, num_random=8)
+    # measured on 201 x 201 (n = 1000): 0 inside states lost, 0 outside states kept safe
+    assert r["inside"]["failures"] <= 3 and r["outside"]["fraction"] <= 0.03, (r["inside"], r["outside"])
+
+
 def test_cross_check_disagreement_is_small(kernel, env):
     r = K.cross_check(env, kernel, jax.random.key(0), n=300, margin=0.05, num_random=8, policies={"lqr": K.lqr_policy(env)})
     assert r["inside"]["n"] == 300 and r["outside"]["n"] == 300
@@ -240,8 +251,8 @@ def test_default_4d_kernels_cross_check(env_id, tmp_path):
     assert k.shape == K.DEFAULT_SHAPES[env_id] and 0.02 < k.volume_fraction < 0.5
     policies = None if env_id == "cartpole-balance" else {"lqr": K.lqr_policy(env, q=[1.0, 10.0, 0.1, 0.1])}
     r = K.cross_check(env, k, jax.random.key(0), n=1000, margin=0.2, policies=policies)
-    # measured (margin 0.2): balance 31^4 0 % / 3.6 %; swing 21^4 (T = 30 s) 0.5 % / 0.1 %; move 21^4 (T = 6 s) 33 % of
-    # the inside states kept safe by no tried policy (V-greedy, LQR, ...): that kernel is too coarse to be ground truth
-    inside_bound = {"cartpole-balance": 0.05, "cartpole-swing": 0.1, "cartpole-move": 0.5}[env_id]
+    # measured (margin 0.2): balance 31^4 0 % / 3.6 %; swing 21^4 (T = 30 s) 0.5 % / 0.1 %; move 31^4 (discrete
+    # scheme, margin 0.05) 0 % / 3 %
+    inside_bound = {"cartpole-balance": 0.05, "cartpole-swing": 0.1, "cartpole-move": 0.05}[env_id]
     assert r["inside"]["fraction"] <= inside_bound and r["outside"]["fraction"] <= 0.1
     assert K.kernel_figure(k, env, tmp_path / f"kernel-{env_id}.png").exists()

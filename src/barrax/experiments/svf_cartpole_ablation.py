@@ -17,8 +17,12 @@ from ..report import figures, tables
 from ..runs import RunWriter
 from ..svf.certificate import ValueCertificate
 from ..svf.run import save as save_run
+from . import _kernel_scores
 
 NAME = "svf-cartpole-ablation"
+KERNEL_ENV = "cartpole-balance"
+"""The system whose viability kernel scores the certificates (the training and evaluation envs differ from it only
+in their initial states)."""
 
 # label -> (bounded, supervised, training starts, Q heads or None for the preset's); the first five labels are the
 # original code's; SIGMOID_SUP_1HEAD is the paper's single-head DQN, to measure our two-head change.
@@ -56,8 +60,10 @@ def run(
     overwrite: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
+    kernel_grid: Sequence[int] | None = None,
 ) -> Path:
-    """Train every setting (or those in `only`) on `seeds` seeds (vmapped), evaluate on the true dynamics, report."""
+    """Train every setting (or those in `only`) on `seeds` seeds (vmapped), evaluate on the true dynamics, score the
+    certificates against the viability kernel (on `kernel_grid`, default the preset's), report."""
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)
     for label in only:
@@ -67,7 +73,7 @@ def run(
     p = PRESETS[preset]
     base = base or svf.preset(p.base)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
-    results, episodes, certs, curves = {}, {}, {}, []
+    results, episodes, certs, all_certs, curves = {}, {}, {}, {}, []
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for label in labels:
@@ -78,6 +84,7 @@ def run(
             for j, seed in enumerate(seed_list):
                 q = res.seed_network(j)
                 ev = svf.evaluate(cfg, q, jax.random.key(1000 + seed), record=(j == 0))
+                all_certs[f"{label}-seed{seed}"] = jax.jit(jax.vmap(ValueCertificate(q, cfg.threshold)))
                 if j == 0:
                     episodes[label] = ev.pop("_episodes")
                     certs[label] = ValueCertificate(q, cfg.threshold)
@@ -89,7 +96,9 @@ def run(
             results[label] = per_seed
         wall = time.perf_counter() - start
         env = make_jax(base.eval_env_id)
-        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results})
+        firsts = [f"{label}-seed{seed_list[0]}" for label in labels]
+        kernel = _kernel_scores.score(KERNEL_ENV, all_certs, preset, w.path("figures"), figures_for=firsts, grid=kernel_grid)
+        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results, "kernel": kernel})
         w.jsonl("metrics.jsonl", curves)
         figures.certificate_slices(certs, env.spec, w.path("figures/fig7_certificate_slices.png"))
         ep = episodes["SIGMOID_SUP" if "SIGMOID_SUP" in episodes else labels[0]]
@@ -123,7 +132,7 @@ def run(
             w.path("figures/training.png"),
             group="seed",
         )
-        w.text("report.md", report(preset, base, seed_list, results, wall))
+        w.text("report.md", report(preset, base, seed_list, results, wall) + "\n" + _kernel_scores.section(kernel))
         return w.commit()
 
 

@@ -93,7 +93,7 @@ DEFAULT_SHAPES: dict[str, tuple[int, ...]] = {
     "sde2d": (201, 201),
     "cartpole-balance": (31, 31, 31, 31),
     "cartpole-balance-diverse": (31, 31, 31, 31),
-    "cartpole-move": (21, 21, 21, 21),
+    "cartpole-move": (31, 31, 31, 31),
     "cartpole-swing": (21, 21, 21, 21),
 }
 """Default grid per env id, over the env's state box (about the finest that solves in a few minutes on 2 cores for
@@ -121,7 +121,8 @@ class KernelSettings:
     """Seconds without a change of the set {V > 0} that `stop="kernel"` needs."""
     scheme: str = "upwind"
     """Numerical Hamiltonian: "upwind", per action (`_upwind_chunk`), or "lax_friedrichs", hj's own solver with
-    `EnvDynamics` (more dissipative: on minute-sized grids it erodes the kernels of strongly actuated systems)."""
+    `EnvDynamics` (more dissipative: on minute-sized grids it erodes the kernels of strongly actuated systems); or
+    "discrete": no PDE, dynamic programming on the discrete-time `env.dynamics` itself (`_discrete_chunk`)."""
     max_time: float = 30.0
     """Give up converging after this many seconds of backward time (the result records `converged=False`)."""
     num_actions: int = 21
@@ -141,8 +142,8 @@ class KernelSettings:
             raise BarraxError(f"unknown box handling {self.box!r}; allowed: all, exitable, none")
         if self.field not in ("difference", "drift"):
             raise BarraxError(f"unknown field {self.field!r}; allowed: difference, drift")
-        if self.scheme not in ("upwind", "lax_friedrichs"):
-            raise BarraxError(f"unknown scheme {self.scheme!r}; allowed: lax_friedrichs, upwind")
+        if self.scheme not in ("upwind", "lax_friedrichs", "discrete"):
+            raise BarraxError(f"unknown scheme {self.scheme!r}; allowed: discrete, lax_friedrichs, upwind")
         if self.stop not in ("values", "kernel"):
             raise BarraxError(f"unknown stop {self.stop!r}; allowed: kernel, values")
         if not (self.tol > 0 and self.chunk > 0 and self.max_time >= self.chunk and 0 < self.cfl <= 1 and self.patience >= 1):
@@ -157,9 +158,13 @@ DEFAULT_SETTINGS: dict[str, KernelSettings] = {
     "pendulum-upright": KernelSettings(num_actions=5),
     "pendulum-tilt": KernelSettings(num_actions=5),
     "sde2d": KernelSettings(num_actions=5),
-    # These 4-D kernels keep shrinking slowly for a long time (cartpole-swing at 21^4: 2.6 % of its nodes leave
-    # between T = 10 s and 30 s; tol not reached by 30 s), so stop at 10 s: minutes instead of ~20, slightly optimistic.
-    "cartpole-move": KernelSettings(num_actions=5, max_time=10.0),
+    # The upwind PDE on cartpole-move did not converge in minutes (21^4, T = 6 s: 22 % of the box, 43 % of its states
+    # lost in the rollout cross-check); dynamic programming on the discrete-time map at 31^4 converges (T = 27 s, 5 min:
+    # 14.3 % of the box, 0 / 1000 inside states lost, 30 / 1000 outside states kept safe, i.e. slightly conservative).
+    # On cartpole-balance (dt = 0.02 s, bang-bang control) the same scheme erodes the kernel to nothing at 21^4.
+    "cartpole-move": KernelSettings(num_actions=5, scheme="discrete", max_time=60.0, stop="kernel", stable_time=2.0),
+    # This kernel keeps shrinking slowly for a long time (cartpole-swing at 21^4: 2.6 % of its nodes leave between
+    # T = 10 s and 30 s; tol not reached by 30 s), so stop at 10 s: minutes instead of ~20, slightly optimistic.
     "cartpole-swing": KernelSettings(num_actions=5, max_time=10.0),
 }
 """Per-env solver settings used when `viability_kernel` gets none (default: `KernelSettings()`)."""
@@ -470,6 +475,49 @@ def _lax_friedrichs_chunk(settings: KernelSettings, floor: float, dyn: EnvDynami
     return chunk
 
 
+def _discrete_chunk(env: SafeEnv, actions: jax.Array, grid: hj.Grid, floor: float, box_unsafe: bool):
+    """Dynamic programming on the discrete-time system, same signature as `_upwind_chunk`'s wrapper:
+    `V <- min(l(s), max_a min(l(s'), V(s')))` with `s' = env.dynamics(s, a)` and V(s') interpolated multilinearly on
+    hj's grid; one iteration per `spec.dt` of backward time. Successors outside the box take the unsafe `floor`
+    (with `box_unsafe`), else are clipped into it.
+
+    It solves the problem the certificates are checked against (the discrete-time map, no continuous-time field and
+    no CFL limit: a 0.04 s step may cross many cells), and is monotone: V only decreases, so the set {V > 0} only
+    shrinks and convergence is checked as for the PDE schemes. Interpolation loses a little of V at every step, so
+    where a step moves much less than a cell (cartpole-balance: dt = 0.02 s) thin kernels erode; `cross_check` tells.
+    The successors' interpolation corners and weights are computed once, so an iteration is one gather.
+    """
+    low, high = (jnp.asarray(x, jnp.float32) for x in (grid.domain.lo, grid.domain.hi))
+    shape = jnp.asarray(grid.shape)
+    states = grid.states.reshape(-1, grid.ndim)
+    succ = jax.jit(jax.vmap(lambda s: jax.vmap(lambda a: env.dynamics(s, a).astype(jnp.float32))(actions)))(states)
+    out = jnp.any((succ < low) | (succ > high), -1) if box_unsafe else jnp.zeros(succ.shape[:2], bool)
+    succ = jnp.clip(succ, low, high)
+    l_succ = jnp.clip(1.0 - jax.vmap(jax.vmap(env.spec.margin))(succ), -1.0, 1.0)
+    cap = jnp.where(out, floor, l_succ)  # (N, A): the exact one-step value of each successor
+    # Multilinear interpolation: the lower corner index and the fraction along each axis.
+    pos = (succ - low) / (high - low) * (shape - 1)
+    base = jnp.clip(jnp.floor(pos), 0, shape - 2).astype(jnp.int32)
+    frac = pos - base
+    strides = jnp.asarray(np.cumprod((1,) + tuple(grid.shape[::-1]))[:-1][::-1].copy(), jnp.int32)
+    corners = jnp.asarray(np.array(np.meshgrid(*[[0, 1]] * grid.ndim, indexing="ij")).reshape(grid.ndim, -1).T)
+    index = jnp.einsum("nad,d->na", base, strides)[..., None] + (corners @ strides)[None, None]  # (N, A, 2^d)
+    weight = jnp.prod(jnp.where(corners[None, None] == 1, frac[:, :, None], 1 - frac[:, :, None]), -1)
+    l_here = target(env, grid).ravel()
+
+    def iterate(v):
+        nxt = jnp.sum(v.ravel()[index] * weight, -1)
+        return jnp.minimum(l_here, jnp.max(jnp.minimum(cap, nxt), -1)).reshape(v.shape)
+
+    @jax.jit
+    def run(values, n):
+        new = jax.lax.fori_loop(0, n, lambda _, v: iterate(v), values)
+        return new, jnp.max(jnp.abs(new - values)), jnp.sum((new > 0) != (values > 0))
+
+    dt = float(env.spec.dt)
+    return lambda grid, values, t0, t1: run(values, jnp.int32(max(1, round(float(t0 - t1) / dt))))
+
+
 def solve_kernel(
     env: SafeEnv,
     shape: Sequence[int],
@@ -502,6 +550,8 @@ def solve_kernel(
         fields = fields.reshape(fields.shape[:2] + grid.shape)  # (num_actions, dim, *shape)
         upwind_chunk = _upwind_chunk(settings, floor)
         chunk = lambda grid, values, t0, t1: upwind_chunk(grid, fields, values, t0 - t1)
+    elif settings.scheme == "discrete":
+        chunk = _discrete_chunk(env, dyn.actions, grid, floor, settings.box != "none")
     else:
         chunk = _lax_friedrichs_chunk(settings, floor, dyn)
 
