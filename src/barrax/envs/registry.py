@@ -7,10 +7,13 @@ from collections.abc import Callable
 from .._errors import unknown
 from ._base import SafeEnv
 from .cartpole import make_cartpole_balance
+from .cartpole_sde import make_cartpole_sde
 from .inverted_pendulum import make_inverted_pendulum, make_inverted_pendulum_mujoco
 from .mujoco import HOPPER, WALKER2D, GymSystem
 from .pendulum import make_pendulum
+from .rocket import make_rocket
 from .sde2d import make_sde2d
+from .uav import make_uav
 
 _REGISTRY: dict[str, Callable[[], SafeEnv | GymSystem]] = {
     "cartpole-balance": lambda: make_cartpole_balance(diverse=False),
@@ -20,6 +23,9 @@ _REGISTRY: dict[str, Callable[[], SafeEnv | GymSystem]] = {
     "pendulum-upright": lambda: make_pendulum("upright"),
     "pendulum-tilt": lambda: make_pendulum("tilt"),
     "sde2d": make_sde2d,
+    "cartpole-sde": make_cartpole_sde,
+    "rocket": make_rocket,
+    "uav": make_uav,
     "hopper": lambda: HOPPER,
     "walker2d": lambda: WALKER2D,
     "cartpole-move-mujoco": lambda: make_inverted_pendulum_mujoco("move"),
