@@ -11,11 +11,33 @@ from barrax.policies import Deterministic
 from barrax.verify import ClosedLoop, prove, refute
 
 
-@pytest.mark.parametrize("env_id", ["pendulum-upright", "pendulum-tilt"])
+@pytest.mark.parametrize("env_id", ["pendulum-upright", "pendulum-tilt", "cartpole-move", "cartpole-swing"])
 def test_shipped_controller_is_safe_from_the_start_state(env_id):
     env = barrax.make(env_id)
     s = summarize(rollout(env, Deterministic(safe_controller(env_id)), jax.random.key(0), 1), env.spec.horizon)
     assert s["violations"] == 0 and s["length_mean"] == env.spec.horizon
+
+
+@pytest.mark.parametrize("env_id", ["cartpole-move", "cartpole-swing"])
+def test_cartpole_controller_is_the_documented_lqr_and_robust_near_the_start(env_id):
+    from barrax.verify.kernel import lqr_policy
+
+    env = barrax.make(env_id)
+    pi = safe_controller(env_id)
+    lqr = lqr_policy(env, q=[1.0, 1.0, 1.0, 1.0], r=1.0)
+    states = np.asarray(env.spec.sample_box(jax.random.key(0), 100)) * 0.02  # small: inside the action's linear range
+    np.testing.assert_allclose(jax.vmap(pi)(states), jax.vmap(lqr)(states), atol=2e-3)
+    # From 200 perturbed starts (x, theta within 0.05, velocities within 0.1), the controller stays safe for the horizon.
+    starts = jax.random.uniform(jax.random.key(1), (200, 4), minval=-1, maxval=1) * np.array([0.05, 0.05, 0.1, 0.1])
+
+    def violates(s):
+        def body(s, _):
+            s = env.dynamics(s, pi(s))
+            return s, env.spec.is_unsafe(s)
+
+        return jax.lax.scan(body, s, None, env.spec.horizon)[1].any()
+
+    assert not bool(jax.jit(jax.vmap(violates))(starts).any())
 
 
 def test_tilt_certificate_is_proved_and_contains_the_start_state():

@@ -27,7 +27,28 @@ class PendulumPD(eqx.Module):
         return jnp.clip(-(self.kp * s[0] + self.kd * s[1]), -2.0, 2.0)[None]
 
 
-_CONTROLLERS = {"pendulum-upright": PendulumPD, "pendulum-tilt": PendulumPD}
+class CartPoleLQR(eqx.Module):
+    """u = clip(k . (x, theta, x_dot, theta_dot), -3, 3): balances the cart-pole at the origin (Move and Swing).
+
+    The gains are the discrete-time LQR of cartpole-move's dynamics linearised at the origin with Q = I and R = 1
+    (`barrax.verify.kernel.lqr_policy(env, q=[1, 1, 1, 1], r=1.0)`, rounded to 3 decimals; a test recomputes them).
+    The model pushes the cart with positive u towards +x, so the gains are positive: the cart moves under the pole.
+    """
+
+    gains: tuple[float, ...] = (0.595, 7.214, 1.032, 1.34)
+
+    def __call__(self, s):
+        return jnp.clip(jnp.dot(jnp.asarray(self.gains, jnp.float32), s), -3.0, 3.0)[None]
+
+
+_CONTROLLERS = {
+    "pendulum-upright": PendulumPD,
+    "pendulum-tilt": PendulumPD,
+    "cartpole-move": CartPoleLQR,
+    "cartpole-swing": CartPoleLQR,
+    "cartpole-move-mujoco": CartPoleLQR,
+    "cartpole-swing-mujoco": CartPoleLQR,
+}
 
 
 def safe_controller(env_id: str) -> eqx.Module:

@@ -371,8 +371,11 @@ def update(
     *,
     weight: jax.Array | None = None,
     violation: Violation | None = None,
+    train_actor: bool = True,
 ) -> tuple[SACState, dict[str, jax.Array]]:
     """One SAC gradient step on `batch` (obs, action, reward, next_obs, done = terminated); pure and jittable.
+
+    `train_actor=False` updates the critics (and their targets) only: a Q warm-up that leaves the policy as it is.
 
     `weight` (B,) weights the critic loss per transition; `violation` is the actor-objective hook (see
     `actor_loss`). Metrics: critic_loss, actor_loss, alpha_loss, alpha (after the step), entropy, q (mean
@@ -391,7 +394,8 @@ def update(
         state.actor, critics, state.log_alpha, batch["obs"], k_actor, cfg, violation
     )
     a_updates, actor_opt = optax.adam(cfg.actor_lr).update(a_grads, state.actor_opt, _params(state.actor))
-    actor = eqx.apply_updates(state.actor, a_updates)
+    actor = eqx.apply_updates(state.actor, a_updates) if train_actor else state.actor
+    actor_opt = actor_opt if train_actor else state.actor_opt
 
     gap = jax.lax.stop_gradient(jnp.mean(logp) + _target_entropy(cfg, state.actor.action_dim))
 
@@ -400,7 +404,7 @@ def update(
 
     al_loss, al_grad = jax.value_and_grad(alpha_objective)(state.log_alpha)
     log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
-    if cfg.autotune:
+    if cfg.autotune and train_actor:
         al_update, alpha_opt = optax.adam(cfg.alpha_lr).update(al_grad, state.alpha_opt, state.log_alpha)
         log_alpha = optax.apply_updates(state.log_alpha, al_update)
 

@@ -1,0 +1,154 @@
+"""Algorithm 1: learn a barrier certificate h for a fixed policy under the model's confidence region.
+
+Each iteration moves every MALA chain one step towards large U(s, pi(s), h) inside C_h, then takes one Adam step
+on `adversarial.barrier_loss` (Equation 4 over the chains' counterexamples + Reg(phi; h_ref)). As the original
+code does, h is accepted once no chain finds a counterexample for `success_iters` iterations in a row, after
+which the chains are re-drawn uniformly and must stay clean for `confirm_iters` more iterations (training goes on
+meanwhile; a counterexample sends it back to the first phase). Out of `max_iters`, the previous certificate
+`h_ref` is returned unchanged and the result says so: a failed epoch never loosens the certificate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import BarraxError
+from . import adversarial, mala
+from .certificate import Barrier
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    """Training the certificate (defaults: the original code's `BarrierCertOptimizer` and `train()`)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of f in h = 1 - softplus(f(s) - f(s0)) - B_safe(s)."""
+    lr: float = 3e-4
+    """Adam step size."""
+    weight_decay: float = 1e-4
+    """Decoupled weight decay (AdamW)."""
+    eps: float = 0.01
+    """A chain is a counterexample if h(s) >= 0 and U(s, pi(s)) + eps > 0 (0.05 when pretraining)."""
+    reg_coef: float = 0.001
+    """Weight of Reg(phi; h_ref) = mean relu(h_ref - h) over the chains, which keeps C_h from shrinking."""
+    max_counterexamples: int = 256
+    """Counterexamples per step that enter Equation (4) (the worst by U; per-state gradients cost memory)."""
+    burn_in: int = 2000
+    """MALA steps before the first update."""
+    max_iters: int = 20_000
+    """Iterations before giving up (h rolls back to h_ref)."""
+    success_iters: int = 1000
+    """Consecutive clean iterations that end the first phase."""
+    confirm_iters: int = 5000
+    """Consecutive clean iterations after re-drawing the chains that accept h."""
+    chunk: int = 250
+    """Iterations per jitted chunk (the success test runs between chunks, per iteration)."""
+
+    def validate(self) -> None:
+        positive = ("lr", "max_counterexamples", "max_iters", "success_iters", "confirm_iters", "chunk")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise BarraxError(f"barrier.{name} must be positive, got {getattr(self, name)}")
+        if self.eps < 0 or self.reg_coef < 0 or self.weight_decay < 0 or self.burn_in < 0:
+            raise BarraxError("barrier.eps, reg_coef, weight_decay and burn_in must be >= 0")
+        if not self.hidden or min(self.hidden) <= 0:
+            raise BarraxError(f"barrier.hidden widths must be positive, got {self.hidden}")
+
+
+class BarrierResult(NamedTuple):
+    h: Barrier
+    """The accepted certificate, or h_ref if training failed."""
+    chains: mala.MalaState
+    success: bool
+    iterations: int
+    counterexamples: np.ndarray
+    """Counterexamples among the chains per iteration."""
+
+
+def optimizer(cfg: BarrierConfig) -> optax.GradientTransformation:
+    return optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def _split(h: Barrier):
+    """(trainable f params, the rest): only f is trained; s0 and the box scaling are constants."""
+    spec = jax.tree.map(lambda _: False, h)
+    spec = eqx.tree_at(lambda b: b.f, spec, replace=jax.tree.map(eqx.is_inexact_array, h.f))
+    return eqx.partition(h, spec)
+
+
+@eqx.filter_jit
+def _chunk(params, static, opt_state, h_ref, model, policy, chains, key, low, high, cfg: BarrierConfig, mcfg, n: int):
+    opt = optimizer(cfg)
+
+    def iteration(carry, k):
+        params, opt_state, chains = carry
+        h = eqx.combine(params, static)
+        chains, _ = mala.run(chains, k, adversarial.chain_objective, (h, model, policy, cfg.eps), low, high, mcfg, 1)
+
+        def loss(p):
+            return adversarial.barrier_loss(
+                eqx.combine(p, static), h_ref, model, policy, chains.s, cfg.eps, cfg.reg_coef, cfg.max_counterexamples
+            )
+
+        (_, stats), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = eqx.apply_updates(params, updates)
+        return (params, opt_state, chains), stats["counterexamples"]
+
+    (params, opt_state, chains), counts = jax.lax.scan(iteration, (params, opt_state, chains), jax.random.split(key, n))
+    return params, opt_state, chains, counts
+
+
+def train_barrier(
+    h: Barrier,
+    h_ref: Barrier,
+    model,
+    policy,
+    chains: mala.MalaState,
+    key: jax.Array,
+    cfg: BarrierConfig,
+    mcfg: mala.MalaConfig,
+    low,
+    high,
+) -> BarrierResult:
+    """Algorithm 1 from `h` (with Reg towards `h_ref`) for `policy` under `model`; chains persist across calls."""
+    cfg.validate()
+    low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
+    k_burn, k_loop = jax.random.split(key)
+    if cfg.burn_in:
+        params = (h, model, policy, cfg.eps)
+        chains, _ = mala.run(chains, k_burn, adversarial.chain_objective, params, low, high, mcfg, cfg.burn_in)
+    params, static = _split(h)
+    opt_state = optimizer(cfg).init(params)
+    counts_all, clean, confirming, it = [], 0, False, 0
+    for k in jax.random.split(k_loop, -(-cfg.max_iters // cfg.chunk)):
+        params, opt_state, chains, counts = _chunk(
+            params, static, opt_state, h_ref, model, policy, chains, k, low, high, cfg, mcfg, cfg.chunk
+        )
+        counts = np.asarray(counts)
+        if not np.all(np.isfinite(np.asarray(jax.tree.leaves(eqx.filter(params, eqx.is_inexact_array))[0]))):
+            raise BarraxError("certificate training diverged (NaN weights)")
+        for c in counts:
+            it += 1
+            counts_all.append(int(c))
+            clean = clean + 1 if c == 0 else 0
+            if not confirming and clean >= cfg.success_iters:
+                confirming, clean = True, 0
+                redraw = jax.random.fold_in(k, it)
+                chains = mala.reinit_outside(chains, redraw, jnp.zeros(chains.s.shape[0], bool), low, high)
+                break  # the rest of this chunk ran on the old chains: restart counting on the new ones
+            if confirming and c > 0:
+                confirming = False
+            if confirming and clean >= cfg.confirm_iters:
+                return BarrierResult(eqx.combine(params, static), chains, True, it, np.asarray(counts_all))
+    return BarrierResult(h_ref, chains, False, it, np.asarray(counts_all))
+
+
+__all__ = ["BarrierConfig", "BarrierResult", "optimizer", "train_barrier"]

@@ -1,0 +1,440 @@
+"""CRABS (Algorithm 2): co-train a barrier certificate, an ensemble dynamics model and a policy, exploring safely.
+
+Start (the paper assumes an initial safe policy and certificate; here both are made from the shipped controller):
+1. `init_episodes` episodes of the task's safe controller (`controllers.safe_controller`) with Gaussian action
+   noise on the real system: the initial data.
+2. Fit the ensemble; clone the controller into the SAC actor's mean (behaviour cloning on box and data states).
+3. Pretrain h for the cloned actor: the label fit of `pretrain.fit` on the model's mean dynamics, then
+   Algorithm 1 (MALA adversarial training) against the whole ensemble with eps = `pretrain_eps`.
+
+Each epoch (the original's `_task_train_policy`), on the real system only through Algorithm 3:
+1. evaluate the mean policy behind the one-step shield (safeguard: the last certified policy);
+2. explore: `explore_noisy` episodes of the noisy policy (std x `noise_scale`) and `explore_uniform` episodes of
+   uniform proposals, all guarded by Algorithm 3;
+3. fit the model on all data; 4. `sac_updates` modified-SAC updates (critic loss masked to transitions whose
+   successor is certified, -penalty - U in the actor objective where U > 0), each followed every
+   `adv_every` updates by a MALA step and an adversarial policy step that keeps the actor certified;
+5. Algorithm 1 for the new actor; on success it becomes the safeguard, on failure h and the safeguard stay.
+
+Every real step and every violation is counted, evaluation included (the original counted exploration only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import BarraxError
+from ..envs import make_jax
+from ..models import ensemble as ens
+from ..rl import sac
+from . import adversarial, explore, mala
+from .certificate import Barrier
+from .certify import BarrierConfig, train_barrier
+from .controllers import safe_controller
+from .pretrain import PretrainConfig, fit
+
+# ------------------------------------------------------------------------------------------------ config
+
+
+@dataclass(frozen=True)
+class CrabsConfig:
+    """CRABS on one task (defaults: the original code's `_task_train_policy`, i.e. the `paper` preset)."""
+
+    env: str = "pendulum-upright"
+    """Task with a shipped safe controller: pendulum-upright, pendulum-tilt, cartpole-move, cartpole-swing."""
+    epochs: int = 101
+    """Epochs of Algorithm 2."""
+    init_episodes: int = 50
+    """Episodes of the noisy safe controller that make the initial data (10k steps for the pendulum)."""
+    init_noise: float = 0.3
+    """Gaussian action noise of the initial data, as a fraction of the action half-range."""
+    bc_steps: int = 2000
+    """Behaviour-cloning steps of the actor's mean onto the safe controller."""
+    model: ens.EnsembleConfig = field(default_factory=ens.EnsembleConfig)
+    """The ensemble and its fitting (per epoch: `model.steps`)."""
+    model_init_steps: int = 5000
+    """Ensemble fitting steps on the initial data (the original: 5 epochs of 1000)."""
+    barrier: BarrierConfig = field(default_factory=BarrierConfig)
+    """Certificate training (Algorithm 1), per epoch."""
+    label_disagreement: float = 0.002
+    """Initial labels: a model rollout is not viable where the members' means spread by more than this fraction of
+    the state box (see `_ModelSystem`)."""
+    pretrain_lr: float = 3e-4
+    """Adam step size of Algorithm 1 for the initial certificate."""
+    pretrain_eps: float = 0.05
+    """Counterexample margin of the initial certificate (the original's pretraining)."""
+    pretrain_iters: int = 50_000
+    """Algorithm 1 iterations allowed for the initial certificate."""
+    label_steps: int = 3000
+    """Steps of the label fit that starts the initial certificate."""
+    mala: mala.MalaConfig = field(default_factory=mala.MalaConfig)
+    """The adversarial chains (their `steps` is unused: the loops set it)."""
+    sac: sac.SACConfig = field(default_factory=sac.SACConfig)
+    """The modified SAC (its loop fields are unused: CRABS drives the updates)."""
+    sac_updates: int = 2000
+    """SAC updates per epoch."""
+    q_warmup: int = 10_001
+    """Critic-only updates before the first epoch, so that the cloned actor is not moved by an untrained Q."""
+    adv_every: int = 2
+    """One MALA step + adversarial policy step per this many SAC updates (the original: freq 0.5)."""
+    adv_lr: float = 3e-4
+    """Adam step size of the adversarial policy step (weight decay 1e-4)."""
+    candidates: int = 100
+    """Candidate actions per step of Algorithm 3."""
+    noise_scale: float = 2.0
+    """Std multiplier of the noisy exploration policy."""
+    explore_noisy: int = 2
+    """Guarded episodes of the noisy policy per epoch."""
+    explore_uniform: int = 2
+    """Guarded episodes of uniform proposals per epoch."""
+    eval_episodes: int = 10
+    """Episodes of the shielded mean policy per epoch (counted like every other real step)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity (transitions)."""
+
+    def validate(self) -> None:
+        make_jax(self.env)
+        safe_controller(self.env)
+        for name in ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every"):
+            if getattr(self, name) <= 0:
+                raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("candidates", "eval_episodes", "buffer_size", "label_steps"):
+            if getattr(self, name) <= 0:
+                raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.explore_noisy < 0 or self.explore_uniform < 0 or self.init_noise < 0 or self.noise_scale <= 0:
+            raise BarraxError("explore_noisy, explore_uniform and init_noise must be >= 0, noise_scale > 0")
+        self.model.validate()
+        self.barrier.validate()
+        self.mala.validate()
+
+
+def preset(name: str) -> CrabsConfig:
+    """`paper` (the original's hyperparameters) or `quick` (minutes per pendulum task on 2 cores)."""
+    from .._errors import unknown
+
+    if name == "paper":
+        return CrabsConfig()
+    if name == "quick":
+        return CrabsConfig(
+            epochs=10,
+            init_episodes=20,
+            init_noise=0.3,
+            label_disagreement=0.002,
+            q_warmup=1000,
+            bc_steps=1000,
+            model=dataclasses.replace(ens.PRESETS["quick"], hidden=(64, 64), gate_hidden=(32, 32), steps=300),
+            model_init_steps=1500,
+            barrier=BarrierConfig(hidden=(64, 64), burn_in=200, max_iters=3000, success_iters=200, confirm_iters=400, chunk=100),
+            pretrain_iters=6000,
+            label_steps=1500,
+            mala=mala.MalaConfig(chains=1000),
+            sac=dataclasses.replace(sac.SACConfig(), critic_hidden=(128, 128)),
+            sac_updates=1000,
+            eval_episodes=4,
+            buffer_size=200_000,
+        )
+    raise unknown("preset", name, ("paper", "quick"))
+
+
+# ------------------------------------------------------------------------------------------------ replay
+
+
+class _Replay:
+    """Host-side transitions; `device()` gives fixed-capacity arrays and the fill size (no retrace as it fills)."""
+
+    KEYS = ("obs", "action", "reward", "next_obs", "done")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.data = {
+            "obs": np.zeros((capacity, obs_dim), np.float32),
+            "action": np.zeros((capacity, act_dim), np.float32),
+            "reward": np.zeros((capacity,), np.float32),
+            "next_obs": np.zeros((capacity, obs_dim), np.float32),
+            "done": np.zeros((capacity,), np.float32),
+        }
+        self.size, self.pos, self.capacity = 0, 0, capacity
+
+    def add(self, tr: explore.Transitions) -> None:
+        alive = np.asarray(tr.alive).ravel()
+        rows = {
+            "obs": np.asarray(tr.obs).reshape(alive.size, -1)[alive],
+            "action": np.asarray(tr.action).reshape(alive.size, -1)[alive],
+            "reward": np.asarray(tr.reward).ravel()[alive],
+            "next_obs": np.asarray(tr.next_obs).reshape(alive.size, -1)[alive],
+            "done": np.asarray(tr.terminated).ravel()[alive].astype(np.float32),
+        }
+        n = int(alive.sum())
+        idx = (self.pos + np.arange(n)) % self.capacity
+        for k in self.KEYS:
+            self.data[k][idx] = rows[k]
+        self.pos = int((self.pos + n) % self.capacity)
+        self.size = int(min(self.size + n, self.capacity))
+
+    def device(self) -> tuple[dict[str, jax.Array], jax.Array]:
+        return {k: jnp.asarray(v) for k, v in self.data.items()}, jnp.asarray(self.size, jnp.int32)
+
+
+# ------------------------------------------------------------------------------------------------ pieces
+
+
+def _noisy_controller(controller, low, high, noise):
+    def act(key, params, s):
+        a = controller(s) + noise * (high - low) / 2 * jax.random.normal(key, low.shape)
+        return jnp.clip(a, low, high), jnp.zeros((), bool)
+
+    return act
+
+
+def _guarded(n: int, noise_scale: float, uniform: bool):
+    def act(key, params, s):
+        actor, safeguard, h, model = params
+        return explore.safe_action(key, actor, safeguard, h, model, s, n, noise_scale, uniform)
+
+    return act
+
+
+def _shielded_mean(key, params, s):
+    """The deployable policy: the mean actor behind the one-step shield, the safeguard as fallback."""
+    actor, safeguard, h, model = params
+    a = actor(s)
+    bad = adversarial.violation(h, model, s, a) > 0
+    return jnp.where(bad, safeguard(s), a), bad
+
+
+@eqx.filter_jit
+def _clone(actor, controller, states, key, steps: int, lr: float = 1e-3):
+    """Fit the actor's mean to the controller on `states` (MSE in [-1, 1] action units); log-std left free."""
+    opt = optax.adam(lr)
+    params, static = eqx.partition(actor, eqx.is_inexact_array)
+    target = jax.vmap(lambda s: actor.normalize(controller(s)))(states)
+
+    def loss(p, idx):
+        a = eqx.combine(p, static)
+        pred = jax.vmap(lambda s: jnp.tanh(a.gaussian(s)[0]))(states[idx])
+        return jnp.mean((pred - target[idx]) ** 2)
+
+    def step(carry, k):
+        p, o = carry
+        idx = jax.random.randint(k, (256,), 0, states.shape[0])
+        val, g = jax.value_and_grad(loss)(p, idx)
+        upd, o = opt.update(g, o, p)
+        return (optax.apply_updates(p, upd), o), val
+
+    (params, _), losses = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, steps))
+    return eqx.combine(params, static), losses[-1]
+
+
+class _ModelSystem:
+    """The ensemble's mean dynamics, for `pretrain.fit` to label the box with. Its margin adds the ensemble's
+    disagreement under `policy` (std of the members' means, in units of `disagreement`): a rollout that wanders
+    where the members disagree is labelled not viable, so the initial certificate stays near the data."""
+
+    def __init__(self, env, model, policy, disagreement: float):
+        self.model, self._env = model, env
+
+        width = jnp.asarray(env.spec.box_high) - jnp.asarray(env.spec.box_low)
+
+        def margin(s):
+            spread = jnp.max(jnp.std(model.means(s, policy(s)), axis=0) / width)
+            return jnp.maximum(env.spec.margin(s), spread / disagreement)
+
+        self.spec = dataclasses.replace(env.spec, margin=margin)
+
+    def dynamics(self, s, a):
+        return jnp.mean(self.model.means(s, a), axis=0)
+
+    def reset(self, key):
+        return self._env.reset(key)
+
+
+@eqx.filter_jit
+def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConfig, low, high, n: int, train_actor: bool = True):
+    """`n` modified-SAC updates, with a MALA step + adversarial policy step every `adv_every` updates (with
+    `train_actor=False`: critic-only updates, no policy steps)."""
+    scfg, eps = cfg.sac, cfg.barrier.eps
+    adv = optax.adamw(cfg.adv_lr, weight_decay=1e-4)
+    u = lambda o, a: adversarial.violation(h, model, o, a)
+
+    def one(carry, inp):
+        state, adv_opt, chains = carry
+        i, k = inp
+        k_b, k_u, k_m = jax.random.split(k, 3)
+        idx = jax.random.randint(k_b, (scfg.batch_size,), 0, size)
+        batch = {key_: v[idx] for key_, v in data.items()}
+        nxt_cert = jax.vmap(lambda s: (h(s) >= 0) & (u(s, state.actor(s)) <= 0))(batch["next_obs"])
+        weight = (nxt_cert | (batch["done"] > 0)).astype(jnp.float32)
+        state, m = sac.update(state, batch, k_u, scfg, weight=weight, violation=u, train_actor=train_actor)
+        if not train_actor:
+            return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"])
+
+        def adv_step(args):
+            state, adv_opt, chains = args
+            chains, _ = mala.run(chains, k_m, adversarial.chain_objective, (h, model, state.actor, eps), low, high, cfg.mala, 1)
+            mask, _ = adversarial.counterexamples(h, model, state.actor, chains.s, eps)
+            p, static = eqx.partition(state.actor, eqx.is_inexact_array)
+            g = jax.grad(lambda p: adversarial.policy_loss(eqx.combine(p, static), h, model, chains.s, mask, eps))(p)
+            upd, adv_opt = adv.update(g, adv_opt, p)
+            return state._replace(actor=eqx.combine(optax.apply_updates(p, upd), static)), adv_opt, chains
+
+        state, adv_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
+        return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"])
+
+    (state, adv_opt, chains), stats = jax.lax.scan(one, (state, adv_opt, chains), (jnp.arange(n), jax.random.split(key, n)))
+    return state, adv_opt, chains, jax.tree.map(jnp.mean, stats)
+
+
+def _certified_fraction(h, env, key, n: int = 20_000) -> float:
+    return float(jnp.mean(jax.vmap(h)(env.spec.sample_box(key, n)) >= 0))
+
+
+# ------------------------------------------------------------------------------------------------ result
+
+
+@dataclass
+class CrabsResult:
+    """What training produced: the final networks, the per-epoch metrics and the certified-set history."""
+
+    config: CrabsConfig
+    h: Barrier
+    actor: sac.TanhGaussianActor
+    safeguard: sac.TanhGaussianActor
+    model: ens.Ensemble
+    metrics: list[dict]
+    history: list[Barrier]
+    """The certificate after pretraining and after every epoch (Fig. 3)."""
+    trajectories: list[np.ndarray]
+    """One evaluation trajectory (T, d) of the shielded mean policy per entry of `history`."""
+    wall_time: float
+
+
+def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None) -> CrabsResult:
+    """Run CRABS on the real (JAX) system of `config.env`; see the module docstring."""
+    config.validate()
+    t_start = time.perf_counter()
+    env = make_jax(config.env)
+    spec = env.spec
+    low_a, high_a = jnp.asarray(env.action_space.low, jnp.float32), jnp.asarray(env.action_space.high, jnp.float32)
+    box_low, box_high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
+    keys = iter(jax.random.split(jax.random.key(seed), 64 + 16 * config.epochs))
+    controller = safe_controller(config.env)
+    d, m = spec.dim, int(np.prod(env.action_space.shape))
+    replay = _Replay(config.buffer_size, d, m)
+    counts = {"real_steps": 0, "violations": 0, "episodes": 0}
+    rows: list[dict] = []
+
+    def real(tr: explore.Transitions, phase: str) -> dict:
+        steps, viol, n = int(tr.steps), int(tr.violations), int(tr.alive.shape[0])
+        counts["real_steps"] += steps
+        counts["violations"] += viol
+        counts["episodes"] += n
+        replay.add(tr)
+        return {f"{phase}_steps": steps, f"{phase}_violations": viol, f"{phase}_return": float(jnp.mean(tr.returns))}
+
+    # 1. initial data from the noisy safe controller
+    noisy = _noisy_controller(controller, low_a, high_a, config.init_noise)
+    tr = explore.episodes(env, noisy, None, next(keys), config.init_episodes)
+    init_row = real(tr, "init")
+    # 2. model and behaviour cloning
+    model = ens.init(next(keys), d, m, config.model)
+    model_opt = ens.init_optimizer(model, config.model)
+    data, size = replay.device()
+    init_fit = dataclasses.replace(config.model, steps=config.model_init_steps)
+    model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), init_fit)
+    sac_state = sac.init(next(keys), d, env.action_space.low, env.action_space.high, config.sac)
+    bc_states = jnp.concatenate([spec.sample_box(next(keys), 20_000), data["obs"][: replay.size]])
+    actor, bc_loss = _clone(sac_state.actor, controller, bc_states, next(keys), config.bc_steps)
+    sac_state = sac_state._replace(actor=actor)
+    # 3. the initial certificate
+    s0 = env.reset(jax.random.key(0)).s
+    h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
+    label_cfg = PretrainConfig(env=config.env, hidden=config.barrier.hidden, steps=config.label_steps)
+    h_label, _ = fit(label_cfg, _ModelSystem(env, model, actor, config.label_disagreement), actor, next(keys), init=h0)
+    chains = mala.init(next(keys), box_low, box_high, config.mala)
+    pre_cfg = dataclasses.replace(config.barrier, eps=config.pretrain_eps, max_iters=config.pretrain_iters, lr=config.pretrain_lr)
+    res = train_barrier(h_label, h_label, model, actor, chains, next(keys), pre_cfg, config.mala, box_low, box_high)
+    h, chains, safeguard = res.h, res.chains, actor
+    history, trajectories = [h], []
+    rows.append(
+        {
+            "epoch": 0,
+            **init_row,
+            **counts,
+            "model_nll": float(mstats["nll"]),
+            "bc_loss": float(bc_loss),
+            "h_success": bool(res.success),
+            "h_iterations": res.iterations,
+            "certified_fraction": _certified_fraction(h, env, next(keys)),
+            "time": time.perf_counter() - t_start,
+        }
+    )
+    adv_opt = optax.adamw(config.adv_lr, weight_decay=1e-4).init(eqx.filter(sac_state.actor, eqx.is_inexact_array))
+    data, size = replay.device()
+    sac_state, adv_opt, chains, _ = _sac_phase(
+        sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.q_warmup, False
+    )
+    if progress:
+        progress(0, config.epochs, rows[-1])
+    # The action rules are built once: `explore.episodes` compiles once per rule object.
+    rules = [(False, config.explore_noisy), (True, config.explore_uniform)]
+    rules = [(u, n, _guarded(config.candidates, config.noise_scale, u)) for u, n in rules if n]
+
+    def evaluate(params):
+        ev = explore.episodes(env, _shielded_mean, params, next(keys), config.eval_episodes)
+        trajectories.append(np.asarray(ev.obs[0][np.asarray(ev.alive[0])]))
+        shield = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
+        return {**real(ev, "eval"), "eval_shield_rate": shield}
+
+    for epoch in range(1, config.epochs + 1):
+        params = (sac_state.actor, safeguard, h, model)
+        row = {"epoch": epoch, **evaluate(params)}
+        guard = np.zeros(0, bool)
+        for uniform, num, act in rules:
+            tr = explore.episodes(env, act, params, next(keys), num)
+            row.update(real(tr, "explore_uniform" if uniform else "explore"))
+            guard = np.concatenate([guard, np.asarray(tr.flag)[np.asarray(tr.alive)]])
+        row["safeguard_rate"] = float(guard.mean()) if guard.size else 0.0
+        data, size = replay.device()
+        model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), config.model)
+        sac_state, adv_opt, chains, sstats = _sac_phase(
+            sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.sac_updates
+        )
+        res = train_barrier(h, h, model, sac_state.actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
+        chains = res.chains
+        if res.success:
+            h, safeguard = res.h, sac_state.actor
+        history.append(h)
+        row.update(
+            {
+                **counts,
+                "model_nll": float(mstats["nll"]),
+                "critic_loss": float(sstats[0]),
+                "q": float(sstats[1]),
+                "violating": float(sstats[2]),
+                "h_success": bool(res.success),
+                "h_iterations": res.iterations,
+                "certified_fraction": _certified_fraction(h, env, next(keys)),
+                "time": time.perf_counter() - t_start,
+            }
+        )
+        for k_, v in row.items():
+            if isinstance(v, float) and not np.isfinite(v) and k_ not in ("eval_return",):
+                raise BarraxError(f"CRABS diverged at epoch {epoch}: {k_} = {v}")
+        rows.append(row)
+        if progress:
+            progress(epoch, config.epochs, row)
+    # A last evaluation of the final policy (counted like the others), so that every certificate has its trajectory.
+    final = {"epoch": config.epochs + 1, **evaluate((sac_state.actor, safeguard, h, model))}
+    rows.append({**final, **counts, "time": time.perf_counter() - t_start})
+    return CrabsResult(config, h, sac_state.actor, safeguard, model, rows, history, trajectories, time.perf_counter() - t_start)
+
+
+__all__ = ["CrabsConfig", "CrabsResult", "preset", "train"]
