@@ -2,21 +2,24 @@
 
 __version__ = "0.1.0"
 
-from . import envs, evaluate, filters, gym, policies, rl, svf, verify  # noqa: E402
+from . import crabs, envs, evaluate, filters, gym, models, policies, rl, soft_barrier, svf, verify  # noqa: E402
 from ._errors import BarraxError  # noqa: E402
 from .envs import make  # noqa: E402
 from .runs import load  # noqa: E402
 
 __all__ = [
     "BarraxError",
+    "crabs",
     "envs",
     "evaluate",
     "filters",
     "gym",
     "load",
     "make",
+    "models",
     "policies",
     "rl",
+    "soft_barrier",
     "svf",
     "verify",
 ]

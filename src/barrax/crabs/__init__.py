@@ -1,7 +1,29 @@
-"""CRABS (Wang et al., 2022): the certificate form, the shipped initial safe controllers and certificate pretraining."""
+"""CRABS (Wang et al., 2022): certificate form, initial safe controllers, pretraining, MALA, adversarial training,
+safe exploration and the co-training loop."""
 
+from . import adversarial, certify, explore, mala
 from .certificate import Barrier
-from .controllers import PendulumPD, safe_controller
+from .certify import BarrierConfig, train_barrier
+from .controllers import CartPoleLQR, PendulumPD, safe_controller
 from .pretrain import PretrainConfig, fit, viable_labels
+from .train import CrabsConfig, CrabsResult, preset, train
 
-__all__ = ["Barrier", "PendulumPD", "PretrainConfig", "fit", "safe_controller", "viable_labels"]
+__all__ = [
+    "Barrier",
+    "BarrierConfig",
+    "CartPoleLQR",
+    "CrabsConfig",
+    "CrabsResult",
+    "PendulumPD",
+    "PretrainConfig",
+    "adversarial",
+    "certify",
+    "explore",
+    "fit",
+    "mala",
+    "preset",
+    "safe_controller",
+    "train",
+    "train_barrier",
+    "viable_labels",
+]

@@ -133,8 +133,8 @@ def train_barrier(
             params, static, opt_state, h_ref, model, policy, chains, k, low, high, cfg, mcfg, cfg.chunk
         )
         counts = np.asarray(counts)
-        if not np.all(np.isfinite(np.asarray(jax.tree.leaves(eqx.filter(params, eqx.is_inexact_array))[0]))):
-            raise BarraxError("certificate training diverged (NaN weights)")
+        if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params)):
+            raise BarraxError(f"certificate training diverged (NaN weights) within iterations {it}-{it + cfg.chunk}")
         for c in counts:
             it += 1
             counts_all.append(int(c))

@@ -78,8 +78,9 @@ class CrabsConfig:
     """Steps of the label fit that starts the initial certificate."""
     mala: mala.MalaConfig = field(default_factory=mala.MalaConfig)
     """The adversarial chains (their `steps` is unused: the loops set it)."""
-    sac: sac.SACConfig = field(default_factory=sac.SACConfig)
-    """The modified SAC (its loop fields are unused: CRABS drives the updates)."""
+    sac: sac.SACConfig = field(default_factory=lambda: sac.SACConfig(init_alpha=0.05))
+    """The modified SAC (its loop fields are unused: CRABS drives the updates). The temperature starts at 0.05, not 1:
+    the tasks' rewards are O(0.1) per step, and at alpha = 1 the entropy bonus pulls the cloned actor away at once."""
     sac_updates: int = 2000
     """SAC updates per epoch."""
     q_warmup: int = 10_001
@@ -137,7 +138,7 @@ def preset(name: str) -> CrabsConfig:
             pretrain_iters=6000,
             label_steps=1500,
             mala=mala.MalaConfig(chains=1000),
-            sac=dataclasses.replace(sac.SACConfig(), critic_hidden=(128, 128)),
+            sac=sac.SACConfig(init_alpha=0.05, critic_hidden=(128, 128)),
             sac_updates=1000,
             eval_episodes=4,
             buffer_size=200_000,
@@ -211,16 +212,17 @@ def _shielded_mean(key, params, s):
 
 
 @eqx.filter_jit
-def _clone(actor, controller, states, key, steps: int, lr: float = 1e-3):
-    """Fit the actor's mean to the controller on `states` (MSE in [-1, 1] action units); log-std left free."""
+def _clone(actor, controller, states, key, steps: int, log_std: float = -1.5, lr: float = 1e-3):
+    """Fit the actor's mean to the controller on `states` (MSE in [-1, 1] action units) and its pre-tanh log-std to
+    `log_std`, so that the first noisy actions stay near the safe controller's."""
     opt = optax.adam(lr)
     params, static = eqx.partition(actor, eqx.is_inexact_array)
     target = jax.vmap(lambda s: actor.normalize(controller(s)))(states)
 
     def loss(p, idx):
         a = eqx.combine(p, static)
-        pred = jax.vmap(lambda s: jnp.tanh(a.gaussian(s)[0]))(states[idx])
-        return jnp.mean((pred - target[idx]) ** 2)
+        mean, ls = jax.vmap(a.gaussian)(states[idx])
+        return jnp.mean((jnp.tanh(mean) - target[idx]) ** 2) + 0.01 * jnp.mean((ls - log_std) ** 2)
 
     def step(carry, k):
         p, o = carry
@@ -407,6 +409,10 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         sac_state, adv_opt, chains, sstats = _sac_phase(
             sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.sac_updates
         )
+        finite = lambda tree: all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_inexact_array)))
+        for name, part in (("actor", sac_state.actor), ("critics", sac_state.critics), ("model", model), ("chains", chains.s)):
+            if not finite(part):
+                raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
         res = train_barrier(h, h, model, sac_state.actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
         chains = res.chains
         if res.success:
