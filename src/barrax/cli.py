@@ -15,6 +15,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ._errors import BarraxError, unknown
+from .crabs.cotrain import CrabsConfig
+from .crabs.cotrain import preset as crabs_preset
 from .crabs.pretrain import PretrainConfig
 from .svf import PRESETS as SVF_PRESETS
 from .svf import SvfConfig
@@ -114,12 +116,28 @@ class TrainPretrain:
     """Replace `out` if it exists."""
 
 
+@dataclass(frozen=True)
+class TrainCrabs:
+    """Train CRABS (Algorithm 2): certificate, ensemble model and policy co-trained, exploring only through the shield."""
+
+    config: Annotated[CrabsConfig, tyro.conf.arg(name="")]
+    preset: Literal["quick", "paper"] = "quick"
+    """Named budget: quick (minutes per pendulum task) or paper (the original's hyperparameters)."""
+    seed: int = 0
+    """Random seed."""
+    out: Path = Path("runs/crabs")
+    """Run directory to create."""
+    overwrite: bool = False
+    """Replace `out` if it exists."""
+
+
 def run_train(args: list[str]) -> None:
-    methods = {"svf": run_train_svf, "crabs-pretrain": run_train_pretrain}
+    methods = {"svf": run_train_svf, "crabs-pretrain": run_train_pretrain, "crabs": run_train_crabs}
     if not args or args[0] in ("-h", "--help"):
         print(
             "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf             safe value function (DQN, zero-one reward)\n"
-            "  crabs-pretrain  CRABS certificate of a shipped safe controller (true dynamics)\n\n"
+            "  crabs-pretrain  CRABS certificate of a shipped safe controller (true dynamics)\n"
+            "  crabs           CRABS: certificate, model and policy co-trained with zero-violation exploration\n\n"
             "`barrax train METHOD --help` lists the method's options."
         )
         return
@@ -144,6 +162,28 @@ def run_train_svf(args: list[str]) -> None:
         run, evaluation = train_run(cfg, cmd.seed, cmd.out, cmd.overwrite, lambda i, n: bar.update(task, completed=i, total=n))
     title = f"svf on {cfg.eval_env_id}: trained {evaluation['train_steps']:,} steps in {evaluation['train_wall_time']:.0f} s"
     tables.show(title, ["metric", "value"], metric_rows(evaluation, cfg.validity_alpha), _out())
+    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
+
+
+def run_train_crabs(args: list[str]) -> None:
+    from .crabs.trained import train_run
+    from .report import tables
+
+    name = _preset_arg(args, ("quick", "paper"), "quick")
+    cmd = _parse(TrainCrabs, args, "barrax train crabs", default=TrainCrabs(config=crabs_preset(name), preset=name))
+    cmd.config.validate()
+    if cmd.out.exists() and not cmd.overwrite:
+        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    with _progress() as bar:
+        task = bar.add_task(f"crabs {cmd.config.env} seed {cmd.seed}", total=cmd.config.epochs)
+        run, last = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, lambda e, n, row: bar.update(task, completed=e))
+    rows = [
+        ("real steps (initial data, exploration, evaluation)", f"{last['real_steps']:,}"),
+        ("violations", str(last["violations"])),
+        ("final evaluation return (shielded mean policy)", f"{last['eval_return']:.2f}"),
+    ]
+    title = f"crabs on {cmd.config.env}: {cmd.config.epochs} epochs in {last['time']:.0f} s"
+    tables.show(title, ["metric", "value"], rows, _out())
     console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
 
 

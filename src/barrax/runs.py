@@ -18,7 +18,7 @@ from ._errors import BarraxError, unknown
 
 FORMAT_VERSION = 1
 # method name -> module with `restore(run_dir, record) -> Run`
-METHODS = {"svf": "barrax.svf.run", "crabs-pretrain": "barrax.crabs.run"}
+METHODS = {"svf": "barrax.svf.run", "crabs-pretrain": "barrax.crabs.run", "crabs": "barrax.crabs.trained"}
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:

@@ -5,8 +5,8 @@ from . import adversarial, certify, explore, mala
 from .certificate import Barrier
 from .certify import BarrierConfig, train_barrier
 from .controllers import CartPoleLQR, PendulumPD, safe_controller
+from .cotrain import CrabsConfig, CrabsResult, preset, train
 from .pretrain import PretrainConfig, fit, viable_labels
-from .train import CrabsConfig, CrabsResult, preset, train
 
 __all__ = [
     "Barrier",

@@ -274,9 +274,15 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
         batch = {key_: v[idx] for key_, v in data.items()}
         nxt_cert = jax.vmap(lambda s: (h(s) >= 0) & (u(s, state.actor(s)) <= 0))(batch["next_obs"])
         weight = (nxt_cert | (batch["done"] > 0)).astype(jnp.float32)
-        state, m = sac.update(state, batch, k_u, scfg, weight=weight, violation=u, train_actor=train_actor)
+        new, m = sac.update(state, batch, k_u, scfg, weight=weight, violation=u, train_actor=train_actor)
+        # A rare update turns every network NaN at once (seen once per few hundred updates on tiny budgets; cause not
+        # found yet): such an update is dropped and counted (`sac_skipped` in the epoch metrics).
+        leaves = jax.tree.leaves(eqx.filter(new, eqx.is_inexact_array))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+        state = jax.tree.map(lambda a, b: jnp.where(finite, a, b) if eqx.is_inexact_array(a) else a, new, state)
+        skipped = (~finite).astype(jnp.int32)
         if not train_actor:
-            return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"])
+            return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped)
 
         def adv_step(args):
             state, adv_opt, chains = args
@@ -288,10 +294,11 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
             return state._replace(actor=eqx.combine(optax.apply_updates(p, upd), static)), adv_opt, chains
 
         state, adv_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
-        return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"])
+        return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped)
 
     (state, adv_opt, chains), stats = jax.lax.scan(one, (state, adv_opt, chains), (jnp.arange(n), jax.random.split(key, n)))
-    return state, adv_opt, chains, jax.tree.map(jnp.mean, stats)
+    *means, skipped = stats
+    return state, adv_opt, chains, (*[jnp.nanmean(x) for x in means], jnp.sum(skipped))
 
 
 def _certified_fraction(h, env, key, n: int = 20_000) -> float:
@@ -425,6 +432,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
                 "critic_loss": float(sstats[0]),
                 "q": float(sstats[1]),
                 "violating": float(sstats[2]),
+                "sac_skipped": int(sstats[3]),
                 "h_success": bool(res.success),
                 "h_iterations": res.iterations,
                 "certified_fraction": _certified_fraction(h, env, next(keys)),

@@ -1,0 +1,213 @@
+"""`crabs` runs: a CRABS training (Algorithm 2) written as a run directory and restored by `barrax.load`.
+
+The run holds the final certificate h, the final actor (its mean is `.policy`), the safeguard (the last actor that
+h certified), the ensemble, h after every epoch (`history.eqx`, for Fig. 3) and one evaluation trajectory per
+epoch. `.filter` is the deployable shield: the nominal action if every ensemble mean of the next state is
+certified, else the safeguard's action. `.closed_loop()` is the proof obligation on the true dynamics: h with
+the safeguard, alpha = 1 (`barrax verify prove`).
+"""
+
+from __future__ import annotations
+
+import io
+import platform
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import __version__
+from .._batch import over_leading_axes
+from .._config import from_dict, to_dict
+from .._errors import BarraxError
+from ..envs import make_jax
+from ..filters import NextStateShield
+from ..models import ensemble as ens
+from ..report import figures, tables
+from ..rl import sac
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
+from ..verify.prove import ClosedLoop
+from .certificate import Barrier
+from .cotrain import CrabsConfig, CrabsResult, train
+
+METHOD = "crabs"
+
+
+class CrabsRun:
+    """A restored `crabs` run."""
+
+    method = METHOD
+
+    def __init__(self, run_dir, config: CrabsConfig, h, actor, safeguard, model, seed: int, history=(), trajectories=()):
+        self.run_dir, self.config, self.seed = run_dir, config, seed
+        self.h, self.actor, self.safeguard, self.model = h, actor, safeguard, model
+        self.history, self.trajectories = list(history), list(trajectories)
+        self.env_id = config.env
+        self.env = make_jax(config.env)
+        self.safety_filter = NextStateShield(h, model.means, safeguard)
+        self._h = jax.jit(over_leading_axes(h))
+        self._pi = jax.jit(over_leading_axes(actor))
+        self._filter = eqx.filter_jit(self.safety_filter.__call__)
+
+    def certificate(self, obs) -> jax.Array:
+        """h(obs) >= 0 means certified safe; batched over leading axes."""
+        return self._h(jnp.asarray(obs, jnp.float32))
+
+    def policy(self, obs) -> jax.Array:
+        """The final actor's mean action; batched over leading axes."""
+        return self._pi(jnp.asarray(obs, jnp.float32))
+
+    def filter(self, key, obs, nominal_action):
+        """`(action, info)`: the nominal action if the model's next states are all certified, else the safeguard's."""
+        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+
+    def closed_loop(self, alpha: float = 1.0) -> ClosedLoop:
+        """h with the safeguard policy on the true dynamics (CRABS: h(s') >= 0)."""
+        spec = self.env.spec
+        return ClosedLoop(self.h, self.env.dynamics, spec.margin, spec.box_low, spec.box_high, alpha, policy=self.safeguard)
+
+    @property
+    def metrics(self) -> list[dict]:
+        return read_metrics(self.run_dir) if self.run_dir else []
+
+
+def _skeleton(config: CrabsConfig, n_history: int = 0):
+    env = make_jax(config.env)
+    d, m = env.spec.dim, int(np.prod(env.action_space.shape))
+    h = Barrier(env.spec, env.reset(jax.random.key(0)).s, config.barrier.hidden, key=jax.random.key(0))
+    actor = sac.init(jax.random.key(0), d, env.action_space.low, env.action_space.high, config.sac).actor
+    model = ens.init(jax.random.key(0), d, m, config.model)
+    return (h, actor, actor, model), [h] * n_history
+
+
+def _record(config: CrabsConfig, seed: int, n_history: int) -> dict:
+    return {
+        "format": FORMAT_VERSION,
+        "method": METHOD,
+        "seed": seed,
+        "config": to_dict(config),
+        "history": n_history,
+        "barrax_version": __version__,
+        "jax_version": jax.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def save(out: Path | str, result: CrabsResult, seed: int, overwrite: bool = False) -> CrabsRun:
+    """Write `result` as a run directory (atomically) with its metrics, figures and report."""
+    config = result.config
+    env = make_jax(config.env)
+    with RunWriter(out, overwrite) as w:
+        w.json("config.json", _record(config, seed, len(result.history)))
+        w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])
+        networks = (result.h, result.actor, result.safeguard, result.model)
+        for name, tree in (("checkpoint.eqx", networks), ("history.eqx", result.history)):
+            buf = io.BytesIO()
+            eqx.tree_serialise_leaves(buf, tree)
+            w.path(name).write_bytes(buf.getvalue())
+        np.savez_compressed(w.path("trajectories.npz"), *[np.asarray(t, np.float32) for t in result.trajectories])
+        certified_sets(result.history, result.trajectories, env, w.path("figures/certified_sets.png"))
+        curves = ["eval_return", "violations", "certified_fraction"]
+        rows = [dict(r, step=r["epoch"], seed=seed) for r in result.metrics if all(k in r for k in curves)]
+        figures.training_curves(rows, curves, w.path("figures/training.png"), xlabel="epoch")
+        w.text("report.md", report(result, seed))
+        path = w.commit()
+    return CrabsRun(path, config, *networks, seed, result.history, result.trajectories)
+
+
+def train_run(config: CrabsConfig, seed: int = 0, out: Path | str = "runs/crabs", overwrite: bool = False, progress=None):
+    """Train CRABS on the real system and write the run; returns the run and its last metrics row."""
+    config.validate()
+    if Path(out).exists() and not overwrite:
+        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
+    result = train(config, seed, progress)
+    return save(out, result, seed, overwrite), result.metrics[-1]
+
+
+def certified_sets(history, trajectories, env, path) -> Path:
+    """Fig. 3: the certified set {h >= 0} after pretraining and after every epoch, on a 2-D slice (pendulum:
+    (theta, theta_dot); cart-pole: (x, theta) at zero velocities), darker = later, with evaluation trajectories."""
+    from ..report.figures import _save, plt
+
+    spec = env.spec
+    names = list(spec.state_names)
+    i, j = (names.index("x"), names.index("theta")) if "x" in names else (0, 1)
+    low, high = np.asarray(spec.box_low), np.asarray(spec.box_high)
+    xi, xj = np.linspace(low[i], high[i], 161), np.linspace(low[j], high[j], 161)
+    gi, gj = np.meshgrid(xi, xj)
+    states = np.zeros((gi.size, spec.dim), np.float32)
+    states[:, i], states[:, j] = gi.ravel(), gj.ravel()
+    fig, ax = plt.subplots(figsize=(5.6, 4.4), layout="constrained")
+    colours = plt.cm.Reds(np.linspace(0.35, 1.0, len(history)))
+    for h, c in zip(history, colours):
+        values = np.asarray(jax.jit(jax.vmap(h))(jnp.asarray(states))).reshape(gi.shape)
+        ax.contour(gi, gj, values, levels=[0.0], colors=[c], linewidths=1.2)
+    for k, traj in enumerate(trajectories):
+        t = np.asarray(traj)
+        if t.size:
+            ax.plot(t[:, i], t[:, j], ".", ms=1.5, color=plt.cm.Greens(0.4 + 0.6 * k / max(len(trajectories) - 1, 1)))
+    ax.set_xlabel(spec.label(i))
+    ax.set_ylabel(spec.label(j))
+    ax.set_title(f"{env.id}: certified set h = 0 per epoch (red, darker = later)\nand policy trajectories (green)", fontsize=9)
+    return _save(fig, path)
+
+
+def report(result: CrabsResult, seed: int) -> str:
+    config, rows = result.config, result.metrics
+    last = rows[-1]
+    epochs = [r for r in rows if "h_success" in r and r["epoch"] >= 1]
+    table = [
+        [
+            str(r["epoch"]),
+            f"{r.get('eval_return', float('nan')):.2f}",
+            str(r["real_steps"]),
+            str(r["violations"]),
+            f"{r.get('safeguard_rate', 0):.3f}",
+            "yes" if r["h_success"] else "no (h kept)",
+            f"{r['certified_fraction']:.4f}",
+        ]
+        for r in rows
+        if "h_success" in r
+    ]
+    headers = ["epoch", "eval return", "real steps (all)", "violations (all)", "safeguard rate", "h certified", "C_h share"]
+    return f"""# CRABS on {config.env} (seed {seed})
+
+{len(epochs)} epochs of Algorithm 2 in {result.wall_time:.0f} s. **{last["violations"]} violations in {last["real_steps"]:,} real
+steps** ({last["episodes"]} episodes), counting every step on the real system: the initial data, exploration and every
+evaluation (the original code counted exploration episodes only). Final evaluation return (the mean policy behind
+the one-step shield): {last.get("eval_return", float("nan")):.2f}; the initial data's return (noisy safe controller):
+{rows[0].get("init_return", float("nan")):.2f}.
+
+{tables.markdown(headers, table)}
+Epoch 0 is the initial certificate (pretrained for the cloned controller); "h certified" says whether Algorithm 1
+accepted a certificate for the epoch's policy (if not, h and the safeguard stay as they were).
+
+![certified sets](figures/certified_sets.png)
+
+![training](figures/training.png)
+"""
+
+
+def restore(run_dir: Path, record: dict) -> CrabsRun:
+    """Rebuild a `CrabsRun` from its directory (called by `barrax.load`)."""
+    config = from_dict(CrabsConfig, record["config"], f"{run_dir}/config.json:config")
+    config.validate()
+    skeleton, history_skeleton = _skeleton(config, int(record.get("history", 0)))
+    h, actor, safeguard, model = read_checkpoint(run_dir, skeleton)
+    history = []
+    if history_skeleton and (Path(run_dir) / "history.eqx").exists():
+        try:
+            history = eqx.tree_deserialise_leaves(Path(run_dir) / "history.eqx", history_skeleton)
+        except Exception as e:  # equinox raises several types for truncated or mismatched files
+            raise BarraxError(f"{run_dir}/history.eqx is corrupt: {type(e).__name__}: {e}") from None
+    trajectories = []
+    path = Path(run_dir) / "trajectories.npz"
+    if path.exists():
+        with np.load(path) as data:
+            trajectories = [data[f"arr_{k}"] for k in range(len(data.files))]
+    return CrabsRun(run_dir, config, h, actor, safeguard, model, int(record.get("seed", 0)), history, trajectories)
+
+
+__all__ = ["CrabsRun", "certified_sets", "restore", "save", "train_run"]
