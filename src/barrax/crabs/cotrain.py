@@ -258,6 +258,14 @@ class _ModelSystem:
         return self._env.reset(key)
 
 
+def _keep_finite(new, old):
+    """`(new, 0)` if every float array of `new` is finite, else `(old, 1)`: a dropped update, counted."""
+    leaves = jax.tree.leaves(eqx.filter(new, eqx.is_inexact_array))
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    kept = jax.tree.map(lambda a, b: jnp.where(finite, a, b) if eqx.is_inexact_array(a) else a, new, old)
+    return kept, (~finite).astype(jnp.int32)
+
+
 @eqx.filter_jit
 def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConfig, low, high, n: int, train_actor: bool = True):
     """`n` modified-SAC updates, with a MALA step + adversarial policy step every `adv_every` updates (with
@@ -276,11 +284,8 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
         weight = (nxt_cert | (batch["done"] > 0)).astype(jnp.float32)
         new, m = sac.update(state, batch, k_u, scfg, weight=weight, violation=u, train_actor=train_actor)
         # A rare update turns every network NaN at once (seen once per few hundred updates on tiny budgets; cause not
-        # found yet): such an update is dropped and counted (`sac_skipped` in the epoch metrics).
-        leaves = jax.tree.leaves(eqx.filter(new, eqx.is_inexact_array))
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-        state = jax.tree.map(lambda a, b: jnp.where(finite, a, b) if eqx.is_inexact_array(a) else a, new, state)
-        skipped = (~finite).astype(jnp.int32)
+        # found yet): such an update (SAC or adversarial) is dropped and counted (`sac_skipped` in the epoch metrics).
+        state, skipped = _keep_finite(new, state)
         if not train_actor:
             return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped)
 
@@ -293,8 +298,10 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
             upd, adv_opt = adv.update(g, adv_opt, p)
             return state._replace(actor=eqx.combine(optax.apply_updates(p, upd), static)), adv_opt, chains
 
-        state, adv_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
-        return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped)
+        a_state, a_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
+        # the chains' log densities may be -inf (chains outside C_h's support): only the networks are checked
+        (state, adv_opt), skipped_adv = _keep_finite((a_state, a_opt), (state, adv_opt))
+        return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped + skipped_adv)
 
     (state, adv_opt, chains), stats = jax.lax.scan(one, (state, adv_opt, chains), (jnp.arange(n), jax.random.split(key, n)))
     *means, skipped = stats
