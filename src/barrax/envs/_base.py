@@ -124,3 +124,15 @@ class SafeEnv(abc.ABC):
             "unsafe set": self.spec.unsafe_set,
             "reward": self.description,
         }
+
+
+class EulerMaruyamaStep:
+    """Mixin for stochastic systems with a drift integrated by `dynamics`, a `diffusion(s)` matrix G (d, m) and a
+    step length `dt`: `step` adds one Euler-Maruyama increment sqrt(dt) * G(s) @ xi, xi ~ N(0, I_m), to the
+    deterministic step. Put it before `SafeEnv` in the bases."""
+
+    def step(self, key, state, action):
+        g = self.diffusion(state.s)
+        xi = jax.random.normal(key, (g.shape[1],), jnp.float32)
+        s_next = self.dynamics(state.s, action) + jnp.sqrt(jnp.float32(self.dt)) * (g @ xi)
+        return self._finish_step(state, action, s_next)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from ._base import SafeEnv
+from ._base import EulerMaruyamaStep, SafeEnv
 from ._margin import _SLOPE
 
 STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "q0", "q1", "q2", "q3", "wx", "wy", "wz")
@@ -76,7 +76,7 @@ def normalize_quaternion(s):
 
 
 @dataclass(frozen=True)
-class RigidBodyEnv(SafeEnv):
+class RigidBodyEnv(EulerMaruyamaStep, SafeEnv):
     """A `SafeEnv` on the 13-D rigid body: Euler steps of the drift, unit quaternions, additive noise on r and v.
 
     Subclasses give the body-frame wrench of an action (`wrench`) and the reward. Actions are clipped to the action
@@ -115,13 +115,6 @@ class RigidBodyEnv(SafeEnv):
         h = self.dt / self.substeps
         s = jax.lax.fori_loop(0, self.substeps, lambda _, x: x + h * self.drift(x, a), jnp.asarray(s, jnp.float32))
         return normalize_quaternion(s)
-
-    def step(self, key, state, action):
-        """`SafeEnv.step` with the Euler-Maruyama noise sqrt(dt) * G @ xi added to the deterministic step."""
-        g = self.diffusion(state.s)
-        xi = jax.random.normal(key, (g.shape[1],), jnp.float32)
-        s_next = self.dynamics(state.s, action) + jnp.float32(math.sqrt(self.dt)) * (g @ xi)
-        return self._finish_step(state, action, s_next)
 
     def summary(self) -> dict[str, str]:
         row = super().summary()

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from ._base import SafeEnv, SafetySpec
+from ._base import EulerMaruyamaStep, SafeEnv, SafetySpec
 from ._margin import box_obstacle_margin
 from ._spaces import Box
 
@@ -62,7 +62,7 @@ BOX_HIGH = (2.0, 2.0, 3.0, 3.0)
 
 
 @dataclass(frozen=True)
-class CartPoleSde(SafeEnv):
+class CartPoleSde(EulerMaruyamaStep, SafeEnv):
     """The soft-barrier code's cart-pole with additive noise on x and theta (see the module docstring).
 
     State and observation: (x, theta, x_dot, theta_dot). Action: u in [-10, 10] (clipped). One env step of dt = 0.1 s
@@ -98,13 +98,6 @@ class CartPoleSde(SafeEnv):
     def reward(self, s, a, s_next):
         p = s[:2]
         return -jnp.linalg.norm(p) + REWARD_WEIGHT * jnp.linalg.norm(p - jnp.asarray(REWARD_POINT, jnp.float32))
-
-    def step(self, key, state, action):
-        """`SafeEnv.step` with the Euler-Maruyama noise sqrt(dt) * G(s) @ xi added to the deterministic step."""
-        g = self.diffusion(state.s)
-        xi = jax.random.normal(key, (g.shape[1],), jnp.float32)
-        s_next = self.dynamics(state.s, action) + jnp.float32(math.sqrt(self.dt)) * (g @ xi)
-        return self._finish_step(state, action, s_next)
 
     def summary(self) -> dict[str, str]:
         row = super().summary()

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from ._base import SafeEnv, SafetySpec
+from ._base import EulerMaruyamaStep, SafeEnv, SafetySpec
 from ._margin import box_obstacle_margin, in_box
 from ._spaces import Box
 
@@ -43,7 +43,7 @@ BOX = 3.0  # code: barrier training samples the state space as U(-3, 3)^2
 
 
 @dataclass(frozen=True)
-class Sde2d(SafeEnv):
+class Sde2d(EulerMaruyamaStep, SafeEnv):
     """The paper's 2-D SDE `ds1 = 0.8 s2 dt`, `ds2 = (a - 0.3 s1^3) dt + 0.2 dW` (see the module docstring).
 
     State and observation: (s1, s2). Action: a in [-5, 5] (clipped; our bound, the paper and code have none).
@@ -77,13 +77,6 @@ class Sde2d(SafeEnv):
 
     def reward(self, s, a, s_next):
         return -jnp.linalg.norm(s) + REWARD_WEIGHT * jnp.linalg.norm(s - jnp.asarray(REWARD_POINT, jnp.float32))
-
-    def step(self, key, state, action):
-        """`SafeEnv.step` with the Euler-Maruyama noise sqrt(dt) * G(s) @ xi added to the deterministic step."""
-        g = self.diffusion(state.s)
-        xi = jax.random.normal(key, (g.shape[1],), jnp.float32)
-        s_next = self.dynamics(state.s, action) + jnp.float32(math.sqrt(self.dt)) * (g @ xi)
-        return self._finish_step(state, action, s_next)
 
     def summary(self) -> dict[str, str]:
         row = super().summary()
