@@ -40,7 +40,7 @@ def test_envs_table_lists_every_system():
         (["train", "svf", "--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick"),
         (["train", "svf", "--dqn.total-stepz", "5"], "--dqn.total-stepz"),
         (["train", "svf", "--dqn.total-steps", "many"], "many"),
-        (["train", "magic"], "unknown method 'magic'; allowed: crabs-pretrain, svf"),
+        (["train", "magic"], "unknown method 'magic'; allowed: crabs, crabs-pretrain, svf"),
         (["eval", "/nonexistent/run"], "run directory '/nonexistent/run' does not exist"),
         (["experiment", "nope"], "unknown experiment 'nope'; allowed: svf-cartpole-ablation"),
         (["experiment", "svf-cartpole-ablation", "--preset", "huge"], "unknown preset 'huge'"),
