@@ -36,7 +36,28 @@ from .pretrain import PretrainConfig, fit
 METHOD = "crabs-pretrain"
 
 
-class PretrainRun:
+class ShieldedRun:
+    """What both CRABS run types serve: jitted, batched `certificate` and `policy`, and the one-step `filter`."""
+
+    def _serve(self, h, policy, safety_filter) -> None:
+        self._h = jax.jit(over_leading_axes(h))
+        self._pi = jax.jit(over_leading_axes(policy))
+        self._filter = eqx.filter_jit(safety_filter.__call__)
+
+    def certificate(self, obs) -> jax.Array:
+        """h(obs) >= 0 means certified safe; batched over leading axes."""
+        return self._h(jnp.asarray(obs, jnp.float32))
+
+    def policy(self, obs) -> jax.Array:
+        """The run's policy (its action); batched over leading axes."""
+        return self._pi(jnp.asarray(obs, jnp.float32))
+
+    def filter(self, key, obs, nominal_action):
+        """`(action, info)`: the nominal action if every predicted next state is certified, else the fallback's."""
+        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+
+
+class PretrainRun(ShieldedRun):
     """A restored `crabs-pretrain` run."""
 
     method = METHOD
@@ -48,21 +69,7 @@ class PretrainRun:
         self.env = make_jax(config.env)
         self.controller = safe_controller(config.env)
         self.safety_filter = NextStateShield(barrier, lambda s, a: self.env.dynamics(s, a)[None], self.controller)
-        self._h = jax.jit(over_leading_axes(barrier))
-        self._pi = jax.jit(over_leading_axes(self.controller))
-        self._filter = eqx.filter_jit(self.safety_filter.__call__)
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes."""
-        return self._h(jnp.asarray(obs, jnp.float32))
-
-    def policy(self, obs) -> jax.Array:
-        """The certified safe controller's action; batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action if h(f(obs, action)) >= 0 under the true dynamics, else the controller's."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+        self._serve(barrier, self.controller, self.safety_filter)
 
     def closed_loop(self, alpha: float = 1.0) -> ClosedLoop:
         """The proof obligation: h with the controller on the true dynamics (alpha = 1: h(s') >= 0)."""

@@ -19,7 +19,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
@@ -31,11 +30,12 @@ from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
 from .cotrain import CrabsConfig, CrabsResult, train
+from .run import ShieldedRun
 
 METHOD = "crabs"
 
 
-class CrabsRun:
+class CrabsRun(ShieldedRun):
     """A restored `crabs` run."""
 
     method = METHOD
@@ -47,21 +47,7 @@ class CrabsRun:
         self.env_id = config.env
         self.env = make_jax(config.env)
         self.safety_filter = NextStateShield(h, model.means, safeguard)
-        self._h = jax.jit(over_leading_axes(h))
-        self._pi = jax.jit(over_leading_axes(actor))
-        self._filter = eqx.filter_jit(self.safety_filter.__call__)
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes."""
-        return self._h(jnp.asarray(obs, jnp.float32))
-
-    def policy(self, obs) -> jax.Array:
-        """The final actor's mean action; batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action if the model's next states are all certified, else the safeguard's."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+        self._serve(h, actor, self.safety_filter)
 
     def closed_loop(self, alpha: float = 1.0) -> ClosedLoop:
         """h with the safeguard policy on the true dynamics (CRABS: h(s') >= 0)."""

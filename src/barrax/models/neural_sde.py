@@ -58,6 +58,7 @@ import optax
 
 from .._errors import BarraxError
 from ..nn import ACTIVATIONS, MLP
+from ._data import transitions
 
 
 @dataclass(frozen=True)
@@ -310,15 +311,8 @@ def fit(
             f"the model was built with (dt, substeps, diffusion_floor, residual_normalised)={built}, "
             f"but cfg has {(cfg.dt, cfg.substeps, cfg.diffusion_floor, cfg.residual_normalised)}"
         )
-    capacity = _check_data(model, data)
-    try:
-        n = int(size)
-    except (jax.errors.ConcretizationTypeError, jax.errors.TracerIntegerConversionError):
-        n = None  # traced (fit inside an outer jit): checked at run time by `_fit`
-    if n is not None and not 1 <= n <= capacity:
-        raise BarraxError(f"size must be in [1, {capacity}] (the data's capacity), got {n}")
-    data = {k: data[k] for k in ("obs", "action", "next_obs")}
-    return _fit(model, opt_state, data, jnp.asarray(size, jnp.int32), key, cfg)
+    data, size = transitions(data, size, model.obs_dim, model.act_dim)
+    return _fit(model, opt_state, data, size, key, cfg)
 
 
 @eqx.filter_jit
@@ -379,21 +373,6 @@ def _fit_normalizer(s, a, s_next, size, dt) -> SDENormalizer:
     in_mean, in_std = stats(jnp.concatenate([s, a], axis=-1))
     out_mean, out_std = stats((s_next - s) / dt)
     return SDENormalizer(in_mean, in_std, out_mean, out_std)
-
-
-def _check_data(model: NeuralSDE, data: dict[str, jax.Array]) -> int:
-    missing = [k for k in ("obs", "action", "next_obs") if k not in data]
-    if missing:
-        raise BarraxError(f"data is missing {', '.join(missing)}; it needs obs, action and next_obs")
-    capacity = jnp.shape(data["obs"])[0] if jnp.ndim(data["obs"]) else 0
-    d, m = model.obs_dim, model.act_dim
-    expected = {"obs": [(capacity, d)], "next_obs": [(capacity, d)], "action": [(capacity, m)] + [(capacity,)] * (m == 1)}
-    for name, shapes in expected.items():
-        shape = tuple(jnp.shape(data[name]))
-        if shape not in shapes:
-            allowed = " or ".join(map(str, shapes))
-            raise BarraxError(f"data[{name!r}] has shape {shape}; expected {allowed} (obs_dim={d}, act_dim={m})")
-    return capacity
 
 
 def _check_sa(model: NeuralSDE, s, a):
