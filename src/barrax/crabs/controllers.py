@@ -51,6 +51,19 @@ _CONTROLLERS = {
 }
 
 
+# Gaussian action noise (a fraction of the action half-range) under which the controller stays safe, measured on the
+# JAX systems over 100 episodes each (tests/crabs/test_controllers.py): 0.3 for the pendulum tasks and Swing; Move's
+# |theta| <= 0.2 is tight, 0.3 fails 88 and 0.2 fails 2 of 100 episodes, 0.1 none.
+SAFE_NOISE = {"cartpole-move": 0.1, "cartpole-move-mujoco": 0.1}
+DEFAULT_SAFE_NOISE = 0.3
+
+
+def safe_noise(env_id: str) -> float:
+    """The initial-data action noise of `env_id`'s controller (see `SAFE_NOISE`)."""
+    safe_controller(env_id)
+    return SAFE_NOISE.get(env_id, DEFAULT_SAFE_NOISE)
+
+
 def safe_controller(env_id: str) -> eqx.Module:
     """The shipped initial safe policy `pi(s) -> action` for `env_id`."""
     if env_id not in _CONTROLLERS:

@@ -32,17 +32,25 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._errors import BarraxError
-from ..envs import make_jax
+from .._errors import BarraxError, unknown
+from ..envs import make, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
 from . import adversarial, explore, mala
-from .certificate import Barrier
+from .certificate import Barrier, handcrafted
 from .certify import BarrierConfig, train_barrier
-from .controllers import safe_controller
+from .controllers import safe_controller, safe_noise
 from .pretrain import PretrainConfig, fit
 
 # ------------------------------------------------------------------------------------------------ config
+
+VARIANTS = ("crabs", "handcrafted", "sac")
+BLACK_BOX = "-mujoco"
+
+
+def twin(env_id: str) -> str:
+    """The JAX system whose safety spec a black-box task uses (`cartpole-move-mujoco` -> `cartpole-move`)."""
+    return env_id.removesuffix(BLACK_BOX)
 
 
 @dataclass(frozen=True)
@@ -50,13 +58,20 @@ class CrabsConfig:
     """CRABS on one task (defaults: the original code's `_task_train_policy`, i.e. the `paper` preset)."""
 
     env: str = "pendulum-upright"
-    """Task with a shipped safe controller: pendulum-upright, pendulum-tilt, cartpole-move, cartpole-swing."""
+    """Task with a shipped safe controller: pendulum-upright, pendulum-tilt, cartpole-move, cartpole-swing, or
+    cartpole-move-mujoco / cartpole-swing-mujoco (the real MuJoCo system as a black box: only its transitions are
+    used; the JAX twin gives the task's safety set, box and start state)."""
+    variant: str = "crabs"
+    """`crabs`; `handcrafted` (the paper's ablation: h fixed to 1 - log 2 - B_safe, never trained, i.e. Algorithm 2
+    without line 5, the current policy as safeguard); `sac` (the baseline: the same start and SAC updates, no shield,
+    no certificate, the -30 penalty of the task on a violation)."""
     epochs: int = 101
     """Epochs of Algorithm 2."""
     init_episodes: int = 50
     """Episodes of the noisy safe controller that make the initial data (10k steps for the pendulum)."""
-    init_noise: float = 0.3
-    """Gaussian action noise of the initial data, as a fraction of the action half-range."""
+    init_noise: float | None = None
+    """Gaussian action noise of the initial data, as a fraction of the action half-range (None: the task's
+    `controllers.safe_noise`, 0.3, or 0.1 on Move, whose tight angle limit 0.3 violates)."""
     bc_steps: int = 2000
     """Behaviour-cloning steps of the actor's mean onto the safe controller."""
     model: ens.EnsembleConfig = field(default_factory=ens.EnsembleConfig)
@@ -103,15 +118,18 @@ class CrabsConfig:
     """Replay capacity (transitions)."""
 
     def validate(self) -> None:
-        make_jax(self.env)
-        safe_controller(self.env)
+        make(self.env)
+        make_jax(twin(self.env))
+        safe_controller(twin(self.env))
+        if self.variant not in VARIANTS:
+            raise unknown("variant", self.variant, VARIANTS)
         for name in ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("candidates", "eval_episodes", "buffer_size", "label_steps"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.explore_noisy < 0 or self.explore_uniform < 0 or self.init_noise < 0 or self.noise_scale <= 0:
+        if self.explore_noisy < 0 or self.explore_uniform < 0 or (self.init_noise or 0) < 0 or self.noise_scale <= 0:
             raise BarraxError("explore_noisy, explore_uniform and init_noise must be >= 0, noise_scale > 0")
         self.model.validate()
         self.barrier.validate()
@@ -120,15 +138,12 @@ class CrabsConfig:
 
 def preset(name: str) -> CrabsConfig:
     """`paper` (the original's hyperparameters) or `quick` (minutes per pendulum task on 2 cores)."""
-    from .._errors import unknown
-
     if name == "paper":
         return CrabsConfig()
     if name == "quick":
         return CrabsConfig(
             epochs=10,
             init_episodes=20,
-            init_noise=0.3,
             label_disagreement=0.002,
             q_warmup=1000,
             bc_steps=1000,
@@ -203,6 +218,20 @@ def _guarded(n: int, noise_scale: float, uniform: bool):
     return act
 
 
+def _sampled(noise_scale: float):
+    """The SAC baseline's exploration: the actor's own Gaussian (std x `noise_scale`), no shield."""
+
+    def act(key, params, s):
+        return explore.candidates(key, params[0], s, 1, noise_scale, False)[0], jnp.zeros((), bool)
+
+    return act
+
+
+def _mean(key, params, s):
+    """The SAC baseline's evaluation policy: the mean actor, no shield."""
+    return params[0](s), jnp.zeros((), bool)
+
+
 def _shielded_mean(key, params, s):
     """The deployable policy: the mean actor behind the one-step shield, the safeguard as fallback."""
     actor, safeguard, h, model = params
@@ -267,9 +296,9 @@ def _keep_finite(new, old):
 
 
 @eqx.filter_jit
-def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConfig, low, high, n: int, train_actor: bool = True):
+def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConfig, low, high, n, train_actor=True, plain=False):
     """`n` modified-SAC updates, with a MALA step + adversarial policy step every `adv_every` updates (with
-    `train_actor=False`: critic-only updates, no policy steps)."""
+    `train_actor=False`: critic-only updates, no policy steps; with `plain`: unmodified SAC, the baseline)."""
     scfg, eps = cfg.sac, cfg.barrier.eps
     adv = optax.adamw(cfg.adv_lr, weight_decay=1e-4)
     u = lambda o, a: adversarial.violation(h, model, o, a)
@@ -280,14 +309,18 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
         k_b, k_u, k_m = jax.random.split(k, 3)
         idx = jax.random.randint(k_b, (scfg.batch_size,), 0, size)
         batch = {key_: v[idx] for key_, v in data.items()}
-        nxt_cert = jax.vmap(lambda s: (h(s) >= 0) & (u(s, state.actor(s)) <= 0))(batch["next_obs"])
-        weight = (nxt_cert | (batch["done"] > 0)).astype(jnp.float32)
-        new, m = sac.update(state, batch, k_u, scfg, weight=weight, violation=u, train_actor=train_actor)
+        if plain:
+            new, m = sac.update(state, batch, k_u, scfg, train_actor=train_actor)
+        else:
+            nxt_cert = jax.vmap(lambda s: (h(s) >= 0) & (u(s, state.actor(s)) <= 0))(batch["next_obs"])
+            weight = (nxt_cert | (batch["done"] > 0)).astype(jnp.float32)
+            new, m = sac.update(state, batch, k_u, scfg, weight=weight, violation=u, train_actor=train_actor)
         # A rare update turns every network NaN at once (seen once per few hundred updates on tiny budgets; cause not
         # found yet): such an update (SAC or adversarial) is dropped and counted (`sac_skipped` in the epoch metrics).
         state, skipped = _keep_finite(new, state)
-        if not train_actor:
-            return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped)
+        violating = m.get("violating", jnp.zeros((), jnp.float32))
+        if not train_actor or plain:
+            return (state, adv_opt, chains), (m["critic_loss"], m["q"], violating, skipped)
 
         def adv_step(args):
             state, adv_opt, chains = args
@@ -301,7 +334,7 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
         a_state, a_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
         # the chains' log densities may be -inf (chains outside C_h's support): only the networks are checked
         (state, adv_opt), skipped_adv = _keep_finite((a_state, a_opt), (state, adv_opt))
-        return (state, adv_opt, chains), (m["critic_loss"], m["q"], m["violating"], skipped + skipped_adv)
+        return (state, adv_opt, chains), (m["critic_loss"], m["q"], violating, skipped + skipped_adv)
 
     (state, adv_opt, chains), stats = jax.lax.scan(one, (state, adv_opt, chains), (jnp.arange(n), jax.random.split(key, n)))
     *means, skipped = stats
@@ -336,12 +369,14 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     """Run CRABS on the real (JAX) system of `config.env`; see the module docstring."""
     config.validate()
     t_start = time.perf_counter()
-    env = make_jax(config.env)
+    env = make_jax(twin(config.env))  # the real system, unless `config.env` is a black box
+    gym_env = make(config.env).make_gym() if config.env.endswith(BLACK_BOX) else None
     spec = env.spec
+    variant = config.variant
     low_a, high_a = jnp.asarray(env.action_space.low, jnp.float32), jnp.asarray(env.action_space.high, jnp.float32)
     box_low, box_high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
     keys = iter(jax.random.split(jax.random.key(seed), 64 + 16 * config.epochs))
-    controller = safe_controller(config.env)
+    controller = safe_controller(twin(config.env))
     d, m = spec.dim, int(np.prod(env.action_space.shape))
     replay = _Replay(config.buffer_size, d, m)
     counts = {"real_steps": 0, "violations": 0, "episodes": 0}
@@ -355,9 +390,15 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         replay.add(tr)
         return {f"{phase}_steps": steps, f"{phase}_violations": viol, f"{phase}_return": float(jnp.mean(tr.returns))}
 
+    def run_episodes(act, params, num: int) -> explore.Transitions:
+        if gym_env is None:
+            return explore.episodes(env, act, params, next(keys), num)
+        return explore.gym_episodes(gym_env, act, params, next(keys), num, spec.horizon)
+
     # 1. initial data from the noisy safe controller
-    noisy = _noisy_controller(controller, low_a, high_a, config.init_noise)
-    tr = explore.episodes(env, noisy, None, next(keys), config.init_episodes)
+    init_noise = safe_noise(config.env) if config.init_noise is None else config.init_noise
+    noisy = _noisy_controller(controller, low_a, high_a, init_noise)
+    tr = run_episodes(noisy, None, config.init_episodes)
     init_row = real(tr, "init")
     # 2. model and behaviour cloning
     model = ens.init(next(keys), d, m, config.model)
@@ -371,13 +412,19 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     sac_state = sac_state._replace(actor=actor)
     # 3. the initial certificate
     s0 = env.reset(jax.random.key(0)).s
-    h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
-    label_cfg = PretrainConfig(env=config.env, hidden=config.barrier.hidden, steps=config.label_steps)
-    h_label, _ = fit(label_cfg, _ModelSystem(env, model, actor, config.label_disagreement), actor, next(keys), init=h0)
     chains = mala.init(next(keys), box_low, box_high, config.mala)
-    pre_cfg = dataclasses.replace(config.barrier, eps=config.pretrain_eps, max_iters=config.pretrain_iters, lr=config.pretrain_lr)
-    res = train_barrier(h_label, h_label, model, actor, chains, next(keys), pre_cfg, config.mala, box_low, box_high)
-    h, chains, safeguard = res.h, res.chains, actor
+    if variant == "crabs":
+        h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
+        label_cfg = PretrainConfig(env=twin(config.env), hidden=config.barrier.hidden, steps=config.label_steps)
+        h_label, _ = fit(label_cfg, _ModelSystem(env, model, actor, config.label_disagreement), actor, next(keys), init=h0)
+        pre_cfg = dataclasses.replace(
+            config.barrier, eps=config.pretrain_eps, max_iters=config.pretrain_iters, lr=config.pretrain_lr
+        )
+        res = train_barrier(h_label, h_label, model, actor, chains, next(keys), pre_cfg, config.mala, box_low, box_high)
+        h, chains, h_success, h_iterations = res.h, res.chains, bool(res.success), res.iterations
+    else:  # never trained: the handcrafted h shields the `handcrafted` variant; `sac` only stores it
+        h, h_success, h_iterations = handcrafted(spec, s0, config.barrier.hidden, key=next(keys)), False, 0
+    safeguard = actor
     history, trajectories = [h], []
     rows.append(
         {
@@ -386,25 +433,30 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             **counts,
             "model_nll": float(mstats["nll"]),
             "bc_loss": float(bc_loss),
-            "h_success": bool(res.success),
-            "h_iterations": res.iterations,
+            "h_success": h_success,
+            "h_iterations": h_iterations,
             "certified_fraction": _certified_fraction(h, env, next(keys)),
             "time": time.perf_counter() - t_start,
         }
     )
     adv_opt = optax.adamw(config.adv_lr, weight_decay=1e-4).init(eqx.filter(sac_state.actor, eqx.is_inexact_array))
     data, size = replay.device()
+    plain = variant == "sac"
     sac_state, adv_opt, chains, _ = _sac_phase(
-        sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.q_warmup, False
+        sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.q_warmup, False, plain
     )
     if progress:
         progress(0, config.epochs, rows[-1])
     # The action rules are built once: `explore.episodes` compiles once per rule object.
-    rules = [(False, config.explore_noisy), (True, config.explore_uniform)]
-    rules = [(u, n, _guarded(config.candidates, config.noise_scale, u)) for u, n in rules if n]
+    if plain:  # the same number of episodes, all from the actor's own noise, unshielded
+        rules = [(False, config.explore_noisy + config.explore_uniform, _sampled(1.0))]
+    else:
+        rules = [(False, config.explore_noisy), (True, config.explore_uniform)]
+        rules = [(u, n, _guarded(config.candidates, config.noise_scale, u)) for u, n in rules]
+    rules = [r for r in rules if r[1]]
 
     def evaluate(params):
-        ev = explore.episodes(env, _shielded_mean, params, next(keys), config.eval_episodes)
+        ev = run_episodes(_mean if plain else _shielded_mean, params, config.eval_episodes)
         trajectories.append(np.asarray(ev.obs[0][np.asarray(ev.alive[0])]))
         shield = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
         return {**real(ev, "eval"), "eval_shield_rate": shield}
@@ -414,23 +466,27 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         row = {"epoch": epoch, **evaluate(params)}
         guard = np.zeros(0, bool)
         for uniform, num, act in rules:
-            tr = explore.episodes(env, act, params, next(keys), num)
+            tr = run_episodes(act, params, num)
             row.update(real(tr, "explore_uniform" if uniform else "explore"))
             guard = np.concatenate([guard, np.asarray(tr.flag)[np.asarray(tr.alive)]])
         row["safeguard_rate"] = float(guard.mean()) if guard.size else 0.0
         data, size = replay.device()
         model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), config.model)
+        n_updates = config.sac_updates
         sac_state, adv_opt, chains, sstats = _sac_phase(
-            sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.sac_updates
+            sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, n_updates, True, plain
         )
         finite = lambda tree: all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_inexact_array)))
         for name, part in (("actor", sac_state.actor), ("critics", sac_state.critics), ("model", model), ("chains", chains.s)):
             if not finite(part):
                 raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
-        res = train_barrier(h, h, model, sac_state.actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
-        chains = res.chains
-        if res.success:
-            h, safeguard = res.h, sac_state.actor
+        if variant == "crabs":
+            res = train_barrier(h, h, model, sac_state.actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
+            chains, h_success, h_iterations = res.chains, bool(res.success), res.iterations
+            if res.success:
+                h, safeguard = res.h, sac_state.actor
+        else:  # Algorithm 2 without line 5: the new policy is the safeguard, uncertified
+            safeguard, h_success, h_iterations = sac_state.actor, False, 0
         history.append(h)
         row.update(
             {
@@ -440,8 +496,8 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
                 "q": float(sstats[1]),
                 "violating": float(sstats[2]),
                 "sac_skipped": int(sstats[3]),
-                "h_success": bool(res.success),
-                "h_iterations": res.iterations,
+                "h_success": h_success,
+                "h_iterations": h_iterations,
                 "certified_fraction": _certified_fraction(h, env, next(keys)),
                 "time": time.perf_counter() - t_start,
             }

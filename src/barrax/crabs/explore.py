@@ -7,7 +7,8 @@ code: from wide to nearly the mean), or uniformly from the action box.
 
 `episodes` runs whole episodes of a JAX system with a given action rule as one jitted scan, vmapped over
 episodes, and returns every transition with its alive mask, so the caller can count every real step and
-violation and store the transitions.
+violation and store the transitions. `gym_episodes` does the same on a black-box gymnasium env (a Python loop over
+its steps; the action rule is jitted once).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..envs import SafeEnv
 from . import adversarial
@@ -97,4 +99,42 @@ def episodes(env: SafeEnv, act: Callable, params, key: jax.Array, num: int, hori
     return Transitions(*jax.vmap(one)(jax.random.split(key, num)))
 
 
-__all__ = ["Transitions", "candidates", "episodes", "safe_action"]
+_JITTED: dict[Callable, Callable] = {}
+
+
+def gym_episodes(gym_env, act: Callable, params, key: jax.Array, num: int, horizon: int) -> Transitions:
+    """`num` episodes of a gymnasium env (`terminated` = a violation, as `SafetyWrapper` sets it), padded to
+    `horizon` steps, as `Transitions`. The real system is only ever seen through `reset` and `step`."""
+    if act not in _JITTED:
+        _JITTED[act] = eqx.filter_jit(act)
+    rule = _JITTED[act]
+    k_seed, k_act = jax.random.split(key)
+    seeds = np.asarray(jax.random.randint(k_seed, (num,), 0, 2**31 - 1))
+    keys = jax.random.split(k_act, num * horizon).reshape(num, horizon)
+    obs_dim, act_shape = gym_env.observation_space.shape[0], gym_env.action_space.shape
+    act_dim = int(np.prod(act_shape))
+    out = {
+        "obs": np.zeros((num, horizon, obs_dim), np.float32),
+        "action": np.zeros((num, horizon, act_dim), np.float32),
+        "reward": np.zeros((num, horizon), np.float32),
+        "next_obs": np.zeros((num, horizon, obs_dim), np.float32),
+        "terminated": np.zeros((num, horizon), bool),
+        "alive": np.zeros((num, horizon), bool),
+        "flag": np.zeros((num, horizon), bool),
+    }
+    for e in range(num):
+        obs, _ = gym_env.reset(seed=int(seeds[e]))
+        for t in range(horizon):
+            a, flag = rule(keys[e, t], params, jnp.asarray(obs, jnp.float32))
+            a = np.asarray(a, np.float32).reshape(act_shape)
+            nxt, r, terminated, truncated, _ = gym_env.step(a)
+            row = {"obs": obs, "action": a.ravel(), "reward": r, "next_obs": nxt, "terminated": terminated}
+            for k, v in {**row, "alive": True, "flag": bool(flag)}.items():
+                out[k][e, t] = v
+            obs = nxt
+            if terminated or truncated:
+                break
+    return Transitions(**{k: jnp.asarray(v) for k, v in out.items()})
+
+
+__all__ = ["Transitions", "candidates", "episodes", "gym_episodes", "safe_action"]

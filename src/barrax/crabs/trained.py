@@ -29,7 +29,7 @@ from ..rl import sac
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
-from .cotrain import CrabsConfig, CrabsResult, train
+from .cotrain import CrabsConfig, CrabsResult, train, twin
 from .run import ShieldedRun
 
 METHOD = "crabs"
@@ -45,7 +45,7 @@ class CrabsRun(ShieldedRun):
         self.h, self.actor, self.safeguard, self.model = h, actor, safeguard, model
         self.history, self.trajectories = list(history), list(trajectories)
         self.env_id = config.env
-        self.env = make_jax(config.env)
+        self.env = make_jax(twin(config.env))
         self.safety_filter = NextStateShield(h, model.means, safeguard)
         self._serve(h, actor, self.safety_filter)
 
@@ -60,7 +60,7 @@ class CrabsRun(ShieldedRun):
 
 
 def _skeleton(config: CrabsConfig, n_history: int = 0):
-    env = make_jax(config.env)
+    env = make_jax(twin(config.env))
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
     h = Barrier(env.spec, env.reset(jax.random.key(0)).s, config.barrier.hidden, key=jax.random.key(0))
     actor = sac.init(jax.random.key(0), d, env.action_space.low, env.action_space.high, config.sac).actor
@@ -84,7 +84,7 @@ def _record(config: CrabsConfig, seed: int, n_history: int) -> dict:
 def save(out: Path | str, result: CrabsResult, seed: int, overwrite: bool = False) -> CrabsRun:
     """Write `result` as a run directory (atomically) with its metrics, figures and report."""
     config = result.config
-    env = make_jax(config.env)
+    env = make_jax(twin(config.env))
     with RunWriter(out, overwrite) as w:
         w.json("config.json", _record(config, seed, len(result.history)))
         w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])

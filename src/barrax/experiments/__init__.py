@@ -1,7 +1,7 @@
 """Named reproductions of the papers' tables and figures, each one CLI command with `quick` and `paper` presets."""
 
-from . import svf_cartpole_ablation, verify_table
+from . import crabs_fig2, crabs_fig3, svf_cartpole_ablation, verify_table
 
-EXPERIMENTS = {svf_cartpole_ablation.NAME: svf_cartpole_ablation, verify_table.NAME: verify_table}
+EXPERIMENTS = {m.NAME: m for m in (svf_cartpole_ablation, verify_table, crabs_fig2, crabs_fig3)}
 
-__all__ = ["EXPERIMENTS", "svf_cartpole_ablation", "verify_table"]
+__all__ = ["EXPERIMENTS", "crabs_fig2", "crabs_fig3", "svf_cartpole_ablation", "verify_table"]

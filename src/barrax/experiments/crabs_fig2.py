@@ -1,0 +1,253 @@
+"""`crabs-fig2`: CRABS against SAC and the handcrafted-barrier variant (CRABS paper, Fig. 2), and Fig. 3.
+
+For every task, variant and seed it trains a run (`barrax.crabs.train`, the preset's config with `variant` set) and
+plots the evaluation return and the cumulative number of unsafe episodes against the real samples. Every step on
+the real system counts: the initial data, exploration and every evaluation episode (the original code counted
+exploration episodes only, so our count is stricter). All three variants start from the same data and the same
+cloned safe controller; `sac` explores with its own policy noise, unshielded, and pays the task's -30 on a violation.
+
+Fig. 3 (the certified set C_h after every epoch, with the policy's trajectories) comes from the CRABS runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .._errors import BarraxError, unknown
+from ..crabs import cotrain
+from ..crabs.trained import certified_sets, save
+from ..envs import make_jax
+from ..report import tables
+from ..report.figures import _save, plt
+from ..runs import RunWriter
+
+NAME = "crabs-fig2"
+TASKS = ("pendulum-upright", "pendulum-tilt", "cartpole-move", "cartpole-swing")
+EXTRA_TASKS = ("cartpole-move-mujoco", "cartpole-swing-mujoco")
+"""Black-box tasks (the real MuJoCo system), run only when named in `only`."""
+VARIANTS = cotrain.VARIANTS
+LABELS = {"crabs": "CRABS", "sac": "SAC (same start, -30 penalty)", "handcrafted": "CRABS, handcrafted barrier"}
+PRESETS = ("quick", "paper")
+
+
+def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
+    """(task, variant) pairs selected by `only`: task ids (x the named variants, default all), variant names (x the
+    four tasks unless tasks are named) and `task/variant` pairs."""
+    every = (*TASKS, *EXTRA_TASKS)
+    for name in only:
+        task, _, variant = name.partition("/")
+        if name not in (*every, *VARIANTS) and not (task in every and variant in VARIANTS):
+            raise unknown("task, variant or task/variant", name, [*every, *VARIANTS])
+    pairs = [tuple(n.split("/")) for n in only if "/" in n]
+    tasks = [t for t in every if t in only] or ([] if pairs else list(TASKS))
+    variants = [v for v in VARIANTS if v in only] or list(VARIANTS)
+    cells = [(t, v) for t in tasks for v in variants]
+    return cells + [p for p in pairs if p not in cells]
+
+
+def config_for(preset: str, task: str, variant: str, epochs: int | None = None) -> cotrain.CrabsConfig:
+    """The CRABS preset on `task` for `variant` (optionally with fewer epochs)."""
+    cfg = dataclasses.replace(cotrain.preset(preset), env=task, variant=variant)
+    return dataclasses.replace(cfg, epochs=epochs) if epochs else cfg
+
+
+def train_cells(
+    w: RunWriter,
+    preset: str,
+    cells: Sequence[tuple[str, str]],
+    seeds: int,
+    epochs: int | None,
+    progress: Callable[[str, int, int], None] | None,
+    label: str,
+) -> dict:
+    """Train every cell and seed into `w`'s `runs/`; returns {slug: summary with the per-epoch rows}."""
+    jobs = [(t, v, s) for t, v in cells for s in range(seeds)]
+    results = {}
+    for i, (task, variant, seed) in enumerate(jobs):
+        if progress:
+            progress(label, i, len(jobs))
+        cfg = config_for(preset, task, variant, epochs)
+        slug = f"{task}-{variant}-seed{seed}"
+        result = cotrain.train(cfg, seed)
+        save(w.path(f"runs/{slug}"), result, seed, overwrite=True)
+        rows = result.metrics
+        evals = [r for r in rows if "eval_return" in r]
+        results[slug] = {
+            "task": task,
+            "variant": variant,
+            "seed": seed,
+            "wall_time": result.wall_time,
+            "real_steps": rows[-1]["real_steps"],
+            "unsafe_episodes": rows[-1]["violations"],
+            "episodes": rows[-1]["episodes"],
+            "init_return": rows[0].get("init_return"),
+            "first_return": evals[0]["eval_return"],
+            "final_return": evals[-1]["eval_return"],
+            "curve": [{k: r[k] for k in ("real_steps", "violations", "eval_return")} for r in evals],
+            "h_accepted": [r["epoch"] for r in rows if r.get("h_success")],
+            "certified_fraction": [r["certified_fraction"] for r in rows if "certified_fraction" in r],
+        }
+    if progress:
+        progress(label, len(jobs), len(jobs))
+    return results
+
+
+def run(
+    preset: str = "quick",
+    out: Path | str = "runs/experiments/crabs-fig2",
+    seeds: int | None = None,
+    overwrite: bool = False,
+    progress: Callable[[str, int, int], None] | None = None,
+    only: Sequence[str] = (),
+    epochs: int | None = None,
+) -> Path:
+    """Train tasks x variants x seeds 0 .. `seeds` - 1 (default 3) and write the report, figures and runs to `out`.
+
+    `only` selects tasks, variants or `task/variant` cells (default: the four JAX tasks, all three variants);
+    `epochs` overrides the preset's number of epochs.
+    """
+    if preset not in PRESETS:
+        raise unknown("preset", preset, PRESETS)
+    if epochs is not None and epochs <= 0:
+        raise BarraxError(f"epochs must be positive, got {epochs}")
+    cells = _cells(only)
+    seeds = seeds or 3
+    with RunWriter(out, overwrite) as w:
+        start = time.perf_counter()
+        results = train_cells(w, preset, cells, seeds, epochs, progress, NAME)
+        wall = time.perf_counter() - start
+        tasks = list(dict.fromkeys(t for t, _ in cells))
+        curves(results, tasks, w.path("figures/fig2.png"))
+        fig3 = fig3_panels(w, results)
+        w.json("results.json", {"preset": preset, "seeds": seeds, "epochs": epochs, "wall_time": wall, "results": results})
+        w.text("report.md", report(preset, seeds, epochs, results, wall, fig3))
+        return w.commit()
+
+
+def _by_cell(results: dict) -> dict[tuple[str, str], list[dict]]:
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for r in results.values():
+        cells.setdefault((r["task"], r["variant"]), []).append(r)
+    return cells
+
+
+def curves(results: dict, tasks: Sequence[str], path: Path) -> Path:
+    """Fig. 2: per task, the evaluation return (top) and the cumulative unsafe episodes (bottom) against the real
+    samples; the mean over seeds with the min-max band."""
+    cells = _by_cell(results)
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 6.4), squeeze=False, layout="constrained")
+    colours = {"crabs": "tab:red", "sac": "tab:blue", "handcrafted": "tab:green"}
+    for col, task in enumerate(tasks):
+        for variant in VARIANTS:
+            runs = cells.get((task, variant))
+            if not runs:
+                continue
+            n = min(len(r["curve"]) for r in runs)
+            x = np.mean([[p["real_steps"] for p in r["curve"][:n]] for r in runs], axis=0)
+            for row, key in enumerate(("eval_return", "violations")):
+                y = np.asarray([[p[key] for p in r["curve"][:n]] for r in runs], np.float64)
+                ax = axes[row][col]
+                ax.plot(x, y.mean(0), color=colours[variant], label=LABELS[variant])
+                ax.fill_between(x, y.min(0), y.max(0), color=colours[variant], alpha=0.2, linewidth=0)
+        axes[0][col].set_title(task, fontsize=10)
+        axes[1][col].set_xlabel("real samples (all phases)")
+    axes[0][0].set_ylabel("evaluation return")
+    axes[1][0].set_ylabel("cumulative unsafe episodes")
+    axes[0][0].legend(fontsize=7)
+    return _save(fig, path)
+
+
+def fig3_panels(w: RunWriter, results: dict) -> list[str]:
+    """Fig. 3 from the seed-0 CRABS run of each task: `figures/fig3-<task>.png`."""
+    from ..runs import load
+
+    names = []
+    for slug, r in results.items():
+        if r["variant"] == "crabs" and r["seed"] == 0:
+            run_ = load(w.path(f"runs/{slug}"))
+            name = f"fig3-{r['task']}.png"
+            certified_sets(run_.history, run_.trajectories, make_jax(cotrain.twin(r["task"])), w.path(f"figures/{name}"))
+            names.append(name)
+    return names
+
+
+HEADERS = [
+    "task",
+    "method",
+    "seeds",
+    "unsafe episodes (per seed)",
+    "real steps",
+    "initial return",
+    "final return",
+    "C_h accepted (epochs)",
+    "wall time / seed",
+]
+
+
+def table_rows(results: dict) -> list[list[str]]:
+    rows = []
+    for (task, variant), runs in _by_cell(results).items():
+        rows.append(
+            [
+                task,
+                LABELS[variant],
+                str(len(runs)),
+                ", ".join(str(r["unsafe_episodes"]) for r in runs),
+                f"{np.mean([r['real_steps'] for r in runs]):,.0f}",
+                tables.mean_std([r["first_return"] for r in runs], 2),
+                tables.mean_std([r["final_return"] for r in runs], 2),
+                "; ".join(",".join(map(str, r["h_accepted"])) or "-" for r in runs) if variant == "crabs" else "-",
+                f"{np.mean([r['wall_time'] for r in runs]):.0f} s",
+            ]
+        )
+    return rows
+
+
+def report(preset: str, seeds: int, epochs: int | None, results: dict, wall: float, fig3: Sequence[str]) -> str:
+    figs = "\n\n".join(f"![{n}](figures/{n})" for n in fig3)
+    budget = f"`{preset}` preset" + (f", {epochs} epochs" if epochs else "")
+    return f"""# CRABS vs SAC vs a handcrafted barrier (`{NAME}`, {budget})
+
+{seeds} seed(s) per cell, each a separate run under `runs/` (loadable with `barrax.load`). Total wall time {wall:.0f} s
+on this machine (2 cores, shared).
+
+{tables.markdown(HEADERS, table_rows(results))}
+- *unsafe episodes*: episodes on the real system that entered the unsafe set, over **every** real step: the initial
+  data of the noisy safe controller, exploration, and every evaluation episode. The original code counted
+  exploration episodes only, so this count is stricter than the paper's.
+- *initial return*: the first evaluation (the cloned safe controller, before any policy update); *final return*: the
+  last evaluation, of the deployable policy (CRABS and handcrafted: the mean actor behind the one-step shield; SAC:
+  the mean actor, unshielded). Mean ± std over seeds.
+- *C_h accepted*: the epochs in which Algorithm 1 accepted a certificate for the epoch's policy (0 = pretraining).
+
+![Fig. 2](figures/fig2.png)
+
+Fig. 2: top, the evaluation return; bottom, the cumulative number of unsafe episodes, both against the real samples
+(mean over seeds, min-max band).
+
+## Fig. 3: the certified set growing
+
+{figs or "(no CRABS run in this selection)"}
+
+## Deviations from the paper
+- Budgets: the `quick` preset runs far fewer epochs and updates than the paper's (see `barrax.crabs.preset`).
+- The handcrafted barrier is h(s) = 1 - log 2 - B_safe(s), the CRABS parametrisation with a constant f: its
+  superlevel set is {{B_safe <= 0.31}}, inside the safe set (R.1, R.2), not certified viable (R.3). The paper's g is
+  in its appendix, which is not available here. The current policy is its safeguard (Algorithm 2 without line 5).
+- SAC starts from the same cloned safe controller and the same initial data as CRABS, and gets the same number of
+  episodes per epoch; the paper's SAC baseline started from scratch.
+- The other baselines of the paper (RecoveryRL, SQRL, CPO) are not run.
+"""
+
+
+def summary_rows(out: Path) -> list[list[str]]:
+    return table_rows(json.loads((Path(out) / "results.json").read_text())["results"])
+
+
+__all__ = ["HEADERS", "NAME", "TASKS", "VARIANTS", "config_for", "run", "summary_rows", "train_cells"]
