@@ -136,10 +136,25 @@ class CrabsConfig:
         self.mala.validate()
 
 
+PRESETS = ("quick", "standard", "paper")
+
+
 def preset(name: str) -> CrabsConfig:
-    """`paper` (the original's hyperparameters) or `quick` (minutes per pendulum task on 2 cores)."""
+    """`paper` (the original's hyperparameters: 101 epochs, many hours per task here), `standard` (the quick
+    networks with 3x the epochs and larger per-epoch budgets) or `quick` (minutes per pendulum task on 2 cores)."""
     if name == "paper":
         return CrabsConfig()
+    if name == "standard":
+        quick = preset("quick")
+        return dataclasses.replace(
+            quick,
+            epochs=30,
+            q_warmup=5000,
+            barrier=dataclasses.replace(quick.barrier, max_iters=5000, success_iters=500, confirm_iters=1000),
+            pretrain_iters=20_000,
+            sac_updates=2000,
+            eval_episodes=5,
+        )
     if name == "quick":
         return CrabsConfig(
             epochs=10,
@@ -158,7 +173,7 @@ def preset(name: str) -> CrabsConfig:
             eval_episodes=4,
             buffer_size=200_000,
         )
-    raise unknown("preset", name, ("paper", "quick"))
+    raise unknown("preset", name, PRESETS)
 
 
 # ------------------------------------------------------------------------------------------------ replay
@@ -514,4 +529,4 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     return CrabsResult(config, h, sac_state.actor, safeguard, model, rows, history, trajectories, time.perf_counter() - t_start)
 
 
-__all__ = ["CrabsConfig", "CrabsResult", "preset", "train"]
+__all__ = ["PRESETS", "VARIANTS", "CrabsConfig", "CrabsResult", "preset", "train", "twin"]

@@ -26,6 +26,7 @@ from ..envs import make_jax
 from ..report import tables
 from ..report.figures import _save, plt
 from ..runs import RunWriter
+from . import _kernel_scores
 
 NAME = "crabs-fig2"
 TASKS = ("pendulum-upright", "pendulum-tilt", "cartpole-move", "cartpole-swing")
@@ -33,7 +34,10 @@ EXTRA_TASKS = ("cartpole-move-mujoco", "cartpole-swing-mujoco")
 """Black-box tasks (the real MuJoCo system), run only when named in `only`."""
 VARIANTS = cotrain.VARIANTS
 LABELS = {"crabs": "CRABS", "sac": "SAC (same start, -30 penalty)", "handcrafted": "CRABS, handcrafted barrier"}
-PRESETS = ("quick", "paper")
+PRESETS = cotrain.PRESETS
+KERNEL_TASKS = ("pendulum-upright", "pendulum-tilt", "cartpole-move")
+"""Tasks whose certificates are scored against the viability kernel (Swing's kernel does not converge on a grid
+that fits in minutes here; see `barrax verify kernel`)."""
 
 
 def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
@@ -125,8 +129,10 @@ def run(
         tasks = list(dict.fromkeys(t for t, _ in cells))
         curves(results, tasks, w.path("figures/fig2.png"))
         fig3 = fig3_panels(w, results)
-        w.json("results.json", {"preset": preset, "seeds": seeds, "epochs": epochs, "wall_time": wall, "results": results})
-        w.text("report.md", report(preset, seeds, epochs, results, wall, fig3))
+        kernels = kernel_scores(w, results, preset)
+        record = {"preset": preset, "seeds": seeds, "epochs": epochs, "wall_time": wall, "results": results, "kernels": kernels}
+        w.json("results.json", record)
+        w.text("report.md", report(preset, seeds, epochs, results, wall, fig3, kernels))
         return w.commit()
 
 
@@ -177,6 +183,24 @@ def fig3_panels(w: RunWriter, results: dict) -> list[str]:
     return names
 
 
+def kernel_scores(w: RunWriter, results: dict, preset: str) -> dict:
+    """Soundness and coverage of the final certificate of every CRABS and handcrafted run against the task's
+    viability kernel (`KERNEL_TASKS` only), with a figure for each seed-0 run."""
+    from ..runs import load
+
+    out = {}
+    for task in dict.fromkeys(r["task"] for r in results.values()):
+        system = cotrain.twin(task)
+        if system not in KERNEL_TASKS:
+            continue
+        slugs = [s for s, r in results.items() if r["task"] == task and r["variant"] != "sac"]
+        if slugs:
+            certs = {s: load(w.path(f"runs/{s}")).certificate for s in slugs}
+            firsts = [s for s in slugs if results[s]["seed"] == 0]
+            out[task] = _kernel_scores.score(system, certs, preset, w.path("figures"), figures_for=firsts)
+    return out
+
+
 HEADERS = [
     "task",
     "method",
@@ -209,8 +233,11 @@ def table_rows(results: dict) -> list[list[str]]:
     return rows
 
 
-def report(preset: str, seeds: int, epochs: int | None, results: dict, wall: float, fig3: Sequence[str]) -> str:
+def report(
+    preset: str, seeds: int, epochs: int | None, results: dict, wall: float, fig3: Sequence[str], kernels: dict
+) -> str:
     figs = "\n\n".join(f"![{n}](figures/{n})" for n in fig3)
+    sections = "\n".join(_kernel_scores.section(k) for k in kernels.values())
     budget = f"`{preset}` preset" + (f", {epochs} epochs" if epochs else "")
     return f"""# CRABS vs SAC vs a handcrafted barrier (`{NAME}`, {budget})
 
@@ -234,6 +261,8 @@ Fig. 2: top, the evaluation return; bottom, the cumulative number of unsafe epis
 ## Fig. 3: the certified set growing
 
 {figs or "(no CRABS run in this selection)"}
+
+{sections}
 
 ## Deviations from the paper
 - Budgets: the `quick` preset runs far fewer epochs and updates than the paper's (see `barrax.crabs.preset`).
