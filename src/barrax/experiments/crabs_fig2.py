@@ -233,9 +233,7 @@ def table_rows(results: dict) -> list[list[str]]:
     return rows
 
 
-def report(
-    preset: str, seeds: int, epochs: int | None, results: dict, wall: float, fig3: Sequence[str], kernels: dict
-) -> str:
+def report(preset: str, seeds: int, epochs: int | None, results: dict, wall: float, fig3: Sequence[str], kernels: dict) -> str:
     figs = "\n\n".join(f"![{n}](figures/{n})" for n in fig3)
     sections = "\n".join(_kernel_scores.section(k) for k in kernels.values())
     budget = f"`{preset}` preset" + (f", {epochs} epochs" if epochs else "")
