@@ -17,7 +17,8 @@ def interval_barrier(x, low: float, high: float):
     centre, half = (high + low) / 2, (high - low) / 2
     d = jnp.abs(x - centre)
     u = d / half
-    inside = -jnp.log((1 + u + EPS) * (1 - u + EPS) / (1 + EPS) ** 2) / _B_MAX
+    u_in = jnp.minimum(u, 1.0)  # the inside branch only: no log of a negative number (a NaN) where it is not selected
+    inside = -jnp.log((1 + u_in + EPS) * (1 - u_in + EPS) / (1 + EPS) ** 2) / _B_MAX
     outside = 1 + _SLOPE * (d - half) / half
     is_out = d > half
     return jnp.where(is_out, jnp.maximum(outside, jnp.nextafter(jnp.float32(1), 2)), jnp.clip(inside, 0.0, 1.0))
