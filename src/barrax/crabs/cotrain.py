@@ -427,7 +427,6 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     sac_state = sac_state._replace(actor=actor)
     # 3. the initial certificate
     s0 = env.reset(jax.random.key(0)).s
-    share_key = next(keys)  # the same box states every epoch, so that the certified share is comparable
     chains = mala.init(next(keys), box_low, box_high, config.mala)
     if variant == "crabs":
         h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
@@ -451,7 +450,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             "bc_loss": float(bc_loss),
             "h_success": h_success,
             "h_iterations": h_iterations,
-            "certified_fraction": _certified_fraction(h, env, share_key),
+            "certified_fraction": _certified_fraction(h, env, next(keys)),
             "time": time.perf_counter() - t_start,
         }
     )
@@ -514,7 +513,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
                 "sac_skipped": int(sstats[3]),
                 "h_success": h_success,
                 "h_iterations": h_iterations,
-                "certified_fraction": _certified_fraction(h, env, share_key),
+                "certified_fraction": _certified_fraction(h, env, next(keys)),
                 "time": time.perf_counter() - t_start,
             }
         )
