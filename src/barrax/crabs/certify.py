@@ -50,12 +50,22 @@ class BarrierConfig:
     """Consecutive clean iterations after re-drawing the chains that accept h."""
     chunk: int = 250
     """Iterations per jitted chunk (the success test runs between chunks, per iteration)."""
+    audit_box: int = 100_000
+    """Before a certificate is accepted (ours, not the paper's): uniform box states checked for counterexamples the
+    chains missed; 0 with `audit_rollouts` = 0 switches the audit off."""
+    audit_rollouts: int = 256
+    """... and model rollouts of the policy from s0 (a random ensemble member per step) whose states are checked:
+    the states the shielded policy will visit first."""
+    audit_horizon: int = 200
+    """Steps per audit rollout."""
 
     def validate(self) -> None:
-        positive = ("lr", "max_counterexamples", "max_iters", "success_iters", "confirm_iters", "chunk")
+        positive = ("lr", "max_counterexamples", "max_iters", "success_iters", "confirm_iters", "chunk", "audit_horizon")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise BarraxError(f"barrier.{name} must be positive, got {getattr(self, name)}")
+        if self.audit_box < 0 or self.audit_rollouts < 0:
+            raise BarraxError(f"barrier.audit_box and audit_rollouts must be >= 0, got {self.audit_box}, {self.audit_rollouts}")
         if self.eps < 0 or self.reg_coef < 0 or self.weight_decay < 0 or self.burn_in < 0:
             raise BarraxError("barrier.eps, reg_coef, weight_decay and burn_in must be >= 0")
         if not self.hidden or min(self.hidden) <= 0:
@@ -106,6 +116,27 @@ def _chunk(params, static, opt_state, h_ref, model, policy, chains, key, low, hi
     return params, opt_state, chains, counts
 
 
+@eqx.filter_jit
+def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, horizon: int) -> tuple[jax.Array, jax.Array]:
+    """`(states, mask)`: counterexamples (h(s) >= 0 and U(s, pi(s)) + eps > 0) among `n_box` uniform box states and
+    the states of `n_roll` model rollouts of `policy` from `s0` (a random ensemble member's mean per step)."""
+    k_box, k_roll = jax.random.split(key)
+    box = jax.random.uniform(k_box, (n_box, low.shape[0]), jnp.float32, low, high)
+
+    def rollout(k):
+        def step(s, k):
+            means = model.means(s, policy(s))
+            nxt = means[jax.random.randint(k, (), 0, means.shape[0])]
+            return jnp.clip(nxt, low, high), nxt
+
+        return jax.lax.scan(step, s0, jax.random.split(k, horizon))[1]
+
+    visited = jax.vmap(rollout)(jax.random.split(k_roll, n_roll)).reshape(-1, low.shape[0])
+    states = jnp.concatenate([box, visited])
+    mask, _ = adversarial.counterexamples(h, model, policy, states, eps)
+    return states, mask
+
+
 def train_barrier(
     h: Barrier,
     h_ref: Barrier,
@@ -118,7 +149,10 @@ def train_barrier(
     low,
     high,
 ) -> BarrierResult:
-    """Algorithm 1 from `h` (with Reg towards `h_ref`) for `policy` under `model`; chains persist across calls."""
+    """Algorithm 1 from `h` (with Reg towards `h_ref`) for `policy` under `model`; chains persist across calls.
+
+    A certificate that passes the chains' confirmation phase is audited (`audit`, from h's s0) before it is accepted;
+    counterexamples the audit finds become chain states and training goes on."""
     cfg.validate()
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     k_burn, k_loop = jax.random.split(key)
@@ -147,8 +181,24 @@ def train_barrier(
             if confirming and c > 0:
                 confirming = False
             if confirming and clean >= cfg.confirm_iters:
-                return BarrierResult(eqx.combine(params, static), chains, True, it, np.asarray(counts_all))
+                found = _audit(eqx.combine(params, static), model, policy, jax.random.fold_in(k, 1_000_000 + it), low, high, cfg)
+                if found is None:
+                    return BarrierResult(eqx.combine(params, static), chains, True, it, np.asarray(counts_all))
+                # the chains missed these: restart them there and keep training
+                n = min(found.shape[0], chains.s.shape[0])
+                s = chains.s.at[:n].set(found[:n])
+                chains = chains._replace(s=s, logp=chains.logp.at[:n].set(-jnp.inf))
+                confirming, clean = False, 0
+                break
     return BarrierResult(h_ref, chains, False, it, np.asarray(counts_all))
 
 
-__all__ = ["BarrierConfig", "BarrierResult", "optimizer", "train_barrier"]
+def _audit(h, model, policy, key, low, high, cfg: BarrierConfig) -> jax.Array | None:
+    if not cfg.audit_box and not cfg.audit_rollouts:
+        return None
+    states, mask = audit(h, model, policy, key, low, high, h.s0, cfg.eps, cfg.audit_box, cfg.audit_rollouts, cfg.audit_horizon)
+    mask = np.asarray(mask)
+    return jnp.asarray(np.asarray(states)[mask]) if mask.any() else None
+
+
+__all__ = ["BarrierConfig", "BarrierResult", "audit", "optimizer", "train_barrier"]
