@@ -40,9 +40,13 @@ def test_envs_table_lists_every_system():
         (["train", "svf", "--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick"),
         (["train", "svf", "--dqn.total-stepz", "5"], "--dqn.total-stepz"),
         (["train", "svf", "--dqn.total-steps", "many"], "many"),
-        (["train", "magic"], "unknown method 'magic'; allowed: crabs, crabs-pretrain, svf"),
+        (["train", "magic"], "unknown method 'magic'; allowed: crabs, crabs-pretrain, soft-barrier, svf"),
         (["eval", "/nonexistent/run"], "run directory '/nonexistent/run' does not exist"),
-        (["experiment", "nope"], "unknown experiment 'nope'; allowed: svf-cartpole-ablation"),
+        (
+            ["experiment", "nope"],
+            "unknown experiment 'nope'; allowed: crabs-fig2, crabs-fig3, softbarrier-fig3, softbarrier-table1, "
+            "svf-cartpole-ablation, verify-table",
+        ),
         (["experiment", "svf-cartpole-ablation", "--preset", "huge"], "unknown preset 'huge'"),
         (["frobnicate"], "unknown command 'frobnicate'"),
     ],

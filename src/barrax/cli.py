@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import inspect
 import io
 import re
 import sys
@@ -15,9 +16,12 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ._errors import BarraxError, unknown
+from .crabs.cotrain import PRESETS as CRABS_PRESETS
 from .crabs.cotrain import CrabsConfig
 from .crabs.cotrain import preset as crabs_preset
 from .crabs.pretrain import PretrainConfig
+from .soft_barrier.train import PRESET_NAMES as SOFT_BARRIER_PRESETS
+from .soft_barrier.train import SoftBarrierConfig
 from .svf import PRESETS as SVF_PRESETS
 from .svf import SvfConfig
 
@@ -121,8 +125,8 @@ class TrainCrabs:
     """Train CRABS (Algorithm 2): certificate, ensemble model and policy co-trained, exploring only through the shield."""
 
     config: Annotated[CrabsConfig, tyro.conf.arg(name="")]
-    preset: Literal["quick", "paper"] = "quick"
-    """Named budget: quick (minutes per pendulum task) or paper (the original's hyperparameters)."""
+    preset: Literal["quick", "standard", "paper"] = "quick"
+    """Named budget: quick (minutes per pendulum task), standard (3x the epochs) or paper (the original's hyperparameters)."""
     seed: int = 0
     """Random seed."""
     out: Path = Path("runs/crabs")
@@ -131,13 +135,65 @@ class TrainCrabs:
     """Replace `out` if it exists."""
 
 
+@dataclass(frozen=True)
+class TrainSoftBarrier:
+    """Train a soft barrier (Algorithm 1): neural SDE, barrier and policy, then s_e, eta* and the practical bound."""
+
+    config: Annotated[SoftBarrierConfig, tyro.conf.arg(name="")]
+    preset: Literal["quick", "standard", "paper"] = "quick"
+    """Named budget for --env: quick (minutes), standard (tens of minutes) or paper (the code's sizes, hours)."""
+    seed: int = 0
+    """Random seed."""
+    out: Path = Path("runs/soft-barrier")
+    """Run directory to create."""
+    overwrite: bool = False
+    """Replace `out` if it exists."""
+
+
+def run_train_soft_barrier(args: list[str]) -> None:
+    from .report import tables
+    from .soft_barrier.train import SYSTEMS
+    from .soft_barrier.train import preset as soft_barrier_preset
+    from .soft_barrier.trained import train_run
+
+    name = _preset_arg(args, SOFT_BARRIER_PRESETS, "quick")
+    env = next((a.split("=", 1)[1] for a in args if a.startswith("--env=")), None)
+    env = env or next((args[i + 1] for i, a in enumerate(args[:-1]) if a == "--env"), "sde2d")
+    if env not in SYSTEMS:
+        raise unknown("env", env, SYSTEMS)
+    default = TrainSoftBarrier(config=soft_barrier_preset(name, env), preset=name)
+    cmd = _parse(TrainSoftBarrier, args, "barrax train soft-barrier", default=default)
+    cmd.config.validate()
+    if cmd.out.exists() and not cmd.overwrite:
+        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    with _progress() as bar:
+        task = bar.add_task(f"soft-barrier {cmd.config.env} seed {cmd.seed}", total=cmd.config.iterations)
+        run, ev = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, lambda i, n, row: bar.update(task, completed=i))
+    rows = [
+        ("empirical safe rate s_e (true system)", f"{100 * ev['safe_rate']:.1f} % of {ev['eval_episodes']} episodes"),
+        ("practical lower bound 1 - eta (Remark 2)", f"{100 * ev['bound']:.1f} %"),
+        ("eta* (Theorem 1 on the model)", f"{ev['eta_star']:.4f}"),
+        ("return J(pi)", f"{ev['return_mean']:.1f} (std {ev['return_std']:.1f})"),
+        ("real steps / unsafe trajectories (all)", f"{ev['real_steps']:,} / {ev['unsafe_trajectories']:,}"),
+    ]
+    title = f"soft-barrier on {cmd.config.env}: {cmd.config.iterations} iterations in {ev['wall_time']:.0f} s"
+    tables.show(title, ["metric", "value"], rows, _out())
+    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
+
+
 def run_train(args: list[str]) -> None:
-    methods = {"svf": run_train_svf, "crabs-pretrain": run_train_pretrain, "crabs": run_train_crabs}
+    methods = {
+        "svf": run_train_svf,
+        "crabs-pretrain": run_train_pretrain,
+        "crabs": run_train_crabs,
+        "soft-barrier": run_train_soft_barrier,
+    }
     if not args or args[0] in ("-h", "--help"):
         print(
             "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf             safe value function (DQN, zero-one reward)\n"
             "  crabs-pretrain  CRABS certificate of a shipped safe controller (true dynamics)\n"
-            "  crabs           CRABS: certificate, model and policy co-trained with zero-violation exploration\n\n"
+            "  crabs           CRABS: certificate, model and policy co-trained with zero-violation exploration\n"
+            "  soft-barrier    soft barrier with a neural SDE model (Algorithm 1), safety-probability bound\n\n"
             "`barrax train METHOD --help` lists the method's options."
         )
         return
@@ -169,7 +225,7 @@ def run_train_crabs(args: list[str]) -> None:
     from .crabs.trained import train_run
     from .report import tables
 
-    name = _preset_arg(args, ("quick", "paper"), "quick")
+    name = _preset_arg(args, CRABS_PRESETS, "quick")
     cmd = _parse(TrainCrabs, args, "barrax train crabs", default=TrainCrabs(config=crabs_preset(name), preset=name))
     cmd.config.validate()
     if cmd.out.exists() and not cmd.overwrite:
@@ -445,7 +501,7 @@ class Experiment:
     """Run a named reproduction of a paper's tables and figures and write its report."""
 
     name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
-    """The experiment: svf-cartpole-ablation or verify-table."""
+    """The experiment: svf-cartpole-ablation, verify-table, crabs-fig2 or crabs-fig3."""
     preset: str = "quick"
     """quick (minutes) or paper (the paper's budget)."""
     seeds: int | None = None
@@ -456,6 +512,8 @@ class Experiment:
     """Replace `out` if it exists."""
     only: tuple[str, ...] = ()
     """Run only these settings or cells of the experiment (e.g. SIGMOID_SUP, svf/cartpole-balance); default: all."""
+    epochs: int | None = None
+    """Epochs per run, for the experiments that train in epochs (crabs-fig2, crabs-fig3); default: the preset's."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -467,6 +525,8 @@ def run_experiment(cmd: Experiment) -> None:
     exp = EXPERIMENTS[cmd.name]
     if cmd.preset not in exp.PRESETS:
         raise unknown("preset", cmd.preset, exp.PRESETS)
+    if cmd.epochs is not None and "epochs" not in inspect.signature(exp.run).parameters:
+        raise BarraxError(f"--epochs applies to crabs-fig2 and crabs-fig3, not to {cmd.name}")
     if cmd.seeds is not None and cmd.seeds < 1:
         raise BarraxError(f"--seeds must be >= 1, got {cmd.seeds}")
     out = cmd.out or Path("runs/experiments") / f"{cmd.name}-{cmd.preset}"
@@ -480,7 +540,8 @@ def run_experiment(cmd: Experiment) -> None:
                 tasks[label] = bar.add_task(label, total=n)
             bar.update(tasks[label], completed=i)
 
-        path = exp.run(cmd.preset, out, seeds=cmd.seeds, overwrite=cmd.overwrite, progress=progress, only=cmd.only)
+        extra = {"epochs": cmd.epochs} if cmd.epochs is not None else {}
+        path = exp.run(cmd.preset, out, seeds=cmd.seeds, overwrite=cmd.overwrite, progress=progress, only=cmd.only, **extra)
     tables.show(cmd.name, exp.HEADERS, exp.summary_rows(path), _out())
     console.print(f"report written to {path / 'report.md'}")
 
@@ -496,7 +557,7 @@ commands:
   train         train a certificate (`barrax train --help`)
   eval          re-evaluate a run on the true dynamics
   verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
-  experiment    reproduce a paper's table or figure (svf-cartpole-ablation, verify-table)
+  experiment    reproduce a paper's table or figure (`barrax experiment --help`)
 
 `barrax COMMAND --help` shows a command's options.
 """

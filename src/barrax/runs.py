@@ -18,7 +18,12 @@ from ._errors import BarraxError, unknown
 
 FORMAT_VERSION = 1
 # method name -> module with `restore(run_dir, record) -> Run`
-METHODS = {"svf": "barrax.svf.run", "crabs-pretrain": "barrax.crabs.run", "crabs": "barrax.crabs.trained"}
+METHODS = {
+    "svf": "barrax.svf.run",
+    "crabs-pretrain": "barrax.crabs.run",
+    "crabs": "barrax.crabs.trained",
+    "soft-barrier": "barrax.soft_barrier.trained",
+}
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:

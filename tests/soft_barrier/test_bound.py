@@ -183,7 +183,8 @@ def test_practical_bound_never_exceeds_the_empirical_safe_rate_of_the_true_syste
     pb, rate = bounds[name]
     print(f"{name}: bound {pb.bound:.4f}, delta {pb.delta:.3f}, max B {pb.b_max:.4f}, empirical safe rate {rate:.3f}")
     assert 0.0 <= pb.bound <= rate
-    assert pb.bound == pytest.approx(1 - pb.b_max) and pb.delta > 0  # independent noise: Delta > 0 for a perfect model
+    assert pb.bound == pytest.approx(1 - min(1, pb.b_max / pb.b_unsafe_min)) and pb.bound <= 1 - pb.b_max
+    assert pb.delta == 0.0  # the system as its own model, same Brownian increments: no deviation at all
     assert isinstance(pb.unsafe, sb.BoxEnlargement) and float(pb.unsafe.delta) == pytest.approx(pb.delta)
     su = SPEC.sample_box(jax.random.key(3), 20000)
     su = su[np.asarray(jax.vmap(SPEC.is_unsafe)(su))]
@@ -193,7 +194,7 @@ def test_practical_bound_never_exceeds_the_empirical_safe_rate_of_the_true_syste
 
 def test_practical_bound_reacts_to_the_policy(bounds):
     (safe, safe_rate), (risky, risky_rate) = bounds["learned"], bounds["risky"]
-    # measured: learned K: safe rate 1.0, Delta 0.47, bound 0.094; risky K: safe rate ~0.96, bound ~0
+    # measured (quick barrier, Eq. 4's mean form): learned K: safe rate 1.0, Delta 0, bound 0.36; risky K: ~0.96, ~0
     assert safe_rate == 1.0 and risky_rate < 1.0
     assert safe.bound > risky.bound
 
@@ -213,3 +214,48 @@ def test_theorem_1_on_the_true_system_is_no_better_than_the_empirical_safe_rate(
     )
     assert 1 - float(e.eta) <= rate
     assert float(e.b_init_max) <= pb.b_max  # the practical bound's max runs over t = 0 too
+
+
+# --- common random numbers -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("env_id", ["sde2d", "cartpole-sde", "rocket", "uav"])
+def test_step_with_noise_replays_step_and_the_noise_is_what_drives_it(env_id):
+    env = make_jax(env_id)
+    state = env.reset(jax.random.key(0))
+    a = jnp.zeros(env.action_space.shape)
+    key = jax.random.key(7)
+    xi = jax.random.normal(key, (env.noise_dim,), jnp.float32)
+    np.testing.assert_array_equal(env.step(key, state, a)[0].s, env.step_with_noise(state, a, xi)[0].s)
+    g = env.diffusion(state.s)
+    moved = env.step_with_noise(state, a, xi)[0].s - env.step_with_noise(state, a, 0 * xi)[0].s
+    if env_id in ("rocket", "uav"):
+        moved = moved.at[6:10].set(0.0)  # q is renormalised after the drift step, not noised
+    np.testing.assert_allclose(moved, np.sqrt(env.spec.dt) * (g @ xi), rtol=1e-4, atol=1e-5)
+
+
+class TrueDriftSDE(eqx.Module):
+    """A NeuralSDE stand-in with sde2d's exact drift flow and diffusion (floor 0 on s1): a perfect model."""
+
+    def step_with_noise(self, s, a, z):
+        return ENV.dynamics(s, a) + np.sqrt(SPEC.dt) * jnp.asarray([0.0, sde2d.NOISE]) * z
+
+
+def test_paired_deviation_couples_a_neural_sde_through_the_systems_noise_matrix(monkeypatch):
+    from barrax.soft_barrier import bound
+
+    policy = linear(LEARNED_K)
+    s0 = jax.vmap(SPEC.sample_initial)(jax.random.split(jax.random.key(0), 64))
+    model = TrueDriftSDE()
+    monkeypatch.setattr(bound, "NeuralSDE", TrueDriftSDE)
+    delta, m, y = bound._paired(model, ENV, policy, s0, jax.random.key(1), SPEC.horizon)
+    assert float(delta) < 1e-4  # the perfect model follows the system path for path
+    # independent noise instead: the old pairing measured mostly the noise
+    ind = sb.rollouts(ENV, policy, s0, jax.random.key(2), SPEC.horizon)
+    assert float(jnp.max(jnp.linalg.norm(ind - y, axis=-1))) > 0.2
+
+
+def test_paired_deviation_needs_a_replayable_system():
+    s0 = jnp.zeros((2, 2))
+    with pytest.raises(BarraxError, match="must be a barrax SDE system with step_with_noise"):
+        sb.paired_deviation(ENV, lambda k, s, a: s, linear(LEARNED_K), s0, jax.random.key(0), 5)

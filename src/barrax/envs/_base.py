@@ -132,7 +132,18 @@ class EulerMaruyamaStep:
     deterministic step. Put it before `SafeEnv` in the bases."""
 
     def step(self, key, state, action):
+        xi = jax.random.normal(key, (self.noise_dim,), jnp.float32)
+        return self.step_with_noise(state, action, xi)
+
+    @property
+    def noise_dim(self) -> int:
+        """m, the dimension of the Wiener process (columns of `diffusion(s)`)."""
+        return int(jax.eval_shape(self.diffusion, jnp.zeros((self.spec.dim,), jnp.float32)).shape[1])
+
+    def step_with_noise(self, state, action, xi):
+        """`step` with its standard-normal increment xi (shape (noise_dim,)) given instead of drawn from a key:
+        s' = dynamics(s, a) + sqrt(dt) G(s) xi. `step(key, ...)` is `step_with_noise(..., normal(key, (m,)))`, so the
+        same xi replays the same transition (common random numbers, e.g. to pair the system with a model)."""
         g = self.diffusion(state.s)
-        xi = jax.random.normal(key, (g.shape[1],), jnp.float32)
-        s_next = self.dynamics(state.s, action) + jnp.sqrt(jnp.float32(self.dt)) * (g @ xi)
+        s_next = self.dynamics(state.s, action) + jnp.sqrt(jnp.float32(self.dt)) * (g @ jnp.asarray(xi, jnp.float32))
         return self._finish_step(state, action, s_next)

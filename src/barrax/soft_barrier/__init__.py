@@ -2,6 +2,9 @@
 the true system), Theorem 1's eta*, Remark 2's practical lower bound on the enlarged unsafe set S_u + Delta.
 
 Certificate convention: h(s) = (1 - B(s)) - p for a safety-probability level p (`certificate`); h >= 0 is certified.
+
+Algorithm 1 (model fit, barrier fit, policy update through the model) and the final evaluation are in `train`
+(`SoftBarrierConfig`, `train.preset`, `train.train`); runs (`barrax train soft-barrier`) in `trained`.
 """
 
 from .barrier import (
@@ -33,6 +36,7 @@ from .bound import (
     paired_deviation,
     practical_bound,
 )
+from .train import Policy, SoftBarrierConfig, SoftBarrierResult
 
 __all__ = [
     "BARRIER_ACTIVATIONS",
@@ -44,9 +48,12 @@ __all__ = [
     "EnvStep",
     "EtaStar",
     "GridEnlargement",
+    "Policy",
     "PracticalBound",
     "SoftBarrier",
     "SoftBarrierCertificate",
+    "SoftBarrierConfig",
+    "SoftBarrierResult",
     "as_step",
     "barrier_loss",
     "certificate",

@@ -354,13 +354,18 @@ def fit_barrier(
     cfg: BarrierConfig,
     *,
     unsafe: Callable[[jax.Array], jax.Array] | None = None,
+    unsafe_coords: Sequence[int] | None = None,
 ) -> tuple[SoftBarrier, dict[str, jax.Array]]:
     """`cfg.steps` Adam steps on Eq. 4 (one `lax.scan`), from `B`; returns the fitted barrier and metrics.
 
     Per call (fixed during the scan; Algorithm 1, line 5, samples synthetic trajectories first):
     - the S \\ S_u pool: `cfg.rollouts` trajectories of `cfg.horizon` (default `spec.horizon`) steps from
       `spec.sample_initial` through the step function under the policy, every state s(0..T) not in the unsafe set;
-    - the S_u pool: the unsafe states among `cfg.unsafe_candidates` uniform draws from the state box.
+    - the S_u pool: the unsafe states among `cfg.unsafe_candidates` uniform draws from the state box; with
+      `unsafe_coords` (the coordinates the unsafe set depends on, e.g. the position of a cylinder obstacle) also as
+      many rollout states with those coordinates replaced by the box draws' (S_u at the velocities and attitudes
+      the policy visits, not only at uniform ones: in 13-D, uniform draws of S_u are mostly states no trajectory
+      comes near, and a barrier fitted on them alone can be ~0 where trajectories enter S_u).
     Per step: fresh S_0 draws, draws with replacement from both pools, fresh next-state keys.
 
     `unsafe` is the unsafe-set predicate (default `spec.is_unsafe`); pass `bound.enlarged_unsafe(...)` to train
@@ -384,7 +389,11 @@ def fit_barrier(
     _check_step_shapes(model_or_step, policy, s0)
     horizon = spec.horizon if cfg.horizon is None else cfg.horizon
     k_pool, k_fit = jax.random.split(key)
-    pools = _pools(model_or_step, policy, unsafe, spec, k_pool, cfg, horizon)
+    coords = None if unsafe_coords is None else tuple(int(c) for c in unsafe_coords)
+    if coords is not None and (not coords or not all(0 <= c < spec.dim for c in coords)):
+        raise BarraxError(f"unsafe_coords must be state indices in [0, {spec.dim}), got {unsafe_coords!r}")
+    extra = () if coords is None else (coords,)  # the same call signature as before `unsafe_coords` existed
+    pools = _pools(model_or_step, policy, unsafe, spec, k_pool, cfg, horizon, *extra)
     n_unsafe, n_decrease = int(pools["unsafe_mask"].sum()), int(pools["decrease_mask"].sum())
     if n_unsafe == 0:
         raise BarraxError(
@@ -400,12 +409,16 @@ def fit_barrier(
 
 
 @eqx.filter_jit
-def _pools(model_or_step, policy, unsafe, spec, key, cfg, horizon):
+def _pools(model_or_step, policy, unsafe, spec, key, cfg, horizon, coords=None):
     _TRACES.append("pools")
-    k_init, k_roll, k_box = jax.random.split(key, 3)
+    k_init, k_roll, k_box, k_graft = jax.random.split(key, 4)
     s0 = jax.vmap(spec.sample_initial)(jax.random.split(k_init, cfg.rollouts)).astype(jnp.float32)
     states = _rollouts(model_or_step, policy, s0, k_roll, horizon).reshape(-1, spec.dim)
     candidates = spec.sample_box(k_box, cfg.unsafe_candidates)
+    if coords is not None:
+        idx = jnp.asarray(coords)
+        hosts = states[jax.random.randint(k_graft, (cfg.unsafe_candidates,), 0, states.shape[0])]
+        candidates = jnp.concatenate([candidates, hosts.at[:, idx].set(candidates[:, idx])])
     return {
         "decrease": states,
         "decrease_mask": ~jax.vmap(unsafe)(states),

@@ -8,7 +8,8 @@ needs, computed from samples (sampled estimates, not certified extrema: see its 
 
 Remark 2 (practical bound): sample the model and the system under the final policy, Delta = max_{t, i} |s^i(t) -
 s_hat^i(t)|, enlarge S_u by Delta (Minkowski sum), retrain another barrier against S_u + Delta and report
-1 - max B over the model trajectories. `practical_bound` does that; the readings it had to choose are listed there.
+1 - max B over the model trajectories. `practical_bound` does that, with model and system paired by common random
+numbers (`paired_deviation`); the readings it had to choose are listed there.
 """
 
 from __future__ import annotations
@@ -23,15 +24,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
-from ..envs import SafetySpec
+from ..envs import EnvState, SafeEnv, SafetySpec
+from ..envs import cartpole_sde as _cartpole_sde
+from ..envs import rocket as _rocket
 from ..envs import sde2d as _sde2d
+from ..envs import uav as _uav
+from ..models.neural_sde import GaussianTransition, NeuralSDE
 from .barrier import (
     BarrierConfig,
     SoftBarrier,
     _check_batches,
     _check_step_shapes,
     _next_state_values,
-    _rollouts,
     fit_barrier,
     init,
 )
@@ -39,6 +43,36 @@ from .barrier import (
 # Unsafe sets with a closed-form distance, by the SafetySpec predicate that defines them: (low, high) of a box.
 _KNOWN_BOXES: dict[Callable, tuple[tuple[float, ...], tuple[float, ...]]] = {
     _sde2d._is_unsafe: (_sde2d.UNSAFE_LOW, _sde2d.UNSAFE_HIGH),
+    # cartpole-sde: x <= -0.75, a box unbounded in every other direction
+    _cartpole_sde._is_unsafe: ((-math.inf,) * 4, (_cartpole_sde.X_UNSAFE, math.inf, math.inf, math.inf)),
+}
+
+
+def _cylinder_distance(centre, radius, z_low, z_high):
+    """The exact Euclidean distance from s to the solid cylinder x S (any v, q, w): position coordinates only."""
+
+    def distance(s):
+        s = jnp.asarray(s, jnp.float32)
+        rho = jnp.sqrt((s[0] - centre[0]) ** 2 + (s[1] - centre[1]) ** 2 + 1e-30)
+        e_r = jnp.maximum(rho - radius, 0.0)
+        e_z = jnp.maximum(jnp.maximum(z_low - s[2], s[2] - z_high), 0.0)
+        return jnp.sqrt(e_r**2 + e_z**2)
+
+    return distance
+
+
+# The state coordinates each known unsafe set depends on (it is that set in those coordinates x R^rest).
+_UNSAFE_COORDS: dict[Callable, tuple[int, ...]] = {
+    _sde2d._is_unsafe: (0, 1),
+    _cartpole_sde._is_unsafe: (0,),
+    _rocket._is_unsafe: (0, 1, 2),
+    _uav._is_unsafe: (0, 1, 2),
+}
+
+# Unsafe sets with a closed-form distance function, by predicate: the rocket's and the UAV's cylinders.
+_KNOWN_DISTANCES: dict[Callable, Callable] = {
+    _rocket._is_unsafe: _cylinder_distance(_rocket.UNSAFE_CENTRE, _rocket.UNSAFE_RADIUS, *_rocket.UNSAFE_Z),
+    _uav._is_unsafe: _cylinder_distance(_uav.UNSAFE_CENTRE, _uav.UNSAFE_RADIUS, *_uav.UNSAFE_Z),
 }
 
 
@@ -203,6 +237,8 @@ def enlarged_unsafe(
     delta = jnp.asarray(d, jnp.float32)
     if distance is not None and box is not None:
         raise BarraxError("give at most one of box= and distance=")
+    if distance is None and box is None:
+        distance = _KNOWN_DISTANCES.get(spec.is_unsafe)
     if distance is not None:
         return DistanceEnlargement(distance, delta)
     if box is None:
@@ -250,11 +286,20 @@ class PracticalBound(NamedTuple):
     """Remark 2's practical safety-probability lower bound and what it was built from."""
 
     bound: float
-    """1 - max B over all states of the model trajectories (the reported lower bound of the safe probability)."""
+    """1 - min(1, b_max / b_unsafe_min): the reported lower bound of the safe probability (see `practical_bound`)."""
     delta: float
-    """max over pairs i and steps t of |s^i(t) - s_hat^i(t)|_2, system against model."""
+    """max over pairs i and steps t of |s^i(t) - s_hat^i(t)|_2, system against model, same Brownian increments, over
+    the coordinates S_u depends on (`coords`); the enlargement radius."""
+    delta_state: float
+    """The same max over the whole state (equal to `delta` when S_u depends on every coordinate)."""
     b_max: float
-    """max B over the model trajectories (so bound = 1 - b_max)."""
+    """max B over the model trajectories."""
+    b_unsafe_min: float
+    """c: min B over sampled states of S_u + delta (Lemma 1's level; the paper assumes B >= 1 there): the model
+    trajectories' states with their unsafe coordinates (`coords`) replaced by uniform draws in S_u + delta, or
+    uniform state-box draws in S_u + delta when the coordinates are not known."""
+    b_unsafe_min_box: float
+    """min B over the uniform state-box draws in S_u + delta (a diagnostic when `coords` is known)."""
     barrier: SoftBarrier
     """The barrier retrained against S_u + delta."""
     unsafe: Callable
@@ -264,26 +309,84 @@ class PracticalBound(NamedTuple):
 
 
 def paired_deviation(
-    model: Any, system: Any, policy: Callable, s0: jax.Array, key: jax.Array, horizon: int
+    model: Any,
+    system: Any,
+    policy: Callable,
+    s0: jax.Array,
+    key: jax.Array,
+    horizon: int,
+    coords: Sequence[int] | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(Delta, model trajectories, system trajectories): pairs from the same initial states `s0` (n, d) with
-    independent noise, Delta = max_{i, t} |s^i(t) - s_hat^i(t)|_2 over t in [0, horizon]. Trajectories are (n, T + 1, d).
+    """(Delta, model trajectories, system trajectories) from the same initial states `s0` (n, d), each pair driven
+    by the **same Brownian increments** (common random numbers); trajectories are (n, T + 1, d) and
+    Delta = max_{i, t} |s^i(t) - s_hat^i(t)|_2 over t in [0, horizon] (over the state coordinates `coords` only, if
+    given; default all).
+
+    Coupling: at every step one standard-normal xi (the system's m-dim increment, `system.step_with_noise`) drives
+    the system; a `NeuralSDE` model gets, per state coordinate k, z_k = (G xi)_k / |G_k,:| (G = the system's
+    `diffusion`, row k; the standardised system noise on coordinate k, so z_k = xi_j when coordinate k carries noise
+    j alone, as on every barrax system) and an independent N(0, 1) on coordinates without system noise, then steps
+    by `step_with_noise` (its fitted Gaussian transition; a `GaussianTransition` likewise). A `SafeEnv` model
+    with the same noise dimension gets xi.
+    Delta is then the pathwise model error under a synchronous coupling: 0 for a perfect model at any noise level,
+    growing with drift and diffusion errors, instead of mostly the two processes' own spread (with independent
+    noise Delta > 0 even for a perfect model: 0.47 on `sde2d`). It needs a simulator whose noise can be replayed
+    (a barrax SDE system); it is not available for a black-box environment.
     """
     s0 = jnp.asarray(s0, jnp.float32)
     if s0.ndim != 2 or s0.shape[0] < 1:
         raise BarraxError(f"s0 has shape {s0.shape}; expected (n, d) with n >= 1")
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise BarraxError(f"horizon must be an integer >= 1, got {horizon!r}")
+    if not isinstance(system, SafeEnv) or not hasattr(system, "step_with_noise"):
+        raise BarraxError(
+            f"the system must be a barrax SDE system with step_with_noise (common random numbers), got {type(system).__name__}"
+        )
+    if isinstance(model, SafeEnv):
+        if not hasattr(model, "step_with_noise") or model.noise_dim != system.noise_dim:
+            raise BarraxError("a SafeEnv model must have step_with_noise and the system's noise dimension")
+    elif not isinstance(model, (NeuralSDE, GaussianTransition)):
+        raise BarraxError(f"the model must be a NeuralSDE or a barrax SDE system, got {type(model).__name__}")
     _check_step_shapes(model, policy, s0[0])
     _check_step_shapes(system, policy, s0[0])
-    return _paired(model, system, policy, s0, key, horizon)
+    dim = s0.shape[1]
+    coords = tuple(range(dim)) if coords is None else tuple(coords)
+    if not coords or not all(isinstance(c, int) and 0 <= c < dim for c in coords):
+        raise BarraxError(f"coords must be state indices in [0, {dim}), got {coords!r}")
+    delta, model_traj, system_traj = _paired(model, system, policy, s0, key, horizon)
+    gap = (model_traj - system_traj)[..., jnp.asarray(coords)]
+    return jnp.max(jnp.sqrt(jnp.sum(gap**2, axis=-1))), model_traj, system_traj
+
+
+def _coupled_step(model, system, policy, key, s_model, s_system):
+    xi_key, extra_key = jax.random.split(key)
+    xi = jax.random.normal(xi_key, (system.noise_dim,), jnp.float32)
+    zero = jnp.zeros((), jnp.int32)
+    nxt_system = system.step_with_noise(EnvState(s_system, zero), policy(s_system), xi)[0].s
+    if isinstance(model, GaussianTransition):
+        model = model.model
+    if isinstance(model, NeuralSDE):
+        g = system.diffusion(s_system)
+        row = jnp.linalg.norm(g, axis=1)
+        extra = jax.random.normal(extra_key, row.shape, jnp.float32)
+        z = jnp.where(row > 0, (g @ xi) / jnp.where(row > 0, row, 1.0), extra)
+        nxt_model = model.step_with_noise(s_model, policy(s_model), z)
+    else:
+        nxt_model = model.step_with_noise(EnvState(s_model, zero), policy(s_model), xi)[0].s
+    return nxt_model, nxt_system
 
 
 @eqx.filter_jit
 def _paired(model, system, policy, s0, key, horizon):
-    k_model, k_system = jax.random.split(key)
-    model_traj = _rollouts(model, policy, s0, k_model, horizon)
-    system_traj = _rollouts(system, policy, s0, k_system, horizon)
+    def one(k, s):
+        def body(carry, kt):
+            nxt = _coupled_step(model, system, policy, kt, *carry)
+            return nxt, nxt
+
+        _, (m, y) = jax.lax.scan(body, (s, s), jax.random.split(k, horizon))
+        return jnp.concatenate([s[None], m]), jnp.concatenate([s[None], y])
+
+    model_traj, system_traj = jax.vmap(one)(jax.random.split(key, s0.shape[0]), s0)
     delta = jnp.max(jnp.sqrt(jnp.sum((model_traj - system_traj) ** 2, axis=-1)))
     return delta, model_traj, system_traj
 
@@ -302,27 +405,43 @@ def practical_bound(
     box: tuple[Sequence[float], Sequence[float]] | None = None,
     distance: Callable[[jax.Array], jax.Array] | None = None,
     resolution: float | Sequence[float] | None = None,
+    unsafe_samples: int = 65536,
+    coords: Sequence[int] | None = None,
 ) -> PracticalBound:
-    """Remark 2: bound = 1 - max_{i, t} B(s_hat^i(t)) for a barrier retrained against S_u + Delta.
+    """Remark 2: bound = 1 - max_{i, t} B(s_hat^i(t)) / c for a barrier retrained against S_u + Delta.
 
     1. `n_trajectories` initial states from `spec.sample_initial`; from each, one trajectory of `horizon` steps
-       (default `spec.horizon`, the T of Theorem 1) through the model and one through the system, same policy.
-    2. Delta = max_{t in [0, T], i} |s^i(t) - s_hat^i(t)|_2.
-    3. S_u' = S_u + Delta (`enlarged_unsafe`, with `box` / `distance` / `resolution` passed on).
+       (default `spec.horizon`, the T of Theorem 1) through the model and one through the system, same policy and
+       the same Brownian increments (`paired_deviation`).
+    2. Delta = max_{t in [0, T], i} |s^i(t) - s_hat^i(t)|_2 over the coordinates `coords` that S_u depends on
+       (default: known for the four soft-barrier systems, else all): if the system state s(t) enters S_u and the
+       model's twin is within Delta of it on those coordinates, the twin is in S_u + Delta, which is all Remark 2's
+       argument uses. (A whole-state norm would add velocity, quaternion and rate errors, in other units, to a
+       position radius; it is reported as `delta_state`.)
+    3. S_u' = S_u + Delta (`enlarged_unsafe`, with `box` / `distance` / `resolution` passed on; closed forms for the
+       four soft-barrier systems).
     4. Another barrier (fresh from `init`, or `barrier` to warm-start) fitted by `fit_barrier` on the model
        against S_u' (its supermartingale states are model rollouts outside S_u', its unsafe states are uniform
        state-box draws in S_u': the part of S_u' outside the state box is not trained on).
-    5. bound = 1 - max B over every state of the model trajectories of step 1.
+    5. bound = 1 - min(1, max B / c), max B over every state of the model trajectories of step 1, c = min B over
+       `unsafe_samples` states of S_u': the states of those trajectories with their unsafe coordinates replaced by
+       uniform state-box draws' (the S_u' states the process can enter: S_u' is a set in those coordinates times
+       anything, and Lemma 1 needs B >= c where the process enters it, at the velocities and attitudes it has),
+       or, where `coords` is unknown, uniform state-box draws in S_u'. The box-only minimum is reported too
+       (`b_unsafe_min_box`); on the 13-D systems it is ~0 at states no trajectory comes near (|v| = 10 m/s,
+       non-unit quaternions).
 
-    Readings chosen where Remark 2 is silent, each the conservative one (a larger Delta or a larger max B):
-    - Pairs share the initial state but not the noise. The environment is unknown, so its noise cannot be
-      replayed in the model (nor has it the model's parametrisation); with independent noise Delta also contains
-      the two processes' own spread, so it stays > 0 even for a perfect model.
-    - |.| is the Euclidean norm of the whole state difference (raw state units), and S_u + Delta uses the
-      Euclidean ball; the max runs over all i and all t in [0, T], trajectories not stopped at S_u.
+    Readings chosen where Remark 2 is silent or ill-defined, each the conservative one:
+    - Pairs share the initial state and the Brownian increments (common random numbers): Delta measures the
+      model's pathwise error, not the noise (see `paired_deviation`). The max runs over all i and t in [0, T],
+      trajectories not stopped at S_u; |.| is the Euclidean norm of the whole state difference (raw units).
+    - Remark 2 reports 1 - max B, which assumes B >= 1 on S_u'. A sigmoid barrier only approaches 1, so the max is
+      divided by the sampled c = min B on S_u' (Lemma 1 at level c: P(sup B >= c) <= B(s(0)) / c): never larger
+      than the paper's 1 - max B.
     - "another" barrier: a fresh initialisation unless `barrier` is given.
     - The max of B runs over all states of all model trajectories, t = 0 included: so bound <= 1 - max_{sampled
-      S_0} B, the zero-slack, c = 1 value of Theorem 1 on the same initial states.
+      S_0} B / c, the zero-slack value of Theorem 1 on the same initial states.
+    If S_u' contains every state of the barrier's model rollouts, the bound is 0 (b_max = 1, c = 0, nothing fitted).
     Remark 2 is a heuristic, not a theorem: the bound holds for the system only insofar as the retrained barrier
     is a supermartingale and Delta covers the model error (both are checked on samples only).
     """
@@ -330,17 +449,46 @@ def practical_bound(
         raise BarraxError(f"n_trajectories must be an integer >= 1, got {n_trajectories!r}")
     horizon = spec.horizon if horizon is None else horizon
     cfg.validate()
-    k_init, k_pair, k_barrier, k_fit = jax.random.split(key, 4)
+    if isinstance(unsafe_samples, bool) or not isinstance(unsafe_samples, int) or unsafe_samples < 1:
+        raise BarraxError(f"unsafe_samples must be an integer >= 1, got {unsafe_samples!r}")
+    k_init, k_pair, k_barrier, k_fit, k_unsafe = jax.random.split(key, 5)
     s0 = jax.vmap(spec.sample_initial)(jax.random.split(k_init, n_trajectories))
-    delta, model_traj, _ = paired_deviation(model, system, policy, s0, k_pair, horizon)
+    coords = _UNSAFE_COORDS.get(spec.is_unsafe) if coords is None else coords
+    delta_state, model_traj, system_traj = paired_deviation(model, system, policy, s0, k_pair, horizon)
+    delta = delta_state
+    if coords is not None:
+        gap = (model_traj - system_traj)[..., jnp.asarray(tuple(coords))]
+        delta = jnp.max(jnp.sqrt(jnp.sum(gap**2, axis=-1)))
     unsafe = enlarged_unsafe(spec, delta, box=box, distance=distance, resolution=resolution)
     if barrier is None:
         barrier = init(k_barrier, spec, cfg)
-    barrier, metrics = fit_barrier(barrier, model, policy, spec, k_fit, cfg, unsafe=unsafe)
+    try:
+        barrier, metrics = fit_barrier(barrier, model, policy, spec, k_fit, cfg, unsafe=unsafe, unsafe_coords=coords)
+    except BarraxError as e:
+        if "every state" not in str(e):
+            raise
+        # S_u + Delta swallows every model-rollout state: no barrier can separate them, the bound is 0
+        return PracticalBound(0.0, float(delta), float(delta_state), 1.0, 0.0, 0.0, barrier, unsafe, {"error": str(e)})
     b_max = float(_max_on(barrier, model_traj))
-    return PracticalBound(1.0 - b_max, float(delta), b_max, barrier, unsafe, metrics)
+    k_box, k_host = jax.random.split(k_unsafe)
+    box = spec.sample_box(k_box, unsafe_samples)
+    c_box = min(1.0, float(_min_on_unsafe(barrier, unsafe, box)))  # 1 if no draw is in S_u'
+    c = c_box
+    if coords is not None:  # S_u' at the states the model trajectories visit (see the docstring)
+        flat = model_traj.reshape(-1, model_traj.shape[-1])
+        hosts = flat[jax.random.randint(k_host, (unsafe_samples,), 0, flat.shape[0])]
+        idx = jnp.asarray(tuple(coords))
+        c = min(1.0, float(_min_on_unsafe(barrier, unsafe, hosts.at[:, idx].set(box[:, idx]))))
+    bound = 1.0 - min(1.0, b_max / c) if c > 0 else 0.0
+    return PracticalBound(bound, float(delta), float(delta_state), b_max, c, c_box, barrier, unsafe, metrics)
 
 
 @eqx.filter_jit
 def _max_on(B, trajectories):
     return jnp.max(jax.vmap(jax.vmap(B))(trajectories))
+
+
+@eqx.filter_jit
+def _min_on_unsafe(B, unsafe, states):
+    inside = jax.vmap(unsafe)(states)
+    return jnp.min(jnp.where(inside, jax.vmap(B)(states), jnp.inf))

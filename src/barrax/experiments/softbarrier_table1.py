@@ -1,0 +1,239 @@
+"""`softbarrier-table1`: Table 1 of the soft-barrier paper (Wang et al., ICML'23) for sde2d, cart-pole, rocket, UAV.
+
+For every system and seed: Algorithm 1 with the preset's lambda ("ours") and the same pipeline with lambda = 0 (no
+barrier term, the reference row), then on the true stochastic system the empirical safe rate s_e over 500 initial
+states from S_0, the practical lower bound 1 - eta of Remark 2 (model and system paired by common random numbers),
+and the return J(pi); mean (std) over seeds, wall time per system. Every run is kept (loadable by `barrax.load`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .._errors import unknown
+from ..report import tables
+from ..runs import RunWriter
+
+NAME = "softbarrier-table1"
+SYSTEMS = ("sde2d", "cartpole-sde", "rocket", "uav")
+LABELS = {"sde2d": "2D", "cartpole-sde": "Cartpole", "rocket": "Rocket", "uav": "UAV"}
+# Table 1 of the paper, "Ours": s_e %, 1 - eta %, J (mean, std)
+PAPER = {
+    "sde2d": ((99.9, 0.09), (97.6, 1.3), (-67.3, 4.9)),
+    "cartpole-sde": ((100.0, 0.0), (86.6, 2.9), (-24.4, 4.7)),
+    "rocket": ((100.0, 0.0), (89.9, 1.6), (-143.2, 1.6)),
+    "uav": ((99.6, 0.3), (93.2, 2.2), (-847.1, 6.5)),
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    train_preset: str
+    """The `soft_barrier.preset` of every run."""
+    seeds: int
+    """Seeds per system of the main row (default of --seeds)."""
+    reference_seeds: int
+    """Seeds per system of the lambda = 0 reference row (at most --seeds); 0 = no reference row."""
+
+
+PRESETS = {"quick": Preset("quick", 3, 1), "standard": Preset("standard", 3, 3), "paper": Preset("paper", 3, 3)}
+
+
+def run(
+    preset: str = "quick",
+    out: Path | str = "runs/experiments/softbarrier-table1",
+    seeds: int | None = None,
+    overwrite: bool = False,
+    progress: Callable[[str, int, int], None] | None = None,
+    only: Sequence[str] = (),
+    **overrides,
+) -> Path:
+    """Train and evaluate every system (or those in `only`) for seeds 0 .. seeds - 1, write report.md, results.json,
+    figures and runs under `out`. `overrides` are passed to every `soft_barrier.preset` (e.g. iterations=2)."""
+    from ..soft_barrier import train as sbt
+    from ..soft_barrier import trained
+
+    if preset not in PRESETS:
+        raise unknown("preset", preset, PRESETS)
+    for name in only:
+        if name not in SYSTEMS:
+            raise unknown("system", name, SYSTEMS)
+    p = PRESETS[preset]
+    n_seeds = seeds or p.seeds
+    systems = [s for s in SYSTEMS if not only or s in only]
+    n_ref = min(p.reference_seeds, n_seeds)
+    jobs = [(s, "ours", seed) for s in systems for seed in range(n_seeds)]
+    jobs += [(s, "lambda=0", seed) for s in systems for seed in range(n_ref)]
+    results: dict[str, dict] = {}
+    with RunWriter(out, overwrite) as w:
+        start = time.perf_counter()
+        for i, (system, setting, seed) in enumerate(jobs):
+            if progress:
+                progress(NAME, i, len(jobs))
+            cfg = sbt.preset(p.train_preset, system, **overrides)
+            if setting == "lambda=0":
+                cfg = sbt.preset(p.train_preset, system, **{**overrides, "lam": 0.0})
+            slug = f"{system}-{setting.replace('=', '')}-seed{seed}"
+            result = sbt.train(cfg, seed)
+            trained.save(w.path(f"runs/{slug}"), result, seed)
+            results[slug] = {
+                "system": system,
+                "setting": setting,
+                "seed": seed,
+                "lam": cfg.lam,
+                **result.evaluation,
+                "metrics": result.metrics,
+            }
+        if progress:
+            progress(NAME, len(jobs), len(jobs))
+        wall = time.perf_counter() - start
+        figs = _figures(results, systems, w)
+        w.json("results.json", {"preset": preset, "seeds": n_seeds, "wall_time": wall, "results": results})
+        w.text("report.md", report(preset, p, n_seeds, results, systems, wall, figs))
+        return w.commit()
+
+
+def _figures(results: dict, systems, w) -> list[str]:
+    from ..soft_barrier import trained
+
+    names = []
+    for system in systems:
+        runs = {
+            f"{r['setting']} seed {r['seed']}": r["metrics"]
+            for r in results.values()
+            if r["system"] == system and r["setting"] == "ours"
+        }
+        trained.barrier_curves(runs, w.path(f"figures/{system}-barrier.png"), system)
+        names.append(f"{system}-barrier.png")
+    return names
+
+
+def _ms(values, scale=1.0, digits=1) -> str:
+    v = scale * np.asarray(values, np.float64)
+    return f"{v.mean() + 0.0:.{digits}f} ({v.std():.{digits}f})"  # + 0.0: no "-0.0"
+
+
+HEADERS = ["system", "setting", "seeds", "s_e %", "1 - eta %", "J(pi)", "Delta", "eta*", "wall time / seed"]
+
+
+def table_rows(results: dict) -> list[list[str]]:
+    rows = []
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in results.values():
+        groups.setdefault((r["system"], r["setting"]), []).append(r)
+    order = {s: i for i, s in enumerate(SYSTEMS)}
+    for (system, setting), rs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] != "ours")):
+        rows.append(
+            [
+                LABELS.get(system, system),
+                setting,
+                str(len(rs)),
+                _ms([r["safe_rate"] for r in rs], 100),
+                _ms([r["bound"] for r in rs], 100),
+                _ms([r["return_mean"] for r in rs]),
+                _ms([r["delta"] for r in rs], digits=3),
+                _ms([r["eta_star"] for r in rs], digits=3),
+                f"{np.mean([r['wall_time'] for r in rs]):.0f} s",
+            ]
+        )
+    return rows
+
+
+def _paper_rows(systems) -> list[list[str]]:
+    rows = []
+    for s in systems:
+        (se, sd), (b, bd), (j, jd) = PAPER[s]
+        rows.append([LABELS[s], f"{se:g} ({sd:g})", f"{b:g} ({bd:g})", f"{j:g} ({jd:g})"])
+    return rows
+
+
+COUNT_HEADERS = ["system", "real steps", "real trajectories", "unsafe trajectories", "eval unsafe", "wall time (all runs)"]
+
+
+def _counts(results: dict, systems) -> list[list[str]]:
+    rows = []
+    for s in systems:
+        rs = [r for r in results.values() if r["system"] == s]
+        rows.append(
+            [
+                LABELS[s],
+                f"{sum(r['real_steps'] for r in rs):,}",
+                f"{sum(r['real_episodes'] for r in rs):,}",
+                f"{sum(r['unsafe_trajectories'] for r in rs):,}",
+                f"{sum(r['eval_unsafe'] for r in rs)} / {sum(r['eval_episodes'] for r in rs)}",
+                f"{sum(r['wall_time'] for r in rs):.0f} s",
+            ]
+        )
+    return rows
+
+
+def report(preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: float, figs: list[str]) -> str:
+    from ..soft_barrier import train as sbt
+
+    cfg = sbt.preset(p.train_preset, systems[0])
+    lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
+    valid = all(r["bound"] <= r["safe_rate"] for r in results.values())
+    figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
+    return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
+
+Algorithm 1 (`barrax train soft-barrier --preset {p.train_preset}`) per system: {n_seeds} seeds with the preset's
+lambda ("ours"; {lams}) and {min(p.reference_seeds, n_seeds)} with lambda = 0 (the same pipeline without the
+barrier term; the "seeds" column says how many). s_e: the fraction of {cfg.eval_episodes}
+episodes from S_0 on the **true stochastic system** that never enter S_u; 1 - eta: the practical lower bound of
+Remark 2; J(pi): the undiscounted return of those episodes. mean (std) over seeds. Total wall time {wall:.0f} s on
+this machine (2 cores, shared). Bound <= s_e in every run: **{"yes" if valid else "NO"}**.
+
+{tables.markdown(HEADERS, table_rows(results))}
+The paper's Table 1 (Ours), for comparison:
+
+{tables.markdown(["system", "s_e %", "1 - eta %", "J(pi)"], _paper_rows(systems))}
+Every real step is counted (training trajectories, the final policy's refit data, the {cfg.bound_trajectories} paired
+system trajectories of Remark 2 and the evaluation episodes):
+
+{tables.markdown(COUNT_HEADERS, _counts(results, systems))}
+## How the numbers are made, and where we deviate from the paper
+
+- **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
+  `soft_barrier.paired_deviation`): it is the model's pathwise error, not the noise (with independent noise Delta
+  was 0.47 on sde2d even for the true system as its own model). The paper does not say how it pairs them.
+- **The bound** is 1 - max B / c over the {cfg.bound_trajectories} model trajectories, B retrained on S_u + Delta
+  (closed-form Minkowski sums: sde2d's box, cart-pole's half-space, the cylinders), c = min B sampled on S_u + Delta
+  (Lemma 1 at level c, since a sigmoid only approaches 1; the paper reports 1 - max B). c is sampled on S_u + Delta
+  at the velocities and attitudes the model trajectories visit (the unsafe coordinates of trajectory states
+  replaced by uniform draws in S_u + Delta); the uniform-box minimum is in `results.json` (`bound_b_unsafe_min_box`).
+  Delta is measured on the coordinates S_u depends on (sde2d: both; cart-pole: x; rocket, UAV: position), which is
+  all the Minkowski argument uses; the whole-state Delta is `delta_state` in `results.json`.
+  The retraining is a fresh barrier with a per-state supermartingale hinge of weight 100 (`decrease_form="hinge"`)
+  instead of Eq. 4's plain mean, which lets states where B increases be paid for by others (Theorem 1 needs the
+  condition per state). The barriers inside Algorithm 1 use the hinge too (weight 20, S_0 and S_u weights 10).
+- **lambda** per system ({lams}): Definition 1 gives no value; J_hat / T has a different scale per system.
+- **eta(theta)** in the policy objective is mean_i max_t -log(1 - B) along model rollouts (non-saturating; Definition
+  1 has eta*^2 but no differentiable form), and J_hat is divided by the horizon so that lambda has one scale.
+- **The model** is a state-space neural SDE fitted by the Gaussian transition likelihood (Eq. 3), rolled out as the
+  discrete-time SDE of Eq. 2 (its fitted Gaussian transition; 4-18x faster than the Diffrax solve on 2 cores); the
+  code's latent SDE (GRU encoder, ELBO) is not used.
+- **Initial policies** (Algorithm 1's input): the code's linear gains on sde2d and cart-pole; on rocket and UAV a
+  hand-written PD controller plus a zero-initialised MLP residual (the code warm-starts from unpublished
+  checkpoints). The real trajectories carry Gaussian action noise ({cfg.action_noise:g} x the half-range) so the
+  model sees action contrast. Seeds run one after another; every jitted body compiles once and is reused.
+- **Budgets** are ours (`{p.train_preset}` preset: {cfg.iterations} iterations of {cfg.real_episodes} real
+  trajectories, policy Adam 3e-3, 1e-3 on the UAV); the paper needed about 8 h (cart-pole) and 1 day (rocket, UAV)
+  per run.
+
+{figures}
+
+Per-run reports and checkpoints are in `runs/`; every number is in `results.json`.
+"""
+
+
+def summary_rows(out: Path) -> list[list[str]]:
+    return table_rows(json.loads((Path(out) / "results.json").read_text())["results"])
+
+
+__all__ = ["HEADERS", "NAME", "PAPER", "PRESETS", "SYSTEMS", "run", "summary_rows"]

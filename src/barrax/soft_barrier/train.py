@@ -1,0 +1,659 @@
+"""Algorithm 1 of Wang et al. (ICML'23): safe RL with a generative-model-based soft barrier, and the final safety
+evaluation of Table 1.
+
+Each of `iterations` iterations (Algorithm 1, lines 2-7):
+1. `real_episodes` trajectories of the current policy on the **true** stochastic system (Gaussian action noise of
+   `action_noise` x the action half-range, ours: a deterministic policy alone gives the model no action contrast);
+   every real step and every trajectory that enters S_u is counted;
+2. the neural SDE refitted on all real transitions so far (Eq. 3; `models.neural_sde.fit`, warm-started);
+3. the soft barrier refitted on the model under the current policy (Eq. 4; `fit_barrier`, warm-started);
+4. `policy_steps` Adam steps on the policy, back-propagating -(J_hat / T) + lambda eta(theta)^2 through
+   `policy_rollouts` model rollouts (Eq. 5 and Definition 1), where eta(theta) = mean_i max_t -log(1 - B(s_hat^i(t)))
+   is a sampled, differentiable version of the quantity the practical bound reports (Remark 2, max B along model
+   trajectories): -log(1 - B) = softplus(logit) >= B, equal to B to first order where B is small, and unlike B it
+   does not saturate (no vanishing gradient) where model trajectories cross S_u (ours; the paper gives no form).
+   J_hat is divided by the horizon T so that lambda has one scale on every system (lambda T multiplies eta^2
+   against Eq. 5's J_hat).
+   lambda = 0 is the pipeline without the barrier term (Table 1's reference row); the barrier is still fitted.
+
+Then (`evaluate_final`): `final_episodes` more real trajectories of the final policy refit the model, the barrier
+is refitted for it (`barrier` config, warm), Theorem 1's eta* is estimated on the model (`eta_star`), Remark 2's
+practical bound is computed with model and system paired by common random numbers (`practical_bound`, a fresh
+barrier on S_u + Delta; its 500 system trajectories are real steps and are counted), and the empirical safe rate
+s_e and the return J(pi) are measured over `eval_episodes` (500) fresh initial states on the true stochastic system.
+
+Policies (`Policy`) are `clip(nominal(s) + K s + MLP(box-scaled s))` to the action box. Algorithm 1 takes an initial
+policy as input; ours per system (`INITIAL_POLICIES`): the code's initial linear gains on sde2d and cartpole-sde
+(`K` trained, no MLP, as the code's linear `Controller`), and on the 13-D systems a hand-written PD controller
+(`nominal`, fixed) plus a zero-initialised MLP residual that is trained (the code warm-starts from unpublished
+pre-trained checkpoints instead). Every jitted body compiles once per config: seeds and iterations reuse it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import BarraxError, unknown
+from ..envs import SafeEnv, make_jax
+from ..envs._rigid_body import dir_cosine
+from ..models import neural_sde as nsde
+from ..nn import ACTIVATIONS, MLP
+from . import barrier as _barrier
+from . import bound as _bound
+from .barrier import BarrierConfig, SoftBarrier, fit_barrier
+from .bound import PracticalBound, eta_star, paired_deviation, practical_bound
+
+SYSTEMS = ("sde2d", "cartpole-sde", "rocket", "uav")
+_TRACES: list[str] = []  # appended each time a jitted body of this module is traced (tests check "compile once")
+
+
+# --- initial policies ------------------------------------------------------------------------------------------
+
+G = 10.0
+
+
+def _rocket_pd(s):
+    """Translational PD descent to the origin (kp = 1, kd = 2) by body-frame thrust T = C_BI (a_d - g), g = -10 e_x."""
+    a_d = -s[:3] - 2 * s[3:6]
+    return dir_cosine(s[6:10]) @ (a_d - jnp.asarray([-G, 0.0, 0.0]))
+
+
+def _uav_pd(s):
+    """Geometric PD flight to the origin: thrust along b3 from a PD force, attitude by b3 x b3_desired, rotor mixer."""
+    q, w = s[6:10], s[10:13]
+    force = -s[:3] - 2 * s[3:6] + jnp.asarray([0.0, 0.0, G])
+    c_bi = dir_cosine(q)
+    b3 = c_bi.T[:, 2]
+    thrust = force @ b3
+    moment = 20 * c_bi @ jnp.cross(b3, force / jnp.linalg.norm(force)) - 8 * w
+    s13, s24 = (thrust + moment[2] / 0.01) / 2, (thrust - moment[2] / 0.01) / 2
+    return jnp.stack([s13 - moment[1] / 0.5, s24 - moment[0] / 0.5, s13 + moment[1] / 0.5, s24 + moment[0] / 0.5]) / 2
+
+
+NOMINALS: dict[str, Callable | None] = {"none": None, "rocket-pd": _rocket_pd, "uav-pd": _uav_pd}
+
+
+@dataclass(frozen=True)
+class InitialPolicy:
+    """Algorithm 1's input policy for one system."""
+
+    gain: tuple[float, ...]
+    """Initial K (row-major, act_dim x state dim), or () for K = 0 and not trained."""
+    nominal: str
+    """A fixed feedback added to the output (`NOMINALS`)."""
+    hidden: tuple[int, ...]
+    """Hidden widths of the MLP residual (zero last layer), () for none."""
+
+
+INITIAL_POLICIES = {
+    "sde2d": InitialPolicy((-1.0, -1.0), "none", ()),  # code l1.py: u = K s, K init [-1, -1], no bias
+    "cartpole-sde": InitialPolicy((-0.0652, -0.2577, -1.3080, -0.6947), "none", ()),  # code cartpole.py init
+    "rocket": InitialPolicy((), "rocket-pd", (64, 64)),  # code: MLP 13 -> 64 -> 64 -> 3; ours: + PD nominal
+    "uav": InitialPolicy((), "uav-pd", (64, 64)),  # code: MLP 13 -> 64 -> 64 -> 4; ours: + PD nominal
+}
+
+
+class Policy(eqx.Module):
+    """a = clip(nominal(s) + K s + MLP((s - centre) * scale), low, high) on one unbatched state."""
+
+    gain: jax.Array | None
+    mlp: MLP | None
+    centre: jax.Array
+    scale: jax.Array
+    low: jax.Array
+    high: jax.Array
+    nominal: str = eqx.field(static=True)
+
+    def __call__(self, s: jax.Array) -> jax.Array:
+        s = jnp.asarray(s, jnp.float32)
+        a = jnp.zeros_like(self.low)
+        fn = NOMINALS[self.nominal]
+        if fn is not None:
+            a = a + fn(s)
+        if self.gain is not None:
+            a = a + self.gain @ s
+        if self.mlp is not None:
+            a = a + self.mlp((s - jax.lax.stop_gradient(self.centre)) * jax.lax.stop_gradient(self.scale))
+        return jnp.clip(a, jax.lax.stop_gradient(self.low), jax.lax.stop_gradient(self.high))
+
+
+def init_policy(key: jax.Array, env: SafeEnv, activation: str = "relu") -> Policy:
+    """The system's initial policy (`INITIAL_POLICIES`); the MLP residual's last layer is zero."""
+    ip = INITIAL_POLICIES[env.id]
+    d, m = env.spec.dim, int(np.prod(env.action_space.shape))
+    gain = jnp.asarray(ip.gain, jnp.float32).reshape(m, d) if ip.gain else None
+    mlp = None
+    if ip.hidden:
+        mlp = MLP(d, m, ip.hidden, activation, key=key)
+        last = mlp.layers[-1]
+        mlp = eqx.tree_at(lambda x: (x.layers[-1].weight, x.layers[-1].bias), mlp, (last.weight * 0, last.bias * 0))
+    low, high = (jnp.asarray(x, jnp.float32) for x in (env.spec.box_low, env.spec.box_high))
+    a_low, a_high = (jnp.asarray(x, jnp.float32).reshape(m) for x in (env.action_space.low, env.action_space.high))
+    return Policy(gain, mlp, (low + high) / 2, 2 / (high - low), a_low, a_high, ip.nominal)
+
+
+# --- config ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SoftBarrierConfig:
+    """Algorithm 1 on one system. "paper" = the paper gives it, "code" = the original code, "ours" otherwise."""
+
+    env: str = "sde2d"
+    """The system: sde2d, cartpole-sde, rocket or uav."""
+    iterations: int = 10
+    """N of Algorithm 1: outer iterations (ours; the code runs 100-500 outer epochs)."""
+    real_episodes: int = 16
+    """Trajectories on the true system per iteration, Algorithm 1 line 3 (ours)."""
+    action_noise: float = 0.1
+    """Gaussian action noise of those trajectories, as a fraction of the action half-range (ours; 0 = the paper)."""
+    lam: float = 1.0
+    """lambda of Definition 1, on eta^2 against J_hat / T; 0 = no barrier term (Table 1's reference row) (ours)."""
+    gamma: float = 1.0
+    """Discount of Eq. 5 (the paper gives none; 1 matches Table 1's undiscounted J)."""
+    policy_steps: int = 50
+    """Adam steps on the policy per iteration (ours)."""
+    policy_rollouts: int = 64
+    """N of Eq. 5: model rollouts per policy step (ours)."""
+    policy_lr: float = 3e-3
+    """Adam step size of the policy (code: 1e-4 on the UAV's MLP; ours)."""
+    policy_clip: float = 1.0
+    """Global gradient-norm clip of the policy update (ours; model rollouts can be stiff)."""
+    policy_activation: str = "relu"
+    """Hidden activation of the MLP residual (code: ReLU)."""
+    model: nsde.NeuralSDEConfig = field(default_factory=nsde.NeuralSDEConfig)
+    """The neural SDE and its per-iteration fit (`steps` Adam steps per iteration; dt must be the system's)."""
+    barrier: BarrierConfig = field(default_factory=lambda: _barrier.PRESETS["quick"])
+    """The soft barrier and its per-iteration fit (warm-started every iteration)."""
+    final_episodes: int = 64
+    """Real trajectories of the final policy that the final model refit uses (ours; counted)."""
+    final_model_steps: int = 2000
+    """Adam steps of that final model refit (ours)."""
+    bound_barrier: BarrierConfig = field(default_factory=lambda: dataclasses.replace(_barrier.PRESETS["quick"], steps=2000))
+    """The final evaluation's Remark 2 barrier, fitted fresh on S_u + Delta."""
+    bound_trajectories: int = 500
+    """Paired model / system trajectories of Remark 2 (Table 1: 500; their system steps are counted)."""
+    eval_episodes: int = 500
+    """Episodes from S_0 on the true system for s_e and J(pi) (Table 1: 500)."""
+
+    def validate(self) -> None:
+        """Raise `BarraxError` naming the first bad value and what is allowed."""
+        if self.env not in SYSTEMS:
+            raise unknown("soft-barrier env", self.env, SYSTEMS)
+
+        def pos_int(x):
+            return isinstance(x, int) and not isinstance(x, bool) and x >= 1
+
+        def number(x):
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+        checks = {
+            "iterations": (pos_int(self.iterations), "an integer >= 1"),
+            "real_episodes": (pos_int(self.real_episodes), "an integer >= 1"),
+            "action_noise": (number(self.action_noise) and self.action_noise >= 0, "a finite number >= 0"),
+            "lam": (number(self.lam) and self.lam >= 0, "a finite number >= 0 (0: no barrier term)"),
+            "gamma": (number(self.gamma) and 0 < self.gamma <= 1, "a number in (0, 1]"),
+            "policy_steps": (pos_int(self.policy_steps), "an integer >= 1"),
+            "policy_rollouts": (pos_int(self.policy_rollouts), "an integer >= 1"),
+            "policy_lr": (number(self.policy_lr) and self.policy_lr > 0, "a finite number > 0"),
+            "policy_clip": (number(self.policy_clip) and self.policy_clip > 0, "a finite number > 0"),
+            "policy_activation": (self.policy_activation in ACTIVATIONS, ", ".join(sorted(ACTIVATIONS))),
+            "final_episodes": (pos_int(self.final_episodes), "an integer >= 1"),
+            "final_model_steps": (pos_int(self.final_model_steps), "an integer >= 1"),
+            "bound_trajectories": (pos_int(self.bound_trajectories), "an integer >= 1"),
+            "eval_episodes": (pos_int(self.eval_episodes), "an integer >= 1"),
+        }
+        for name, (ok, allowed) in checks.items():
+            if not ok:
+                raise BarraxError(f"bad soft-barrier config value {name}={getattr(self, name)!r}; allowed: {allowed}")
+        self.model.validate()
+        self.barrier.validate()
+        self.bound_barrier.validate()
+        dt = make_jax(self.env).spec.dt
+        if not math.isclose(self.model.dt, dt, rel_tol=1e-9):
+            raise BarraxError(f"bad soft-barrier config value model.dt={self.model.dt!r}; allowed: {dt:g} ({self.env}'s dt)")
+
+
+PRESET_NAMES = ("quick", "standard", "paper")
+# lambda per system (ours; the paper gives none): about 3x the magnitude of the initial policy's reward per step
+# (sde2d ~0.5, rocket ~3, UAV ~11), so that lambda eta^2 can outweigh J_hat / T where eta ~ 1; on cart-pole 10: at
+# lambda = 1 the learned policy passed within 6 mm of x = -0.75, inside S_u + Delta, so the bound was 0.
+LAMBDAS = {"sde2d": 1.0, "cartpole-sde": 10.0, "rocket": 10.0, "uav": 30.0}
+# Barrier fits of every preset (ours, not Eq. 4's plain mean): a per-state supermartingale hinge, weighted so that
+# low B on S_0 propagates along the policy's model trajectories. Measured on sde2d (quick, one trained policy):
+# Remark 2's bound 0.29 with Eq. 4 as written (3000 steps), 0.56 / 0.95 / 0.97 with the hinge at weight 1 / 20 / 50.
+# S_0 and S_u terms weighted alike (10), so that B = 1 everywhere (a sigmoid's dead end) is never cheaper than B = 0.
+_HINGE_LOOP = {"decrease_form": "hinge", "decrease_weight": 20.0, "init_weight": 10.0, "unsafe_weight": 10.0, "unsafe_batch": 256}
+# The Remark 2 barrier is fitted fresh (not warm-started), with Eq. 4's unit S_0 and S_u weights: measured on sde2d
+# (quick), bound 0.986 fresh vs 0 warm-started from the loop barrier (high along the trajectories it was pushed off).
+_HINGE_BOUND = {"decrease_form": "hinge", "decrease_weight": 100.0}
+
+
+def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBarrierConfig:
+    """The named budget for `env`, with `overrides` (top-level fields) applied and validated.
+
+    - quick: minutes on 2 cores (tests, demo, `softbarrier-table1 --preset quick`);
+    - standard: about 4x quick's iterations and steps (tens of minutes per system);
+    - paper: the code's sizes where it gives them (hidden 128 model, 500-sample barrier batches, 100 iterations);
+      hours per system on 2 cores.
+    """
+    if name not in PRESET_NAMES:
+        raise unknown("soft-barrier preset", name, PRESET_NAMES)
+    if env not in SYSTEMS:
+        raise unknown("soft-barrier env", env, SYSTEMS)
+    system = make_jax(env)
+    big = env in ("rocket", "uav")
+    if name == "quick":
+        model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64))
+        barrier = dataclasses.replace(_barrier.PRESETS["quick"], steps=300, rollouts=32, **_HINGE_LOOP)
+        bound_b = dataclasses.replace(_barrier.PRESETS["quick"], steps=3000, rollouts=64, **_HINGE_BOUND)
+        cfg = SoftBarrierConfig(
+            env=env,
+            iterations=8,
+            real_episodes=16,
+            policy_steps=40,
+            policy_rollouts=32 if big else 64,
+            # UAV at 3e-3: the MLP residual diverged on seeds 1 and 2 (J -2170); at 1e-3 J -938 (24) over 3 seeds.
+            # The rocket at 1e-3: J -222 (38) against -160 (27) at 3e-3, equally safe; it keeps 3e-3.
+            policy_lr=1e-3 if env == "uav" else 3e-3,
+            model=model,
+            barrier=barrier,
+            final_model_steps=1500 if big else 1000,
+            bound_barrier=bound_b,
+        )
+    elif name == "standard":
+        model = nsde.config_for(system, "quick", steps=1000)
+        barrier = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=600, rollouts=64, **_HINGE_LOOP)
+        bound_b = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=6000, rollouts=128, **_HINGE_BOUND)
+        cfg = SoftBarrierConfig(
+            env=env,
+            iterations=30,
+            real_episodes=32,
+            policy_steps=100,
+            model=model,
+            barrier=barrier,
+            final_model_steps=4000,
+            bound_barrier=bound_b,
+        )
+    else:
+        model = nsde.config_for(system, "paper")
+        barrier = dataclasses.replace(_barrier.PRESETS["paper"], **_HINGE_LOOP)
+        bound_b = dataclasses.replace(_barrier.PRESETS["paper"], steps=10000, **_HINGE_BOUND)
+        cfg = SoftBarrierConfig(
+            env=env,
+            iterations=100,
+            real_episodes=32,
+            policy_steps=150,
+            policy_rollouts=256,
+            policy_lr=1e-3,
+            model=model,
+            barrier=barrier,
+            final_model_steps=10000,
+            bound_barrier=bound_b,
+        )
+    cfg = dataclasses.replace(cfg, lam=LAMBDAS[env])
+    try:
+        cfg = dataclasses.replace(cfg, **overrides)
+    except TypeError as e:
+        raise BarraxError(f"bad soft-barrier config override: {e}") from None
+    cfg.validate()
+    return cfg
+
+
+# --- real trajectories -----------------------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def real_episodes(env: SafeEnv, policy: Policy, key: jax.Array, n: int, noise: float | jax.Array):
+    """n episodes of `policy` (+ Gaussian action noise `noise` x the half-range) on the true system from S_0.
+
+    Returns per episode (n, T, ...): `obs`, `action`, `next_obs`, `alive` (the step was taken: the episode had not
+    ended), `reward`, and per episode `unsafe` (entered S_u) and `ret` (return until done). Episodes end at S_u.
+    """
+    _TRACES.append("real_episodes")
+    horizon = env.spec.horizon
+    half = (policy.high - policy.low) / 2
+
+    def episode(k):
+        k0, k1 = jax.random.split(k)
+
+        def body(carry, kt):
+            state, alive = carry
+            k_noise, k_step = jax.random.split(kt)
+            a = policy(state.s) + noise * half * jax.random.normal(k_noise, half.shape)
+            a = jnp.clip(a, policy.low, policy.high)
+            nxt, r, done, info = env.step(k_step, state, a)
+            out = {"obs": state.s, "action": a, "next_obs": nxt.s, "alive": alive, "reward": r, "hit": alive & info["unsafe"]}
+            return (nxt, alive & ~done), out
+
+        _, out = jax.lax.scan(body, (env.reset(k0), jnp.bool_(True)), jax.random.split(k1, horizon))
+        out["unsafe"] = jnp.any(out.pop("hit"))
+        out["ret"] = jnp.sum(jnp.where(out["alive"], out["reward"], 0.0))
+        return out
+
+    return jax.vmap(episode)(jax.random.split(key, n))
+
+
+class Buffer:
+    """A fixed-capacity host buffer of real transitions (so the model fit compiles once)."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.data = {
+            "obs": np.zeros((capacity, obs_dim), np.float32),
+            "action": np.zeros((capacity, act_dim), np.float32),
+            "next_obs": np.zeros((capacity, obs_dim), np.float32),
+        }
+        self.size = 0
+
+    def add(self, episodes: dict) -> int:
+        """Append the taken steps of `episodes`; returns how many."""
+        mask = np.asarray(episodes["alive"]).reshape(-1)
+        n = int(mask.sum())
+        if self.size + n > self.data["obs"].shape[0]:
+            raise BarraxError(f"the transition buffer (capacity {self.data['obs'].shape[0]}) is full")
+        for k in self.data:
+            x = np.asarray(episodes[k]).reshape(mask.shape[0], -1)
+            self.data[k][self.size : self.size + n] = x[mask]
+        self.size += n
+        return n
+
+    def jax(self):
+        return {k: jnp.asarray(v) for k, v in self.data.items()}, self.size
+
+
+# --- the policy update (Eq. 5 + lambda eta^2) ------------------------------------------------------------------
+
+
+def _policy_objective(policy, model, B, env, key, cfg):
+    spec = env.spec
+    k0, k1 = jax.random.split(key)
+    s0 = jax.vmap(spec.sample_initial)(jax.random.split(k0, cfg.policy_rollouts)).astype(jnp.float32)
+
+    def one(k, s):
+        def body(x, kt):
+            a = policy(x)
+            nxt = model.step(kt, x, a)
+            return nxt, (x, a, nxt)
+
+        _, (xs, acts, nxts) = jax.lax.scan(body, s, jax.random.split(k, spec.horizon))
+        rewards = jax.vmap(env.reward)(xs, acts, nxts)
+        discount = cfg.gamma ** jnp.arange(spec.horizon, dtype=jnp.float32)
+        b_max = jnp.max(jax.nn.softplus(jax.vmap(B.logit)(jnp.concatenate([s[None], nxts]))))
+        return jnp.sum(discount * rewards), b_max
+
+    j_hat, b_max = jax.vmap(one)(jax.random.split(k1, cfg.policy_rollouts), s0)
+    j_hat, eta = jnp.mean(j_hat), jnp.mean(b_max)
+    loss = -j_hat / spec.horizon + cfg.lam * eta**2
+    return loss, {"j_hat": j_hat, "eta": eta, "policy_loss": loss}
+
+
+def transition(model: nsde.NeuralSDE) -> nsde.GaussianTransition:
+    """The model as Algorithm 1 rolls it out: the discrete-time SDE of Eq. 2 (`GaussianTransition`)."""
+    return nsde.GaussianTransition(model)
+
+
+def _policy_optimizer(cfg: SoftBarrierConfig):
+    return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(cfg.policy_clip), optax.adam(cfg.policy_lr)), 5)
+
+
+@eqx.filter_jit
+def policy_update(policy: Policy, opt_state, model, B, env: SafeEnv, key: jax.Array, cfg: SoftBarrierConfig):
+    """`cfg.policy_steps` Adam steps on -(J_hat / T) + lambda eta^2 through the model (one `lax.scan`)."""
+    _TRACES.append("policy_update")
+    params, static = eqx.partition(policy, eqx.is_inexact_array)
+    opt = _policy_optimizer(cfg)
+
+    def loss_fn(p, k):
+        return _policy_objective(eqx.combine(p, static), model, B, env, k, cfg)
+
+    def body(carry, k):
+        p, o = carry
+        grads, terms = jax.grad(loss_fn, has_aux=True)(p, k)
+        grads = _only_trainable(grads)
+        updates, o = opt.update(grads, o, p)
+        return (optax.apply_updates(p, updates), o), terms
+
+    (params, opt_state), terms = jax.lax.scan(body, (params, opt_state), jax.random.split(key, cfg.policy_steps))
+    return eqx.combine(params, static), opt_state, terms
+
+
+def _only_trainable(grads: Policy) -> Policy:
+    """Zero the gradient of the fixed arrays (state and action scaling)."""
+    zero = jax.tree.map(jnp.zeros_like, (grads.centre, grads.scale, grads.low, grads.high))
+    return eqx.tree_at(lambda g: (g.centre, g.scale, g.low, g.high), grads, zero)
+
+
+def init_policy_optimizer(policy: Policy, cfg: SoftBarrierConfig):
+    """The policy's optimiser state."""
+    return _policy_optimizer(cfg).init(eqx.filter(policy, eqx.is_inexact_array))
+
+
+# --- barrier diagnostics (Figs. 4-7) -----------------------------------------------------------------------------
+
+
+@eqx.filter_jit
+def barrier_diagnostics(B, model, policy, env: SafeEnv, key: jax.Array, n: int = 512):
+    """max B on n S_0 draws, min B on the S_u states among 16 n state-box draws (grafted onto model-rollout states
+    when the unsafe coordinates are known, see `practical_bound`), and the supermartingale term
+    mean(E[B(s')] - B(s)) (8 model draws per state) on model-rollout states outside S_u."""
+    _TRACES.append("diagnostics")
+    spec = env.spec
+    k0, k1, k2, k3 = jax.random.split(key, 4)
+    s_init = jax.vmap(spec.sample_initial)(jax.random.split(k0, n)).astype(jnp.float32)
+    box = spec.sample_box(k1, 16 * n)
+    states = _barrier._rollouts(model, policy, s_init[:64], k2, spec.horizon).reshape(-1, spec.dim)
+    coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    if coords is not None:  # S_u at the rollouts' other coordinates, as practical_bound's c
+        idx = jnp.asarray(coords)
+        hosts = states[jax.random.randint(jax.random.fold_in(k1, 1), (box.shape[0],), 0, states.shape[0])]
+        box = hosts.at[:, idx].set(box[:, idx])
+    unsafe = jax.vmap(spec.is_unsafe)(box)
+    b_box = jax.vmap(B)(box)
+    keep = ~jax.vmap(spec.is_unsafe)(states)
+    nxt = jnp.mean(_barrier._next_state_values(B, model, policy, states, k3, 8), axis=1)
+    dec = jnp.sum(jnp.where(keep, nxt - jax.vmap(B)(states), 0.0)) / jnp.maximum(jnp.sum(keep), 1)
+    return {
+        "b_init_max": jnp.max(jax.vmap(B)(s_init)),
+        "b_unsafe_min": jnp.min(jnp.where(unsafe, b_box, jnp.inf)),
+        "supermartingale": dec,
+    }
+
+
+# --- Algorithm 1 -------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SoftBarrierResult:
+    """What `train` returns: the final networks, per-iteration metrics, the final evaluation and trajectories."""
+
+    config: SoftBarrierConfig
+    policy: Policy
+    model: nsde.NeuralSDE
+    barrier: SoftBarrier
+    """The barrier fitted for the final policy on S_u (eta*, the certificate's B)."""
+    bound_barrier: SoftBarrier
+    """The barrier of Remark 2, retrained on S_u + Delta."""
+    metrics: list[dict]
+    evaluation: dict
+    system_trajectories: np.ndarray
+    """A few paired system trajectories of the final policy (k, T + 1, d), for Fig. 3."""
+    model_trajectories: np.ndarray
+    """Their model twins (same initial states and Brownian increments)."""
+    wall_time: float
+
+
+def _floats(d: dict) -> dict:
+    return {k: (float(v) if np.ndim(v) == 0 else [float(x) for x in np.asarray(v).ravel()]) for k, v in d.items()}
+
+
+def train(
+    config: SoftBarrierConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None
+) -> SoftBarrierResult:
+    """Algorithm 1 then the final evaluation (see the module docstring); `progress(i, n, row)` after each iteration."""
+    config.validate()
+    start = time.perf_counter()
+    env = make_jax(config.env)
+    spec = env.spec
+    d, m = spec.dim, int(np.prod(env.action_space.shape))
+    key = jax.random.key(seed)
+    k_pol, k_model, k_bar, key = jax.random.split(key, 4)
+    policy = init_policy(k_pol, env, config.policy_activation)
+    p_opt = init_policy_optimizer(policy, config)
+    model = nsde.init(k_model, d, m, config.model)
+    m_opt = nsde.init_optimizer(model, config.model)
+    B = _barrier.init(k_bar, spec, config.barrier)
+    capacity = (config.iterations * config.real_episodes + config.final_episodes) * spec.horizon
+    buf = Buffer(capacity, d, m)
+    counts = {"real_steps": 0, "unsafe_trajectories": 0, "real_episodes": 0}
+    rows: list[dict] = []
+    noise = jnp.float32(config.action_noise)
+    coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    for it in range(config.iterations):
+        t0 = time.perf_counter()
+        key, k_real, k_fit, k_b, k_p, k_diag = jax.random.split(key, 6)
+        eps = real_episodes(env, policy, k_real, config.real_episodes, noise)
+        counts["real_steps"] += buf.add(eps)
+        counts["unsafe_trajectories"] += int(np.sum(eps["unsafe"]))
+        counts["real_episodes"] += config.real_episodes
+        data, size = buf.jax()
+        model, m_opt, m_metrics = nsde.fit(model, m_opt, data, size, k_fit, config.model)
+        tm = transition(model)
+        B, b_metrics = fit_barrier(B, tm, policy, spec, k_b, config.barrier, unsafe_coords=coords)
+        policy, p_opt, p_terms = policy_update(policy, p_opt, tm, B, env, k_p, config)
+        diag = barrier_diagnostics(B, tm, policy, env, k_diag)
+        row = {
+            "iteration": it + 1,
+            **counts,
+            "train_unsafe_rate": float(np.mean(eps["unsafe"])),
+            "train_return": float(np.mean(eps["ret"])),
+            "model_nll": float(m_metrics["nll"]),
+            "barrier_loss": float(b_metrics["loss"][-1]),
+            "barrier_init": float(b_metrics["init"][-1]),
+            "barrier_unsafe": float(b_metrics["unsafe"][-1]),
+            "barrier_decrease": float(b_metrics["decrease"][-1]),
+            **_floats(diag),
+            "j_hat": float(p_terms["j_hat"][-1]),
+            "eta": float(p_terms["eta"][-1]),
+            "time": time.perf_counter() - start,
+            "iteration_time": time.perf_counter() - t0,
+        }
+        rows.append(row)
+        if progress:
+            progress(it + 1, config.iterations, row)
+    train_time = time.perf_counter() - start
+    key, k_final = jax.random.split(key)
+    evaluation, model, B, pb, paired = evaluate_final(env, policy, model, m_opt, B, buf, counts, k_final, config)
+    evaluation["train_time"] = train_time
+    evaluation["wall_time"] = time.perf_counter() - start
+    return SoftBarrierResult(
+        config,
+        policy,
+        model,
+        B,
+        pb.barrier,
+        rows,
+        evaluation,
+        paired[1][:16],
+        paired[0][:16],
+        evaluation["wall_time"],
+    )
+
+
+@eqx.filter_jit
+def evaluate_policy(env: SafeEnv, policy, key: jax.Array, n: int):
+    """Empirical safe rate s_e and the returns of n noise-free episodes of `policy` from S_0 on the true system."""
+    eps = real_episodes(env, policy, key, n, jnp.float32(0.0))
+    return 1.0 - jnp.mean(eps["unsafe"]), eps["ret"], jnp.sum(eps["alive"]), jnp.sum(eps["unsafe"])
+
+
+def evaluate_final(env, policy, model, m_opt, B, buf, counts, key, config: SoftBarrierConfig):
+    """The final policy's model refit, eta* (Theorem 1 on the model), Remark 2's bound and s_e, J on the system."""
+    spec = env.spec
+    k_data, k_fit, k_bar, k_eta, k_pb, k_eval, k_pair = jax.random.split(key, 7)
+    eps = real_episodes(env, policy, k_data, config.final_episodes, jnp.float32(0.0))
+    counts["real_steps"] += buf.add(eps)
+    counts["unsafe_trajectories"] += int(np.sum(eps["unsafe"]))
+    counts["real_episodes"] += config.final_episodes
+    data, size = buf.jax()
+    final_model_cfg = dataclasses.replace(config.model, steps=config.final_model_steps)
+    model, m_opt, m_metrics = nsde.fit(model, m_opt, data, size, k_fit, final_model_cfg)
+    tm = transition(model)
+    B, _ = fit_barrier(B, tm, policy, spec, k_bar, config.barrier, unsafe_coords=_bound._UNSAFE_COORDS.get(spec.is_unsafe))
+    eta = _eta_star(B, tm, policy, spec, k_eta)
+    pb: PracticalBound = practical_bound(
+        tm, env, policy, spec, k_pb, config.bound_barrier, n_trajectories=config.bound_trajectories
+    )
+    counts["real_steps"] += config.bound_trajectories * spec.horizon  # the paired system trajectories
+    counts["real_episodes"] += config.bound_trajectories
+    s_e, returns, steps, unsafe = evaluate_policy(env, policy, k_eval, config.eval_episodes)
+    counts["real_steps"] += int(steps)
+    counts["unsafe_trajectories"] += int(unsafe)
+    counts["real_episodes"] += config.eval_episodes
+    s0 = jax.vmap(spec.sample_initial)(jax.random.split(k_pair, 16))
+    _, model_traj, system_traj = paired_deviation(tm, env, policy, s0, k_pair, spec.horizon)
+    returns = np.asarray(returns)
+    evaluation = {
+        "safe_rate": 1.0 - int(unsafe) / config.eval_episodes,  # exact (a float32 mean can give -5e-8 for 0)
+        "eval_unsafe": int(unsafe),
+        "eval_episodes": config.eval_episodes,
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "bound": pb.bound,
+        "delta": pb.delta,
+        "delta_state": pb.delta_state,
+        "bound_b_max": pb.b_max,
+        "bound_b_unsafe_min": pb.b_unsafe_min,
+        "bound_b_unsafe_min_box": pb.b_unsafe_min_box,
+        "eta_star": float(eta.eta),
+        "eta_b_init_max": float(eta.b_init_max),
+        "eta_b_unsafe_min": float(eta.b_unsafe_min),
+        "eta_slack": float(eta.slack),
+        "final_model_nll": float(m_metrics["nll"]),
+        **counts,
+    }
+    return evaluation, model, B, pb, (np.asarray(model_traj), np.asarray(system_traj))
+
+
+def _eta_star(B, model, policy, spec, key):
+    """Theorem 1 on the model from samples: 2000 S_0 draws; the S_u states among 65536 box draws, grafted onto
+    model-rollout states when the unsafe coordinates are known (as `practical_bound`'s c); and the states of 64
+    model rollouts outside S_u for the supermartingale slack (32 next-state draws each)."""
+    k0, k1, k2, k3, k4 = jax.random.split(key, 5)
+    s_init = jax.vmap(spec.sample_initial)(jax.random.split(k0, 2000)).astype(jnp.float32)
+    states = _barrier.rollouts(model, policy, s_init[:64], k2, spec.horizon).reshape(-1, spec.dim)
+    box = spec.sample_box(k1, 65536)
+    coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    if coords is not None:
+        idx = jnp.asarray(coords)
+        box = states[jax.random.randint(k4, (box.shape[0],), 0, states.shape[0])].at[:, idx].set(box[:, idx])
+    s_unsafe = box[np.asarray(jax.vmap(spec.is_unsafe)(box))]
+    s_dec = states[~np.asarray(jax.vmap(spec.is_unsafe)(states))]
+    return eta_star(B, model, policy, s_init, s_unsafe, s_dec, k3, horizon=spec.horizon, n_next=32)
+
+
+__all__ = [
+    "INITIAL_POLICIES",
+    "NOMINALS",
+    "PRESET_NAMES",
+    "SYSTEMS",
+    "Policy",
+    "SoftBarrierConfig",
+    "SoftBarrierResult",
+    "evaluate_policy",
+    "init_policy",
+    "policy_update",
+    "preset",
+    "real_episodes",
+    "train",
+]

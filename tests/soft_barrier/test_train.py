@@ -1,0 +1,156 @@
+"""Algorithm 1 (soft_barrier.train) and soft-barrier runs: the quick preset on sde2d is safe with a valid, useful
+bound; compile once; run save/load round trip; certificate and filter; bad input."""
+
+import dataclasses
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import barrax
+from barrax import BarraxError
+from barrax.soft_barrier import train as sbt
+from barrax.soft_barrier import trained
+
+
+@pytest.fixture(scope="module")
+def quick():
+    before = list(sbt._TRACES)
+    result = sbt.train(sbt.preset("quick", "sde2d"), seed=0)
+    new = sbt._TRACES[len(before) :]
+    return result, new
+
+
+def test_quick_preset_on_sde2d_is_safe_and_its_bound_is_valid_and_useful(quick):
+    result, _ = quick
+    e = result.evaluation
+    print({k: v for k, v in e.items() if isinstance(v, float)})
+    assert e["eval_episodes"] == 500
+    assert e["safe_rate"] >= 0.999
+    assert 0.0 <= e["bound"] <= e["safe_rate"]  # the bound never exceeds the measured safe rate
+    assert e["bound"] >= 0.9  # and says something (the paper: 97.6 %)
+    assert e["bound"] <= 1 - e["bound_b_max"] + 1e-9  # dividing by c < 1 only lowers Remark 2's 1 - max B
+    assert 0 < e["delta"] < 0.3  # common random numbers: the model's pathwise error, not the noise
+    assert e["eta_star"] <= 1.0 and e["eta_b_init_max"] < 0.05
+    assert -100 < e["return_mean"] < -40  # the paper: -67.3 (4.9)
+
+
+def test_every_real_step_and_unsafe_trajectory_is_counted(quick):
+    result, _ = quick
+    c, e, rows = result.config, result.evaluation, result.metrics
+    assert [r["iteration"] for r in rows] == list(range(1, c.iterations + 1))
+    assert rows[-1]["real_episodes"] == c.iterations * c.real_episodes
+    assert all(a["real_steps"] < b["real_steps"] for a, b in zip(rows, rows[1:]))
+    # the initial gain K = (-1, -1) enters the unsafe box: training counts those trajectories
+    assert rows[0]["unsafe_trajectories"] >= 1 and rows[0]["train_unsafe_rate"] > 0.5
+    extra = c.final_episodes + c.bound_trajectories + c.eval_episodes
+    assert e["real_episodes"] == rows[-1]["real_episodes"] + extra
+    assert e["real_steps"] >= rows[-1]["real_steps"] + c.bound_trajectories * 100 + e["eval_episodes"]
+    assert e["unsafe_trajectories"] >= rows[-1]["unsafe_trajectories"] + e["eval_unsafe"]
+
+
+def test_the_loop_compiles_once_across_iterations(quick):
+    _, traces = quick
+    assert traces.count("policy_update") == 1
+    assert traces.count("diagnostics") == 1
+
+
+def test_run_round_trip_certificate_and_filter(quick, tmp_path):
+    result, _ = quick
+    run = trained.save(tmp_path / "run", result, seed=0)
+    loaded = barrax.load(tmp_path / "run")
+    assert loaded.method == "soft-barrier" and loaded.env_id == "sde2d"
+    s = jax.vmap(loaded.env.spec.sample_initial)(jax.random.split(jax.random.key(1), 64))
+    np.testing.assert_allclose(loaded.policy(s), run.policy(s), rtol=1e-6)
+    np.testing.assert_allclose(loaded.policy(s), jax.vmap(result.policy)(s), rtol=1e-6)
+    bound = result.evaluation["bound"]
+    assert loaded.p == pytest.approx(bound)
+    h = 1.0 - jax.vmap(result.bound_barrier)(s) - bound
+    np.testing.assert_allclose(loaded.certificate(s), h, rtol=1e-5, atol=1e-6)
+    assert bool(jnp.all(loaded.certificate(s) >= 0))  # S_0 is certified at the run's own level
+    deep = jnp.asarray([[-0.5, 1.45]])  # the middle of the unsafe box
+    assert float(loaded.certificate(deep)[0]) < 0
+    other = trained.load(tmp_path / "run", p=0.5)
+    np.testing.assert_allclose(other.certificate(s), h + bound - 0.5, rtol=1e-5, atol=1e-6)
+    with pytest.raises(BarraxError, match=r"level p must be a number in \(0, 1\), got 1.5"):
+        loaded.with_level(1.5)
+    # filter: keep a nominal action whose predicted next state is certified, replace one that is not
+    a, info = loaded.filter(jax.random.key(0), s[0], loaded.policy(s[0]))
+    assert not bool(info["intervened"]) and np.allclose(a, loaded.policy(s[0]))
+    near = jnp.asarray([-0.5, 1.1])  # just below the box, heading up under a large push
+    a, info = loaded.filter(jax.random.key(0), near, jnp.asarray([5.0]))
+    assert bool(info["intervened"]) and np.allclose(a, loaded.policy(near))
+    for name in ("config.json", "metrics.jsonl", "eval.json", "checkpoint.eqx", "report.md", "figures/trajectories.png"):
+        assert (tmp_path / "run" / name).is_file(), name
+    assert "Soft barrier (Algorithm 1) on sde2d" in (tmp_path / "run" / "report.md").read_text()
+    with pytest.raises(BarraxError, match="already exists"):
+        trained.save(tmp_path / "run", result, seed=0)
+
+
+def test_lambda_zero_is_a_supported_setting():
+    cfg = sbt.preset("quick", "sde2d", lam=0.0)
+    assert cfg.lam == 0.0
+    env = barrax.envs.make_jax("sde2d")
+    pol = sbt.init_policy(jax.random.key(0), env)
+    model = barrax.models.neural_sde.init(jax.random.key(1), 2, 1, cfg.model)
+    B = barrax.soft_barrier.init(jax.random.key(2), env.spec, cfg.barrier)
+    one = dataclasses.replace(cfg, policy_steps=2, policy_rollouts=4)
+    opt = sbt.init_policy_optimizer(pol, one)
+    new, _, terms = sbt.policy_update(pol, opt, sbt.transition(model), B, env, jax.random.key(3), one)
+    assert np.all(np.isfinite(np.asarray(terms["policy_loss"])))
+    np.testing.assert_allclose(terms["policy_loss"], -terms["j_hat"] / env.spec.horizon, rtol=1e-6)
+    assert not np.allclose(new.gain, pol.gain)  # J_hat alone moves the policy
+
+
+def test_initial_policies_are_the_codes_gains_and_the_pd_controllers():
+    sde = sbt.init_policy(jax.random.key(0), barrax.envs.make_jax("sde2d"))
+    np.testing.assert_allclose(sde(jnp.asarray([1.0, 2.0])), [-3.0])
+    rocket = barrax.envs.make_jax("rocket")
+    pol = sbt.init_policy(jax.random.key(0), rocket)
+    s = rocket.reset(jax.random.key(0)).s
+    np.testing.assert_allclose(pol(s), jnp.clip(sbt._rocket_pd(s), -20, 20), rtol=1e-6)  # zero MLP residual
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"env": "nope"}, "unknown soft-barrier env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
+        ({"name": "huge"}, "unknown soft-barrier preset 'huge'; allowed: paper, quick, standard"),
+        ({"lam": -1.0}, "bad soft-barrier config value lam=-1.0; allowed: a finite number >= 0"),
+        ({"gamma": 0.0}, "bad soft-barrier config value gamma=0.0; allowed: a number in (0, 1]"),
+        ({"iterations": 0}, "bad soft-barrier config value iterations=0; allowed: an integer >= 1"),
+        ({"policy_activation": "gelu"}, "bad soft-barrier config value policy_activation='gelu'"),
+        ({"itterations": 3}, "bad soft-barrier config override"),
+    ],
+)
+def test_bad_config_values_raise_barrax_errors_naming_them(kwargs, message):
+    kwargs = dict(kwargs)
+    name, env = kwargs.pop("name", "quick"), kwargs.pop("env", "sde2d")
+    with pytest.raises(BarraxError) as err:
+        sbt.preset(name, env, **kwargs)
+    assert message in str(err.value)
+
+
+def test_model_dt_must_be_the_systems():
+    cfg = sbt.preset("quick", "sde2d")
+    bad = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dt=0.1))
+    with pytest.raises(BarraxError, match=r"model.dt=0.1; allowed: 0.06 \(sde2d's dt\)"):
+        bad.validate()
+    with pytest.raises(BarraxError, match="unknown soft-barrier env 'pendulum-upright'"):
+        sbt.SoftBarrierConfig(env="pendulum-upright").validate()
+
+
+def test_cli_rejects_an_unknown_env_and_preset_in_one_line():
+    for args, message in (
+        (["--env", "nope"], "unknown env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
+        (["--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick, standard"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "barrax.cli", "train", "soft-barrier", *args], capture_output=True, text=True, timeout=300
+        )
+        assert proc.returncode == 2
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], proc.stderr
