@@ -88,3 +88,27 @@ class NextStateShield(eqx.Module):
         intervene = value < 0
         action = jnp.where(intervene, self.fallback(obs), nominal_action)
         return action, {"intervened": intervene, "value": value}
+
+
+class ShieldedRun:
+    """What the runs whose filter is a `NextStateShield` serve (CRABS, soft barriers): jitted, batched
+    `certificate` and `policy`, and the one-step `filter`. Subclasses call `_serve` once their networks are loaded."""
+
+    def _serve(self, h, policy, safety_filter) -> None:
+        from ._batch import over_leading_axes
+
+        self._h = jax.jit(over_leading_axes(h))
+        self._pi = jax.jit(over_leading_axes(policy))
+        self._filter = eqx.filter_jit(safety_filter.__call__)
+
+    def certificate(self, obs) -> jax.Array:
+        """h(obs) >= 0 means certified safe; batched over leading axes."""
+        return self._h(jnp.asarray(obs, jnp.float32))
+
+    def policy(self, obs) -> jax.Array:
+        """The run's policy (its action); batched over leading axes."""
+        return self._pi(jnp.asarray(obs, jnp.float32))
+
+    def filter(self, key, obs, nominal_action):
+        """`(action, info)`: the nominal action if every predicted next state is certified, else the fallback's."""
+        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))

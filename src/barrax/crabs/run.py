@@ -15,16 +15,14 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
 from ..evaluate import rollout, summarize
-from ..filters import NextStateShield
+from ..filters import NextStateShield, ShieldedRun
 from ..policies import Deterministic, Uniform
 from ..report import figures, tables
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
@@ -34,27 +32,6 @@ from .controllers import safe_controller
 from .pretrain import PretrainConfig, fit
 
 METHOD = "crabs-pretrain"
-
-
-class ShieldedRun:
-    """What both CRABS run types serve: jitted, batched `certificate` and `policy`, and the one-step `filter`."""
-
-    def _serve(self, h, policy, safety_filter) -> None:
-        self._h = jax.jit(over_leading_axes(h))
-        self._pi = jax.jit(over_leading_axes(policy))
-        self._filter = eqx.filter_jit(safety_filter.__call__)
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes."""
-        return self._h(jnp.asarray(obs, jnp.float32))
-
-    def policy(self, obs) -> jax.Array:
-        """The run's policy (its action); batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action if every predicted next state is certified, else the fallback's."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
 
 
 class PretrainRun(ShieldedRun):

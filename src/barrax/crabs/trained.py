@@ -22,7 +22,7 @@ from .. import __version__
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
-from ..filters import NextStateShield
+from ..filters import NextStateShield, ShieldedRun
 from ..models import ensemble as ens
 from ..report import figures, tables
 from ..rl import sac
@@ -30,7 +30,6 @@ from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
 from .cotrain import CrabsConfig, CrabsResult, train, twin
-from .run import ShieldedRun
 
 METHOD = "crabs"
 

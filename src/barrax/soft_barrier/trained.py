@@ -21,15 +21,13 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
-from ..filters import NextStateShield
+from ..filters import NextStateShield, ShieldedRun
 from ..models import neural_sde as nsde
 from ..report import figures, tables
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics, read_record
@@ -55,8 +53,8 @@ class _MeanNext(eqx.Module):
         return self.model.predict(obs, action)[0][None]
 
 
-class SoftBarrierRun:
-    """A restored `soft-barrier` run (see the module docstring)."""
+class SoftBarrierRun(ShieldedRun):
+    """A restored `soft-barrier` run (see the module docstring); its certificate is h(obs) = (1 - B(obs)) - p."""
 
     method = METHOD
 
@@ -68,9 +66,7 @@ class SoftBarrierRun:
         self.p = _level(self.evaluation["bound"]) if p is None else p
         self.h = certificate(bound_barrier, self.p)  # raises BarraxError for p outside (0, 1)
         self.safety_filter = NextStateShield(self.h, _MeanNext(model), policy)
-        self._h = jax.jit(over_leading_axes(self.h))
-        self._pi = jax.jit(over_leading_axes(policy))
-        self._filter = eqx.filter_jit(self.safety_filter.__call__)
+        self._serve(self.h, policy, self.safety_filter)
 
     def with_level(self, p: float) -> SoftBarrierRun:
         """The same run with the certificate's level p in (0, 1)."""
@@ -78,18 +74,6 @@ class SoftBarrierRun:
             self.run_dir, self.config, self.policy_net, self.model, self.barrier, self.bound_barrier, self.seed,
             self.evaluation, p,
         )  # fmt: skip
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) = (1 - B(obs)) - p; >= 0 means certified; batched over leading axes."""
-        return self._h(jnp.asarray(obs, jnp.float32))
-
-    def policy(self, obs) -> jax.Array:
-        """The learned policy's action; batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action if h(model mean next state) >= 0, else the learned policy's."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
 
     @property
     def metrics(self) -> list[dict]:
