@@ -18,6 +18,7 @@ from barrax.soft_barrier import trained
 
 @pytest.fixture(scope="module")
 def quick():
+    jax.clear_caches()  # another test in this process may have compiled the same bodies: count this run's traces
     before = list(sbt._TRACES)
     result = sbt.train(sbt.preset("quick", "sde2d"), seed=0)
     new = sbt._TRACES[len(before) :]
