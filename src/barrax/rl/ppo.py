@@ -1,0 +1,296 @@
+"""PPO (Schulman et al. 2017) for continuous actions on a black-box gymnasium env, CleanRL's MuJoCo defaults.
+
+`ppo_continuous_action.py` settings: one env, rollouts of 2048 steps, GAE(0.99, 0.95), 10 epochs of 32 minibatches,
+clip 0.2, value coefficient 0.5, no entropy bonus, Adam 3e-4 annealed linearly to 0, gradient norm clipped at 0.5,
+64x64 tanh actor and critic, a state-independent log-std, running observation normalisation (clipped at 10) and
+reward scaling by the running std of the discounted return (clipped at 10), actions clipped to the box.
+
+The env is stepped on the host (one jitted policy call per step); GAE and the whole update (epochs x minibatches)
+are one jitted function per rollout. Episode returns are those of the env's own reward, before any scaling.
+Every real step and violation (`info["unsafe"]`) is counted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import equinox as eqx
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import BarraxError
+from ..nn import MLP
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (defaults: CleanRL's `ppo_continuous_action.py`)."""
+
+    total_steps: int = 1_000_000
+    """Real environment steps."""
+    num_steps: int = 2048
+    """Steps per rollout (one update per rollout)."""
+    epochs: int = 10
+    """Passes over each rollout."""
+    minibatches: int = 32
+    """Minibatches per pass (num_steps must be a multiple)."""
+    lr: float = 3e-4
+    """Adam step size (annealed linearly to 0 over training if `anneal_lr`)."""
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    """Clipping of the probability ratio (and of the value update)."""
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the actor and the critic (tanh)."""
+    clip_obs: float = 10.0
+    """Normalised observations are clipped to +-clip_obs."""
+    clip_reward: float = 10.0
+    """Scaled rewards are clipped to +-clip_reward."""
+
+    def validate(self) -> None:
+        ok = {
+            "total_steps": self.total_steps >= self.num_steps,
+            "num_steps": self.num_steps >= 1,
+            "minibatches": self.minibatches >= 1 and self.num_steps % self.minibatches == 0,
+            "epochs": self.epochs >= 1,
+            "lr": self.lr > 0,
+            "gamma": 0 <= self.gamma < 1,
+            "gae_lambda": 0 <= self.gae_lambda <= 1,
+            "clip": self.clip > 0,
+        }
+        for name, good in ok.items():
+            if not good:
+                raise BarraxError(
+                    f"bad PPO config value {name}={getattr(self, name)!r}; need total_steps >= num_steps, minibatches "
+                    "dividing num_steps, gamma in [0, 1), gae_lambda in [0, 1], positive epochs, lr and clip"
+                )
+
+
+class ActorCritic(eqx.Module):
+    """Gaussian policy N(mean(o), exp(log_std)) and value v(o), both on normalised observations."""
+
+    actor: MLP
+    critic: MLP
+    log_std: jax.Array
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden, *, key):
+        ka, kc = jax.random.split(key)
+        self.actor = MLP(obs_dim, action_dim, hidden, "tanh", key=ka)
+        self.critic = MLP(obs_dim, 1, hidden, "tanh", key=kc)
+        self.log_std = jnp.zeros(action_dim)
+
+    def log_prob(self, obs, action):
+        mean = self.actor(obs)
+        z = (action - mean) / jnp.exp(self.log_std)
+        return jnp.sum(-0.5 * z**2 - self.log_std - 0.5 * math.log(2 * math.pi))
+
+    def value(self, obs):
+        return self.critic(obs)[0]
+
+
+class Normaliser(NamedTuple):
+    """Running mean and variance of observations (frozen into the policy after training)."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    count: float
+
+    def update(self, x: np.ndarray) -> Normaliser:
+        n = self.count + 1
+        delta = x - self.mean
+        mean = self.mean + delta / n
+        var = self.var + (delta * (x - mean) - self.var) / n
+        return Normaliser(mean, var, n)
+
+    def __call__(self, x: np.ndarray, clip: float) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip).astype(np.float32)
+
+
+class PPOPolicy(eqx.Module):
+    """The trained deterministic policy on raw observations: clip(mean(normalise(obs))) in the action box."""
+
+    net: ActorCritic
+    obs_mean: jax.Array
+    obs_std: jax.Array
+    clip_obs: float = eqx.field(static=True)
+    low: jax.Array
+    high: jax.Array
+
+    def __call__(self, obs):
+        o = jnp.clip((obs - self.obs_mean) / self.obs_std, -self.clip_obs, self.clip_obs)
+        return jnp.clip(self.net.actor(o), self.low, self.high)
+
+
+def _update_fn(cfg: PPOConfig):
+    opt = optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm), optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr, eps=1e-5)
+    )
+    mb = cfg.num_steps // cfg.minibatches
+
+    def loss_fn(net, b):
+        logp = jax.vmap(net.log_prob)(b["obs"], b["action"])
+        ratio = jnp.exp(logp - b["logp"])
+        adv = (b["adv"] - b["adv"].mean()) / (b["adv"].std() + 1e-8)
+        pg = jnp.mean(jnp.maximum(-adv * ratio, -adv * jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip)))
+        v = jax.vmap(net.value)(b["obs"])
+        v_clipped = b["value"] + jnp.clip(v - b["value"], -cfg.clip, cfg.clip)
+        v_loss = 0.5 * jnp.mean(jnp.maximum((v - b["ret"]) ** 2, (v_clipped - b["ret"]) ** 2))
+        entropy = jnp.sum(net.log_std + 0.5 * math.log(2 * math.pi * math.e))
+        return pg - cfg.ent_coef * entropy + cfg.vf_coef * v_loss, (pg, v_loss)
+
+    @eqx.filter_jit
+    def update(net, opt_state, roll, last_value, lr, key):
+        # GAE: `term` = termination (no bootstrap), `end` = any episode end (the advantage does not run on)
+        next_values = jnp.append(roll["value"][1:], last_value)
+        # at an episode end the next value is that of the (terminal or truncated) successor, stored in `next_value`
+        next_values = jnp.where(roll["end"] > 0, roll["next_value"], next_values)
+
+        def gae_step(adv_next, x):
+            r, v, v_next, term, end = x
+            delta = r + cfg.gamma * v_next * (1.0 - term) - v
+            adv = delta + cfg.gamma * cfg.gae_lambda * (1.0 - end) * adv_next
+            return adv, adv
+
+        _, adv = jax.lax.scan(
+            gae_step, 0.0, (roll["reward"], roll["value"], next_values, roll["term"], roll["end"]), reverse=True
+        )
+        batch = {**roll, "adv": adv, "ret": adv + roll["value"]}
+
+        def epoch(carry, k):
+            def minibatch(carry, idx):
+                net, st = carry
+                b = jax.tree.map(lambda x: x[idx], batch)
+                (loss, aux), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(net, b)
+                updates, st = opt.update(grads, st, eqx.filter(net, eqx.is_array))
+                return (eqx.apply_updates(net, updates), st), jnp.stack([loss, *aux])
+
+            perm = jax.random.permutation(k, cfg.num_steps).reshape(cfg.minibatches, mb)
+            return jax.lax.scan(minibatch, carry, perm)
+
+        opt_state = _set_lr(opt_state, lr)
+        (net, opt_state), losses = jax.lax.scan(epoch, (net, opt_state), jax.random.split(key, cfg.epochs))
+        return net, opt_state, jnp.mean(losses.reshape(-1, 3), axis=0)
+
+    return opt, update
+
+
+def _set_lr(opt_state, lr):
+    inner = opt_state[1]
+    inner.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+    return opt_state
+
+
+def train(
+    make_env: Callable[[], gymnasium.Env],
+    cfg: PPOConfig,
+    seed: int = 0,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[PPOPolicy, dict]:
+    """Train PPO for `cfg.total_steps` real steps; returns the deterministic policy and the counts and curve.
+
+    Counts: `steps`, `episodes`, `violations`, `wall_s`, `curve` (env step, mean return of the episodes finished
+    in each rollout, on the env's own reward).
+    """
+    cfg.validate()
+    env = make_env()
+    space = env.action_space
+    if not isinstance(space, gymnasium.spaces.Box):
+        raise BarraxError(f"PPO here needs a Box action space; the env has {space}")
+    obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(space.shape))
+    key = jax.random.key(seed)
+    key, k = jax.random.split(key)
+    net = ActorCritic(obs_dim, act_dim, cfg.hidden, key=k)
+    opt, update = _update_fn(cfg)
+    opt_state = opt.init(eqx.filter(net, eqx.is_array))
+
+    @eqx.filter_jit
+    def score(net, obs, action, succ):
+        return jax.vmap(net.log_prob)(obs, action), jax.vmap(net.value)(obs), jax.vmap(net.value)(succ)
+
+    rng = np.random.default_rng(seed)
+    norm = Normaliser(np.zeros(obs_dim), np.ones(obs_dim), 1e-4)
+    ret_norm, disc_return = Normaliser(np.zeros(()), np.ones(()), 1e-4), 0.0
+    raw, _ = env.reset(seed=seed)
+    norm = norm.update(raw)
+    counts = {"steps": 0, "episodes": 0, "violations": 0}
+    curve, ep_return, episode = [], 0.0, 0
+    updates = cfg.total_steps // cfg.num_steps
+    start = time.perf_counter()
+    for u in range(updates):
+        lr = cfg.lr * (1.0 - u / updates) if cfg.anneal_lr else cfg.lr
+        # acting is a numpy forward pass of the small actor: no device dispatch per real step
+        weights = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in net.actor.layers]
+        std = np.exp(np.asarray(net.log_std))
+        names = ("obs", "action", "reward", "term", "end", "succ")
+        roll = {
+            n: np.zeros((cfg.num_steps, obs_dim if n in ("obs", "succ") else act_dim if n == "action" else 1), np.float32)
+            for n in names
+        }
+        finished = []
+        for t in range(cfg.num_steps):
+            o = norm(raw, cfg.clip_obs)
+            x = o
+            for w, b in weights[:-1]:
+                x = np.tanh(w @ x + b)
+            a = (weights[-1][0] @ x + weights[-1][1] + std * rng.standard_normal(act_dim)).astype(np.float32)
+            raw, r, term, trunc, info = env.step(np.clip(a, space.low, space.high))
+            counts["steps"] += 1
+            counts["violations"] += int(bool(info.get("unsafe", False)))
+            ep_return += float(r)
+            disc_return = disc_return * cfg.gamma + float(r)
+            ret_norm = ret_norm.update(np.asarray(disc_return))
+            scaled = float(np.clip(r / math.sqrt(float(ret_norm.var) + 1e-8), -cfg.clip_reward, cfg.clip_reward))
+            norm = norm.update(raw)
+            roll["obs"][t], roll["action"][t], roll["reward"][t] = o, a, scaled
+            roll["term"][t], roll["end"][t] = float(term), float(term or trunc)
+            if term or trunc:
+                roll["succ"][t] = norm(raw, cfg.clip_obs)  # bootstrapped through a truncation, not a termination
+                finished.append(ep_return)
+                counts["episodes"] += 1
+                episode += 1
+                ep_return, disc_return = 0.0, 0.0
+                raw, _ = env.reset(seed=seed + episode)
+                norm = norm.update(raw)
+        logp, values, succ_values = score(net, jnp.asarray(roll["obs"]), jnp.asarray(roll["action"]), jnp.asarray(roll["succ"]))
+        last = score(net, jnp.asarray(norm(raw, cfg.clip_obs))[None], jnp.zeros((1, act_dim)), jnp.zeros((1, obs_dim)))[1][0]
+        batch = {
+            "obs": jnp.asarray(roll["obs"]),
+            "action": jnp.asarray(roll["action"]),
+            "logp": logp,
+            "value": values,
+            "next_value": succ_values,
+            "reward": jnp.asarray(roll["reward"][:, 0]),
+            "term": jnp.asarray(roll["term"][:, 0]),
+            "end": jnp.asarray(roll["end"][:, 0]),
+        }
+        key, k = jax.random.split(key)
+        net, opt_state, losses = update(net, opt_state, batch, last, jnp.asarray(lr, jnp.float32), k)
+        if not np.all(np.isfinite(np.asarray(losses))):
+            raise BarraxError(f"PPO diverged at real step {counts['steps']}: losses {np.asarray(losses)}")
+        if finished:
+            curve.append({"steps": counts["steps"], "return": float(np.mean(finished))})
+        if progress is not None:
+            progress(u + 1, updates)
+    counts["wall_s"] = time.perf_counter() - start
+    counts["curve"] = curve
+    policy = PPOPolicy(
+        net,
+        jnp.asarray(norm.mean, jnp.float32),
+        jnp.asarray(np.sqrt(norm.var + 1e-8), jnp.float32),
+        float(cfg.clip_obs),
+        jnp.asarray(space.low, jnp.float32),
+        jnp.asarray(space.high, jnp.float32),
+    )
+    return policy, counts
