@@ -1,7 +1,21 @@
-"""Replay buffers and transition collection."""
+"""Replay buffers, transition collection, and offline datasets (Minari / D4RL storage and safety relabelling)."""
 
-from . import replay
+from . import offline, relabel, replay
 from .collect import collect_gym
+from .offline import check_arrays, concat, data_dir, load, save
+from .relabel import zero_one
 from .replay import Replay
 
-__all__ = ["Replay", "collect_gym", "replay"]
+__all__ = [
+    "Replay",
+    "check_arrays",
+    "collect_gym",
+    "concat",
+    "data_dir",
+    "load",
+    "offline",
+    "relabel",
+    "replay",
+    "save",
+    "zero_one",
+]

@@ -1,0 +1,78 @@
+"""Relabelling offline datasets for safe value functions."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .._errors import BarraxError
+from .offline import check_arrays
+
+
+def _predicate(is_unsafe: Callable, obs: np.ndarray, what: str) -> np.ndarray:
+    out = np.asarray(is_unsafe(obs))
+    if out.shape != (len(obs),) or out.dtype.kind not in "biuf":
+        raise BarraxError(
+            f"zero_one: is_unsafe({what}) returned shape {out.shape} dtype {out.dtype}; expected ({len(obs)},) bool"
+        )
+    return out.astype(bool)
+
+
+def zero_one(arrays, is_unsafe: Callable) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    """The zero-one safety relabelling of Safe Value Functions (Theorem IV.1), on s' rather than s.
+
+    `is_unsafe` maps a batch of observations (N, obs_dim) to (N,) bools (numpy or jax arrays). For each kept row:
+    - `rewards` = 1 - unsafe(next_obs) and `terminals` = unsafe(next_obs): the transition that enters the unsafe set
+      carries reward 0 and ends the episode; `costs` = unsafe(next_obs) as float32;
+    - `timeouts` = the source episode ended there (a timeout, or a source terminal that is not an unsafe entry, which
+      becomes a truncation), or later rows of its episode were dropped, and it is not an unsafe entry.
+    Dropped rows: those whose start obs is already unsafe (they can't occur in the safe-terminated MDP), and those
+    that come after an unsafe observation within the same source episode (a source that kept going after a fall).
+    The source's own terminals and rewards are not reused.
+
+    Returns `(arrays, summary)`; summary counts `rows` (input), `kept`, `dropped_unsafe_start`, `dropped_after_unsafe`
+    (safe start, but after an unsafe observation in the episode), `unsafe_entries` (kept rows with terminals) and
+    `terminals_to_timeouts` (source terminals that did not enter the unsafe set).
+    """
+    data = check_arrays(arrays, "zero_one")
+    n = len(data["rewards"])
+    unsafe_start = _predicate(is_unsafe, data["observations"], "observations")
+    unsafe_next = _predicate(is_unsafe, data["next_observations"], "next_observations")
+    ends = data["terminals"] | data["timeouts"]
+    episode = np.concatenate([[0], np.cumsum(ends)[:-1]])
+    first = np.flatnonzero(np.concatenate([[True], episode[1:] != episode[:-1]]))  # first row of each episode
+    flag = (unsafe_start | unsafe_next).astype(np.int64)
+    seen = np.cumsum(flag) - flag  # unsafe observations in rows strictly before, from the dataset's start
+    after_unsafe = seen - seen[first][episode] > 0  # ... within the same episode
+    keep = ~unsafe_start & ~after_unsafe
+    # the last kept row of an episode whose later rows were dropped is where that episode now ends
+    last_kept = np.zeros(n, bool)
+    kept_rows = np.flatnonzero(keep)
+    if len(kept_rows):
+        is_last = np.concatenate([episode[kept_rows][1:] != episode[kept_rows][:-1], [True]])
+        last_kept[kept_rows[is_last]] = True
+    truncated_here = last_kept & (np.concatenate([episode[1:] == episode[:-1], [False]]))
+    out = {
+        "observations": data["observations"][keep],
+        "actions": data["actions"][keep],
+        "rewards": (1.0 - unsafe_next[keep]).astype(np.float32),
+        "next_observations": data["next_observations"][keep],
+        "terminals": unsafe_next[keep],
+        "timeouts": ((ends | truncated_here) & ~unsafe_next)[keep],
+        "costs": unsafe_next[keep].astype(np.float32),
+    }
+    summary = {
+        "rows": n,
+        "kept": int(keep.sum()),
+        "dropped_unsafe_start": int(unsafe_start.sum()),
+        "dropped_after_unsafe": int((~unsafe_start & after_unsafe).sum()),
+        "unsafe_entries": int(out["terminals"].sum()),
+        "terminals_to_timeouts": int((data["terminals"] & ~unsafe_next & keep).sum()),
+    }
+    if not keep.any():
+        raise BarraxError(f"zero_one: every one of the {n} rows starts unsafe or follows an unsafe observation; nothing is left")
+    return out, summary
+
+
+__all__ = ["zero_one"]
