@@ -40,12 +40,12 @@ def test_envs_table_lists_every_system():
         (["train", "svf", "--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick"),
         (["train", "svf", "--dqn.total-stepz", "5"], "--dqn.total-stepz"),
         (["train", "svf", "--dqn.total-steps", "many"], "many"),
-        (["train", "magic"], "unknown method 'magic'; allowed: crabs, crabs-pretrain, soft-barrier, svf"),
+        (["train", "magic"], "unknown method 'magic'; allowed: crabs, crabs-pretrain, soft-barrier, svf, svf-offline"),
         (["eval", "/nonexistent/run"], "run directory '/nonexistent/run' does not exist"),
         (
             ["experiment", "nope"],
             "unknown experiment 'nope'; allowed: crabs-fig2, crabs-fig3, softbarrier-fig3, softbarrier-table1, "
-            "svf-cartpole-ablation, verify-table",
+            "svf-cartpole-ablation, svf-fig3, svf-fig4, svf-table1, svf-table2, svf-table3, verify-table",
         ),
         (["experiment", "svf-cartpole-ablation", "--preset", "huge"], "unknown preset 'huge'"),
         (["frobnicate"], "unknown command 'frobnicate'"),

@@ -24,6 +24,7 @@ from .soft_barrier.train import PRESET_NAMES as SOFT_BARRIER_PRESETS
 from .soft_barrier.train import SoftBarrierConfig
 from .svf import PRESETS as SVF_PRESETS
 from .svf import SvfConfig
+from .svf.offline import OfflineConfig
 
 console = Console(stderr=True)
 
@@ -181,19 +182,59 @@ def run_train_soft_barrier(args: list[str]) -> None:
     console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
 
 
+@dataclass(frozen=True)
+class TrainSvfOffline:
+    """Train an offline safe value function: CQL or TD3+BC on a zero-one relabelled Hopper/Walker2d dataset."""
+
+    config: Annotated[OfflineConfig, tyro.conf.arg(name="")]
+    preset: Literal["quick", "standard", "paper"] = "quick"
+    """quick (20k updates, 50k-transition datasets), standard (200k, 200k) or paper (1M, 1M)."""
+    seed: int = 0
+    """Random seed."""
+    out: Path = Path("runs/svf-offline")
+    """Run directory to create."""
+    overwrite: bool = False
+    """Replace `out` if it exists."""
+    root: Path | None = None
+    """Dataset store (default: $BARRAX_DATA, else the user cache dir); a missing dataset is made there first."""
+
+
+def run_train_svf_offline(args: list[str]) -> None:
+    from .report import tables
+    from .svf import offline
+
+    name = _preset_arg(args, offline.PRESETS, "quick")
+    cmd = _parse(
+        TrainSvfOffline, args, "barrax train svf-offline", default=TrainSvfOffline(config=offline.preset(name), preset=name)
+    )
+    cmd.config.validate()
+    if cmd.out.exists() and not cmd.overwrite:
+        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    with _progress() as bar:
+        task = bar.add_task(f"svf-offline {cmd.config.env}-{cmd.config.dataset} {cmd.config.algo} seed {cmd.seed}", total=None)
+        run, ev = offline.train_run(
+            cmd.config, cmd.seed, cmd.out, cmd.overwrite, cmd.root, lambda i, n: bar.update(task, completed=i, total=n)
+        )
+    title = f"svf-offline on {cmd.config.env}: {cmd.config.learner.num_updates:,} updates in {ev['train_wall_time']:.0f} s"
+    tables.show(title, ["metric", "value"], offline.metric_rows(ev), _out())
+    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
+
+
 def run_train(args: list[str]) -> None:
     methods = {
         "svf": run_train_svf,
         "crabs-pretrain": run_train_pretrain,
         "crabs": run_train_crabs,
         "soft-barrier": run_train_soft_barrier,
+        "svf-offline": run_train_svf_offline,
     }
     if not args or args[0] in ("-h", "--help"):
         print(
             "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf             safe value function (DQN, zero-one reward)\n"
             "  crabs-pretrain  CRABS certificate of a shipped safe controller (true dynamics)\n"
             "  crabs           CRABS: certificate, model and policy co-trained with zero-violation exploration\n"
-            "  soft-barrier    soft barrier with a neural SDE model (Algorithm 1), safety-probability bound\n\n"
+            "  soft-barrier    soft barrier with a neural SDE model (Algorithm 1), safety-probability bound\n"
+            "  svf-offline     safe value function from offline MuJoCo data (CQL or TD3+BC critic)\n\n"
             "`barrax train METHOD --help` lists the method's options."
         )
         return
@@ -493,6 +534,88 @@ def run_eval(cmd: Eval) -> None:
     tables.show(f"{cmd.run_dir}: {run.method} on {cfg.eval_env_id}", ["metric", "value"], rows, _out())
 
 
+# --- barrax data ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DataMake:
+    """Make an offline dataset NAME = SYSTEM-KIND (hopper|walker2d x random|medium|expert|mixed) as a Minari dataset.
+
+    medium and expert need the system's behaviour SAC; it is trained first (and cached) if it is not there yet.
+    """
+
+    name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
+    """e.g. hopper-medium or walker2d-mixed."""
+    preset: Literal["quick", "standard", "paper"] = "quick"
+    """quick: 50k transitions per kind, a 30k-step behaviour SAC; standard: 200k and a 300k-step SAC (about an hour);
+    paper: 1M transitions and the 300k-step SAC."""
+    size: int | None = None
+    """Transitions per kind instead of the preset's (the dataset id then ends in -nSIZE)."""
+    seed: int = 0
+    """Collection seed."""
+    root: Path | None = None
+    """Dataset store (default: $BARRAX_DATA, else the user cache dir)."""
+    overwrite: bool = False
+    """Collect again even if the dataset exists."""
+
+
+@dataclass(frozen=True)
+class DataInfo:
+    """Describe a dataset: a barrax or Minari dataset id, a Minari dataset directory, or a D4RL-style .hdf5/.npz file."""
+
+    source: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SOURCE")]
+    """Dataset id or path."""
+    root: Path | None = None
+    """Dataset store (default: $BARRAX_DATA, else the user cache dir)."""
+
+
+def run_data(args: list[str]) -> None:
+    commands = {
+        "make": lambda a: run_data_make(_parse(DataMake, a, "barrax data make")),
+        "info": lambda a: run_data_info(_parse(DataInfo, a, "barrax data info")),
+    }
+    if not args or args[0] in ("-h", "--help"):
+        print(
+            "usage: barrax data COMMAND [OPTIONS]\n\ncommands:\n  make NAME     collect an offline dataset (e.g. hopper-mixed)\n"
+            "  info SOURCE   size, episodes, returns and falls of a dataset\n"
+        )
+        return
+    if args[0] not in commands:
+        raise unknown("data command", args[0], commands)
+    commands[args[0]](args[1:])
+
+
+def run_data_make(cmd: DataMake) -> None:
+    from .svf import datasets
+
+    datasets.parse_name(cmd.name)
+    did = datasets.make_dataset(
+        cmd.name, cmd.preset, size=cmd.size, root=cmd.root, seed=cmd.seed, overwrite=cmd.overwrite, log=console.print
+    )
+    run_data_info(DataInfo(did, cmd.root))
+
+
+def run_data_info(cmd: DataInfo) -> None:
+    import numpy as np
+
+    from .data import offline
+    from .report import tables
+
+    arrays, meta = offline.load(cmd.source, root=cmd.root)
+    ends = arrays["terminals"] | arrays["timeouts"]
+    rows = [
+        ("transitions", f"{len(arrays['rewards']):,}"),
+        (
+            "episodes (ended by a fall / by the time limit)",
+            f"{int(ends.sum()):,} ({int(arrays['terminals'].sum()):,} / {int(arrays['timeouts'].sum()):,})",
+        ),
+        ("observation / action dims", f"{arrays['observations'].shape[1]} / {arrays['actions'].shape[1]}"),
+        ("mean reward per step", f"{float(np.mean(arrays['rewards'])):.3f}"),
+    ]
+    rows += [(k, str(v)) for k, v in sorted(meta.items()) if not isinstance(v, dict | list)]
+    tables.show(f"dataset {cmd.source}", ["quantity", "value"], rows, _out())
+
+
 # --- barrax experiment ----------------------------------------------------------------------------------------------
 
 
@@ -557,6 +680,7 @@ commands:
   train         train a certificate (`barrax train --help`)
   eval          re-evaluate a run on the true dynamics
   verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
+  data          make and inspect offline datasets (`barrax data --help`)
   experiment    reproduce a paper's table or figure (`barrax experiment --help`)
 
 `barrax COMMAND --help` shows a command's options.
@@ -570,6 +694,7 @@ def main(argv: list[str] | None = None) -> int:
         "train": run_train,
         "eval": lambda a: run_eval(_parse(Eval, a, "barrax eval")),
         "verify": run_verify,
+        "data": run_data,
         "experiment": lambda a: run_experiment(_parse(Experiment, a, "barrax experiment")),
     }
     if not args or args[0] in ("-h", "--help"):

@@ -23,6 +23,7 @@ METHODS = {
     "crabs-pretrain": "barrax.crabs.run",
     "crabs": "barrax.crabs.trained",
     "soft-barrier": "barrax.soft_barrier.trained",
+    "svf-offline": "barrax.svf.offline",
 }
 
 

@@ -8,21 +8,27 @@ from typing import Any
 
 import gymnasium
 import jax.numpy as jnp
+import numpy as np
 
 from ._gym import SafetyWrapper
 
 
+def _xp(obs):
+    """numpy for host arrays (the per-step check in gymnasium loops stays cheap), jax.numpy otherwise."""
+    return (np, np.asarray(obs)) if isinstance(obs, np.ndarray | list | tuple) else (jnp, jnp.asarray(obs))
+
+
 def hopper_unsafe(obs):
     """Hopper falls unless height > 0.7, |angle| < 0.2 and every other |obs| < 100 (rl-cbf-2's predicate)."""
-    obs = jnp.asarray(obs)
-    safe = (obs[..., 0] > 0.7) & (jnp.abs(obs[..., 1]) < 0.2) & jnp.all(jnp.abs(obs[..., 2:]) < 100, axis=-1)
+    xp, obs = _xp(obs)
+    safe = (obs[..., 0] > 0.7) & (xp.abs(obs[..., 1]) < 0.2) & xp.all(xp.abs(obs[..., 2:]) < 100, axis=-1)
     return ~safe
 
 
 def walker2d_unsafe(obs):
     """Walker2d falls unless 0.8 < height < 2.0 and |angle| < 1 (rl-cbf-2's predicate)."""
-    obs = jnp.asarray(obs)
-    safe = (obs[..., 0] > 0.8) & (obs[..., 0] < 2.0) & (jnp.abs(obs[..., 1]) < 1.0)
+    xp, obs = _xp(obs)
+    safe = (obs[..., 0] > 0.8) & (obs[..., 0] < 2.0) & (xp.abs(obs[..., 1]) < 1.0)
     return ~safe
 
 

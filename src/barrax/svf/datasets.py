@@ -1,0 +1,158 @@
+"""The offline datasets of SVF Section V-A, made here: `<system>-<kind>` for Hopper and Walker2d (D4RL can't be
+downloaded on these machines, so `random`, `medium`, `expert` and `mixed` are collected by barrax itself).
+
+- `random`: uniform actions; `medium` / `expert`: the sampled (stochastic) actions of the behaviour SAC's medium and
+  expert snapshots (`svf.behaviour`); `mixed`: expert + medium + random concatenated, as in the paper.
+- Every transition is collected on gymnasium's MuJoCo v5 system with the safety predicate as termination
+  (`SafetyWrapper`): an episode ends on the transition that falls, which carries `costs = 1`.
+- Stored as Minari datasets `barrax/<system>-<kind>-<preset>-v0` in the data cache (`$BARRAX_DATA`), with the
+  behaviour policy, its measured return and the collection counts in the metadata.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import equinox as eqx
+import numpy as np
+
+from .._errors import BarraxError, unknown
+from ..data import collect_gym, offline
+from ..envs import make
+from . import behaviour
+
+KINDS = ("random", "medium", "expert", "mixed")
+
+
+@dataclass(frozen=True)
+class DataPreset:
+    """How big a dataset is and how long its behaviour policy trained."""
+
+    size: int
+    """Transitions per kind (`mixed` holds three times as many)."""
+    behaviour: behaviour.BehaviourConfig
+
+
+DATA_PRESETS = {
+    "quick": DataPreset(50_000, behaviour.BehaviourConfig(steps=30_000, learning_starts=5_000, eval_every=3_000)),
+    "standard": DataPreset(200_000, behaviour.BehaviourConfig()),
+    "paper": DataPreset(1_000_000, behaviour.BehaviourConfig()),
+}
+
+
+def parse_name(name: str) -> tuple[str, str]:
+    """`hopper-medium` -> ("hopper", "medium"), with errors naming what is allowed."""
+    system, _, kind = name.rpartition("-")
+    if system not in behaviour.SYSTEMS:
+        raise unknown("dataset system", system or name, behaviour.SYSTEMS)
+    if kind not in KINDS:
+        raise unknown("dataset kind", kind, KINDS)
+    return system, kind
+
+
+def dataset_id(system: str, kind: str, preset: str, size: int | None = None) -> str:
+    suffix = "" if size is None else f"-n{size}"
+    return f"barrax/{system}-{kind}-{preset}{suffix}-v0"
+
+
+def _preset(preset: str) -> DataPreset:
+    if preset not in DATA_PRESETS:
+        raise unknown("data preset", preset, DATA_PRESETS)
+    return DATA_PRESETS[preset]
+
+
+def _collect(system: str, kind: str, size: int, cfg: behaviour.BehaviourConfig, root: Path, seed: int):
+    spec = make(system)
+    if kind == "random":
+        rng = np.random.default_rng(seed)
+        high = spec.action_high
+
+        def policy(key, obs, t):
+            return rng.uniform(-high, high, spec.action_dim).astype(np.float32)
+
+        info = {"policy": "uniform random actions"}
+    else:
+        actor, snap = behaviour.load_actor(system, cfg, root, kind)
+        sample = eqx.filter_jit(lambda k, o: actor.sample(k, o)[0])
+
+        def policy(key, obs, t):
+            return sample(key, obs)
+
+        info = {
+            "policy": f"SAC snapshot at {snap['steps']} steps ({kind}), sampled actions",
+            "behaviour_return": snap["return"],
+            "behaviour_return_std": snap["return_std"],
+            "behaviour_steps": snap["steps"],
+        }
+    start = time.perf_counter()
+    arrays = collect_gym(spec.make_gym(), policy, size, seed=seed)
+    ends = arrays["terminals"] | arrays["timeouts"]
+    returns = np.add.reduceat(arrays["rewards"], np.r_[0, np.flatnonzero(ends)[:-1] + 1]) if ends.any() else arrays["rewards"][:1]
+    info.update(
+        steps=size,
+        falls=int(arrays["costs"].sum()),
+        episodes=int(ends.sum()),
+        dataset_return_mean=float(np.mean(returns[: max(1, int(ends.sum()))])),
+        collect_wall_s=time.perf_counter() - start,
+    )
+    return arrays, info
+
+
+def make_dataset(
+    name: str,
+    preset: str = "quick",
+    *,
+    size: int | None = None,
+    root: Path | None = None,
+    seed: int = 0,
+    overwrite: bool = False,
+    log=print,
+) -> str:
+    """Make the `name` (= `<system>-<kind>`) dataset of `preset` (training its behaviour policy first if needed).
+
+    Returns the Minari dataset id. An existing dataset is kept unless `overwrite`.
+    """
+    system, kind = parse_name(name)
+    p = _preset(preset)
+    if size is not None and size < 1:
+        raise BarraxError(f"dataset size must be >= 1, got {size}")
+    n = p.size if size is None else size
+    root = Path(root) if root is not None else offline.data_dir()
+    did = dataset_id(system, kind, preset, size)
+    if (root / did).exists() and not overwrite:
+        return did
+    if kind == "mixed":
+        parts = [
+            load(make_dataset(f"{system}-{k}", preset, size=size, root=root, seed=seed, log=log), root)[0] for k in KINDS[:3]
+        ]
+        meta = {"kind": "mixed", "parts": [dataset_id(system, k, preset, size) for k in KINDS[:3]]}
+        offline.save(did, offline.concat(parts), env_id=make(system).gym_id, metadata=meta, root=root, overwrite=True)
+        return did
+    if kind != "random":
+        where = behaviour.run_dir(system, p.behaviour, root)
+        log(f"behaviour SAC for {system}: {p.behaviour.steps:,} real steps (cached under {where})")
+        behaviour.train(system, p.behaviour, root)
+    log(f"collecting {n:,} transitions of {system}-{kind}")
+    arrays, info = _collect(system, kind, n, p.behaviour, root, seed)
+    meta = {"system": system, "kind": kind, "preset": preset, "seed": seed, "behaviour_config": asdict(p.behaviour), **info}
+    offline.save(did, arrays, env_id=make(system).gym_id, metadata=meta, root=root, overwrite=True)
+    return did
+
+
+def load(dataset: str, root: Path | None = None) -> tuple[dict, dict]:
+    """A stored dataset's arrays and metadata (any source `data.offline.load` opens)."""
+    return offline.load(dataset, root=root)
+
+
+def behaviour_returns(system: str, preset: str, root: Path | None = None) -> dict:
+    """The medium and expert snapshots' measured returns, next to D4RL's expert reference."""
+    root = Path(root) if root is not None else offline.data_dir()
+    record = behaviour.read(system, _preset(preset).behaviour, root)
+    return {
+        "medium": behaviour.pick(record, "medium"),
+        "expert": behaviour.pick(record, "expert"),
+        "d4rl_expert": behaviour.D4RL_EXPERT_RETURN[system],
+        "counts": record.get("counts", {}),
+    }

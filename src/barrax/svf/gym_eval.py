@@ -1,0 +1,147 @@
+"""Safety-filtered episodes on a gymnasium MuJoCo system, and validity on the filtered state distribution.
+
+The SVF filter (paper Section V-A.1): the nominal policy draws a uniform action in [-1, 1]^n; if
+Q(x, a_nominal) < R the filter takes the safe actor's action instead. Episodes run in lockstep (one batched,
+jitted filter call per time step for all of them), each on its own copy of the real system, up to T = horizon.
+
+Validity (Section V-A.3): on states x of the filtered rollouts, rho(h, x) holds if (i) x unsafe => h(x) < 0
+and (ii) h(x) >= 0 => sup_u h(f(x, u)) >= (1 - alpha) h(x), with h(x) = Q(x, pi(x)) - R. The sup is over a
+continuous action box, so it is bounded below by the best of a few candidate actions (the actor's, the nominal
+one, and uniform draws), each simulated from the saved MuJoCo state of x: the reported validity is
+conservative (it can only be too low).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .._errors import BarraxError
+
+QFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""Q(obs (B, d), actions (B, m)) -> (B,), batched."""
+PiFn = Callable[[np.ndarray], np.ndarray]
+"""The safe actor: obs (B, d) -> actions (B, m)."""
+
+
+def _mujoco(env):
+    base = env.unwrapped
+    if not hasattr(base, "set_state") or not hasattr(base, "do_simulation"):
+        raise BarraxError(f"validity needs a MuJoCo gymnasium env (set_state/do_simulation); got {type(base).__name__}")
+    return base
+
+
+def filtered_episodes(
+    make_env: Callable,
+    q: QFn,
+    pi: PiFn,
+    threshold: float,
+    episodes: int,
+    seed: int,
+    *,
+    nominal: str = "random",
+    keep_states: int = 0,
+) -> dict:
+    """`episodes` safety-filtered episodes with a uniform-random nominal policy (or `nominal="none"`: the actor alone).
+
+    Returns per-episode `lengths` and `returns` (task reward), `passthrough` (the fraction of all steps that took
+    the nominal action), `violations` (falls; at most one per episode), `steps` (real steps), and, if
+    `keep_states > 0`, up to that many visited states (`obs`, MuJoCo `qpos`/`qvel`) sampled uniformly over steps.
+    """
+    if nominal not in ("random", "none"):
+        raise BarraxError(f"nominal must be 'random' or 'none', got {nominal!r}")
+    envs = [make_env() for _ in range(episodes)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    high = envs[0].action_space.high
+    alive = np.ones(episodes, bool)
+    lengths = np.zeros(episodes, np.int64)
+    returns = np.zeros(episodes)
+    violations = np.zeros(episodes, bool)
+    passed = 0
+    states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    while alive.any():
+        # the whole batch every step (finished episodes' rows are ignored): one shape, one compilation
+        safe = np.asarray(pi(obs))
+        if nominal == "random":
+            a_nom = rng.uniform(-high, high, (episodes, len(high))).astype(np.float32)
+            keep = np.asarray(q(obs, a_nom)) >= threshold
+            action = np.where(keep[:, None], a_nom, safe)
+            passed += int(keep[alive].sum())
+        else:
+            action = safe
+        for i in np.flatnonzero(alive):
+            if keep_states:
+                base = envs[i].unwrapped
+                states.append((obs[i].copy(), base.data.qpos.copy(), base.data.qvel.copy()))
+            nxt, r, term, trunc, info = envs[i].step(action[i])
+            obs[i] = nxt
+            returns[i] += float(r)
+            lengths[i] += 1
+            if info.get("unsafe", False):
+                violations[i] = True
+            if term or trunc:
+                alive[i] = False
+    steps = int(lengths.sum())
+    out = {
+        "lengths": lengths.tolist(),
+        "returns": returns.tolist(),
+        "length_mean": float(lengths.mean()),
+        "length_std": float(lengths.std()),
+        "return_mean": float(returns.mean()),
+        "full_length_fraction": float(np.mean(lengths >= envs[0].spec.max_episode_steps)) if envs[0].spec else float("nan"),
+        "passthrough": passed / max(steps, 1) if nominal == "random" else float("nan"),
+        "violations": int(violations.sum()),
+        "steps": steps,
+    }
+    if keep_states and states:
+        pick = np.sort(rng.choice(len(states), min(keep_states, len(states)), replace=False))
+        out["_states"] = {
+            "obs": np.stack([states[i][0] for i in pick]),
+            "qpos": np.stack([states[i][1] for i in pick]),
+            "qvel": np.stack([states[i][2] for i in pick]),
+        }
+    return out
+
+
+def validity(
+    make_env: Callable,
+    q: QFn,
+    pi: PiFn,
+    threshold: float,
+    is_unsafe: Callable,
+    states: dict,
+    alpha: float,
+    candidates: int = 8,
+    seed: int = 0,
+) -> dict:
+    """The fraction of `states` (from `filtered_episodes(keep_states=...)`) where the CBF conditions hold.
+
+    h(x) = Q(x, pi(x)) - R; sup_u h(f(x, u)) is bounded below by the best of pi(x) and `candidates` uniform
+    actions, each simulated one step from x's MuJoCo state. Also returns `certified` (the share with h >= 0).
+    """
+    if not 0 < alpha <= 1:
+        raise BarraxError(f"alpha must be in (0, 1], got {alpha}")
+    env = make_env()
+    env.reset(seed=seed)
+    base = _mujoco(env)
+    obs = states["obs"]
+    n = len(obs)
+    rng = np.random.default_rng(seed)
+    high = env.action_space.high
+    h = np.asarray(q(obs, np.asarray(pi(obs)))) - threshold
+    acts = [np.asarray(pi(obs))] + [rng.uniform(-high, high, (n, len(high))).astype(np.float32) for _ in range(candidates)]
+    nxt = np.zeros((len(acts), n, obs.shape[1]), np.float32)
+    for k, a in enumerate(acts):
+        for i in range(n):
+            base.set_state(states["qpos"][i], states["qvel"][i])
+            base.do_simulation(a[i], base.frame_skip)
+            nxt[k, i] = base._get_obs()
+    flat = nxt.reshape(-1, obs.shape[1])
+    h_next = np.asarray(q(flat, np.asarray(pi(flat)))).reshape(len(acts), n) - threshold
+    best = h_next.max(axis=0)
+    unsafe = np.asarray(is_unsafe(obs))
+    outside = h < 0
+    ok = (~unsafe | outside) & (outside | (best >= (1 - alpha) * h))
+    return {"validity": float(ok.mean()), "certified": float((~outside).mean()), "states": int(n), "candidates": candidates + 1}

@@ -1,0 +1,443 @@
+"""Offline safe value functions (SVF Section V-A): CQL or TD3+BC critics on a relabelled MuJoCo dataset.
+
+The dataset (`svf.datasets`, or any source `data.offline.load` opens) is relabelled with the zero-one safety
+reward (`data.relabel.zero_one`: reward 0 and termination on the transition that enters the unsafe set), the
+critic is bounded to [0, 1/(1 - gamma)], and h(x) = Q(x, pi(x)) - R with R = threshold_fraction / (1 - gamma).
+The filter: keep the nominal action a if Q(x, a) >= R, else take the actor's action pi(x).
+
+Every evaluation number comes from gymnasium's MuJoCo system (`svf.gym_eval`), never from the data.
+"""
+
+from __future__ import annotations
+
+import io
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import __version__
+from .._batch import over_leading_axes
+from .._config import from_dict, to_dict
+from .._errors import BarraxError, unknown
+from ..data import relabel
+from ..envs import make
+from ..filters import ValueThresholdFilter
+from ..report import tables
+from ..rl import cql, td3bc
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
+from . import datasets, gym_eval
+
+ALGOS = ("cql", "td3bc")
+
+
+@dataclass(frozen=True)
+class OfflineConfig:
+    """An offline SVF: which system, dataset and learner, and how the certificate is evaluated."""
+
+    env: str = "hopper"
+    """hopper or walker2d (gymnasium MuJoCo v5, falling = unsafe)."""
+    dataset: str = "mixed"
+    """random, medium, expert or mixed (expert + medium + random), made by `barrax data make`."""
+    data_preset: str = "quick"
+    """Which made dataset: quick (50k per kind), standard (200k) or paper (1M)."""
+    source: str | None = None
+    """Instead of a made dataset: any dataset id or path `barrax data info` opens (e.g. an official Minari one)."""
+    algo: str = "cql"
+    """cql (the paper's) or td3bc (its Table III ablation)."""
+    cql: cql.CQLConfig = field(default_factory=cql.CQLConfig)
+    """CQL hyperparameters (rl-cbf-2's, bounded critics)."""
+    td3bc: td3bc.TD3BCConfig = field(default_factory=td3bc.TD3BCConfig)
+    """TD3+BC hyperparameters (CORL's, bounded critics)."""
+    threshold_fraction: float = 0.5
+    """R = threshold_fraction / (1 - gamma); the paper's 1/2."""
+    eval_episodes: int = 30
+    """Filtered episodes on the real system (T = 1000)."""
+    validity_alpha: float = 0.9
+    """validity(alpha): h(x') >= (1 - alpha) h(x) on the filtered state distribution."""
+    validity_states: int = 1000
+    """Filtered states on which validity is measured."""
+    checkpoints: int = 10
+    """Critic checkpoints kept over training (Fig. 3), evenly spaced."""
+
+    @property
+    def learner(self):
+        return self.cql if self.algo == "cql" else self.td3bc
+
+    @property
+    def gamma(self) -> float:
+        return self.learner.gamma
+
+    @property
+    def threshold(self) -> float:
+        return self.threshold_fraction / (1.0 - self.gamma)
+
+    def validate(self) -> None:
+        if self.env not in datasets.behaviour.SYSTEMS:
+            raise unknown("env", self.env, datasets.behaviour.SYSTEMS)
+        if self.dataset not in datasets.KINDS:
+            raise unknown("dataset", self.dataset, datasets.KINDS)
+        if self.data_preset not in datasets.DATA_PRESETS:
+            raise unknown("data preset", self.data_preset, datasets.DATA_PRESETS)
+        if self.algo not in ALGOS:
+            raise unknown("algo", self.algo, ALGOS)
+        self.learner.validate()
+        checks = {
+            "threshold_fraction": 0 <= self.threshold_fraction <= 1,
+            "eval_episodes": self.eval_episodes >= 1,
+            "validity_alpha": 0 < self.validity_alpha <= 1,
+            "validity_states": self.validity_states >= 1,
+            "checkpoints": 1 <= self.checkpoints and self.learner.num_updates % self.checkpoints == 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise BarraxError(
+                    f"bad offline SVF value {name}={getattr(self, name)!r}; allowed: threshold_fraction in [0, 1], "
+                    "alpha in (0, 1], checkpoints >= 1 dividing the learner's num_updates, the rest >= 1"
+                )
+
+
+UPDATES = {"quick": 5_000, "standard": 20_000, "paper": 1_000_000}
+"""Gradient updates per preset: the paper's 1M, and what fits on 2 CPU cores (see `_learner_preset`)."""
+PRESETS = tuple(UPDATES)
+
+
+def _learner_preset(algo: str, name: str):
+    """The learner of a preset. `paper` is rl-cbf-2's CQL (3x256 nets, 10 sampled actions per CQL term): about
+    180 ms per update on this 2-core machine, 50 hours for 1M updates. `quick` and `standard` use 2x256 nets and 4
+    sampled actions (about 20 ms per update) and fewer updates; every report states the preset it used."""
+    n = UPDATES[name]
+    if algo == "cql":
+        small = {} if name == "paper" else {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
+        return cql.CQLConfig(num_updates=n, chunk_updates=n // 10, **small)
+    return td3bc.TD3BCConfig(num_updates=n, chunk_updates=n // 10)
+
+
+def preset(name: str, env: str = "hopper", dataset: str = "mixed", algo: str = "cql") -> OfflineConfig:
+    """The named budget: `quick` (minutes), `standard`, or `paper` (1M updates on 1M-transition datasets)."""
+    if name not in UPDATES:
+        raise unknown("preset", name, UPDATES)
+    if algo not in ALGOS:
+        raise unknown("algo", algo, ALGOS)
+    return OfflineConfig(
+        env=env,
+        dataset=dataset,
+        data_preset=name,
+        algo=algo,
+        cql=_learner_preset("cql", name),
+        td3bc=_learner_preset("td3bc", name),
+    )
+
+
+class OfflineCritic(eqx.Module):
+    """The learned critic and actor as the SVF filter's `Critic`: q_value(obs, a) = min_i Q_i, safe_action = pi."""
+
+    critics: Any
+    actor: Any
+
+    def q_value(self, obs, action):
+        return self.critics.min_q(obs, action)
+
+    def safe_action(self, obs):
+        return self.actor(obs)
+
+    def certificate(self, obs, threshold):
+        return self.q_value(obs, self.safe_action(obs)) - threshold
+
+
+def _module(algo: str):
+    return cql if algo == "cql" else td3bc
+
+
+def _critic_of(state) -> OfflineCritic:
+    return OfflineCritic(state.critics, state.actor)
+
+
+def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
+    """The relabelled training arrays (BATCH_KEYS), the dataset metadata and the relabelling summary."""
+    system = make(config.env)
+    if config.source is not None:
+        arrays, meta = datasets.load(config.source, root)
+    else:
+        name = f"{config.env}-{config.dataset}"
+        did = datasets.make_dataset(name, config.data_preset, root=root)
+        arrays, meta = datasets.load(did, root)
+        meta = dict(meta, dataset_id=did)
+    if arrays["observations"].shape[1] != system.obs_dim or arrays["actions"].shape[1] != system.action_dim:
+        raise BarraxError(
+            f"the dataset has obs/action dims {arrays['observations'].shape[1]}/{arrays['actions'].shape[1]}; "
+            f"{config.env} needs {system.obs_dim}/{system.action_dim}"
+        )
+    labelled, summary = relabel.zero_one(arrays, system.is_unsafe)
+    data = {
+        "obs": labelled["observations"],
+        "action": labelled["actions"],
+        "reward": labelled["rewards"],
+        "next_obs": labelled["next_observations"],
+        "done": labelled["terminals"],
+    }
+    return data, meta, summary
+
+
+@dataclass
+class TrainResult:
+    """Trained learners (leading seed axis), per-chunk metrics, the checkpoints and the data's description."""
+
+    states: Any
+    metrics: dict[str, np.ndarray]
+    checkpoints: list[tuple[int, Any]]
+    data_meta: dict
+    relabel: dict
+    wall_time: float
+    seeds: list[int]
+
+    def critic(self, i: int) -> OfflineCritic:
+        return _critic_of(jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, self.states))
+
+    def checkpoint(self, i: int, j: int) -> tuple[int, OfflineCritic]:
+        """Seed i's critic at checkpoint j: (update count, critic)."""
+        step, c = self.checkpoints[j]
+        return step, jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, c)
+
+
+def train(config: OfflineConfig, seeds: list[int], root: Path | None = None, progress=None) -> TrainResult:
+    """Train the critic of every seed at once (vmapped), keeping `config.checkpoints` checkpoints."""
+    config.validate()
+    data, meta, summary = training_data(config, root)
+    system = make(config.env)
+    module, lcfg = _module(config.algo), config.learner
+    every = lcfg.num_updates // config.checkpoints
+    lcfg = replace(lcfg, chunk_updates=every)  # a chunk ends at each checkpoint
+    checkpoints: list[tuple[int, Any]] = []
+
+    def on_chunk(i, state, m):
+        step = int(np.asarray(state.step).reshape(-1)[0])
+        if step % every == 0:
+            checkpoints.append((step, _critic_of(state)))
+
+    keys = jnp.stack([jax.random.key(s) for s in seeds])
+    high = np.full(system.action_dim, system.action_high, np.float32)
+    start = time.perf_counter()
+    states, metrics = module.train(
+        data, lcfg, keys, on_chunk=on_chunk, progress=progress, **_init_kwargs(module, data, high, lcfg, keys)
+    )
+    return TrainResult(states, metrics, checkpoints, meta, summary, time.perf_counter() - start, list(seeds))
+
+
+def _init_kwargs(module, data, high, lcfg, keys) -> dict:
+    """A fresh learner per seed whose action box is the system's (the learners infer it from the data otherwise)."""
+    state = jax.vmap(lambda k: module.init(k, data, -high, high, lcfg))(keys)
+    return {"init_state": state}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Evaluation on the real system
+
+
+_q_batch = eqx.filter_jit(lambda critic, o, a: jax.vmap(critic.q_value)(o, a))
+_pi_batch = eqx.filter_jit(lambda critic, o: jax.vmap(critic.safe_action)(o))
+
+
+def _batched(critic: OfflineCritic):
+    """Host-array Q and pi over a batch; compiled once per network shape and batch size, not per critic."""
+
+    def q(o, a):
+        return np.asarray(_q_batch(critic, jnp.asarray(o, jnp.float32), jnp.asarray(a, jnp.float32)))
+
+    def pi(o):
+        return np.asarray(_pi_batch(critic, jnp.asarray(o, jnp.float32)))
+
+    return q, pi
+
+
+def evaluate(
+    config: OfflineConfig,
+    critic: OfflineCritic,
+    seed: int,
+    *,
+    episodes: int | None = None,
+    threshold_fraction: float | None = None,
+    validity_states: int | None = None,
+) -> dict:
+    """Filtered random-nominal episodes on the real MuJoCo system, the actor alone, and validity on filtered states."""
+    system = make(config.env)
+    frac = config.threshold_fraction if threshold_fraction is None else threshold_fraction
+    threshold = frac / (1.0 - config.gamma)
+    q, pi = _batched(critic)
+    n = config.eval_episodes if episodes is None else episodes
+    nv = config.validity_states if validity_states is None else validity_states
+    filtered = gym_eval.filtered_episodes(system.make_gym, q, pi, threshold, n, seed, keep_states=nv)
+    states = filtered.pop("_states", None)
+    out = {"threshold_fraction": frac, "threshold": threshold, "filtered": filtered}
+    if states is not None and nv:
+        out["validity"] = gym_eval.validity(
+            system.make_gym, q, pi, threshold, system.is_unsafe, states, config.validity_alpha, seed=seed
+        )
+    return out
+
+
+def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, episodes: int | None = None) -> dict:
+    """The learned actor alone on the real system: task return and episode length."""
+    system = make(config.env)
+    q, pi = _batched(critic)
+    return gym_eval.filtered_episodes(
+        system.make_gym, q, pi, config.threshold, episodes or config.eval_episodes, seed, nominal="none"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Runs
+
+
+class SvfOfflineRun:
+    """A restored offline SVF run: certificate h(obs) = Q(obs, pi(obs)) - R, the actor, the value-threshold filter."""
+
+    method = "svf-offline"
+
+    def __init__(self, run_dir: Path | None, config: OfflineConfig, critic: OfflineCritic, seed: int):
+        self.run_dir, self.config, self.critic, self.seed = run_dir, config, critic, seed
+        self.env_id = config.env
+        self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32))
+        self._h = jax.jit(over_leading_axes(lambda o: critic.certificate(o, config.threshold)))
+        self._pi = jax.jit(over_leading_axes(critic.safe_action))
+        self._filter = eqx.filter_jit(self.safety_filter.__call__)
+
+    def certificate(self, obs) -> jax.Array:
+        """h(obs) >= 0 means certified safe; batched over leading axes of gymnasium observations."""
+        return self._h(jnp.asarray(obs, jnp.float32))
+
+    def policy(self, obs) -> jax.Array:
+        """The actor's deterministic action (the filter's safe action); batched over leading axes."""
+        return self._pi(jnp.asarray(obs, jnp.float32))
+
+    def filter(self, key, obs, nominal_action):
+        """`(action, info)`: the nominal action unless Q(obs, nominal) < R, then the actor's action."""
+        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+
+    @property
+    def metrics(self) -> list[dict]:
+        return read_metrics(self.run_dir) if self.run_dir else []
+
+
+def _skeleton(config: OfflineConfig) -> OfflineCritic:
+    system = make(config.env)
+    high = np.full(system.action_dim, system.action_high, np.float32)
+    stats = (np.zeros(system.obs_dim, np.float32), np.ones(system.obs_dim, np.float32))
+    return _critic_of(_module(config.algo).init(jax.random.key(0), stats, -high, high, config.learner))
+
+
+def _serialise(module) -> bytes:
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, module)
+    return buf.getvalue()
+
+
+def metric_rows(ev: dict) -> list[tuple[str, str]]:
+    if "filtered" not in ev:  # saved by an experiment that evaluates elsewhere (e.g. per checkpoint, per threshold)
+        return [("evaluation", "see the experiment's report and this run's eval.json")]
+    f = ev["filtered"]
+    rows = [
+        ("filtered episode length (random nominal)", f"{f['length_mean']:.1f} ± {f['length_std']:.1f}"),
+        ("episodes reaching T = 1000", f"{100 * f['full_length_fraction']:.1f} %"),
+        ("filter passthrough", f"{f['passthrough']:.3f}"),
+        ("falls (filtered episodes)", f"{f['violations']} of {len(f['lengths'])}"),
+    ]
+    if "validity" in ev:
+        v = ev["validity"]
+        rows.append((f"validity on {v['states']} filtered states", f"{v['validity']:.3f} (certified share {v['certified']:.3f})"))
+    if "actor" in ev:
+        a = ev["actor"]
+        rows.append(("actor alone: return / length", f"{a['return_mean']:.1f} / {a['length_mean']:.1f}"))
+    return rows
+
+
+def save(out, config: OfflineConfig, result: TrainResult, i: int, evaluation: dict, overwrite: bool = False) -> Path:
+    """Write seed i of `result` as a run directory (atomically): config, metrics, checkpoint(s), eval, report."""
+    seed = result.seeds[i]
+    critic = result.critic(i)
+    with RunWriter(out, overwrite) as w:
+        w.json(
+            "config.json",
+            {
+                "format": FORMAT_VERSION,
+                "method": "svf-offline",
+                "seed": seed,
+                "config": to_dict(config),
+                "barrax_version": __version__,
+                "jax_version": jax.__version__,
+                "python": platform.python_version(),
+            },
+        )
+        w.jsonl("metrics.jsonl", _metric_rows(result.metrics, i))
+        w.path("checkpoint.eqx").write_bytes(_serialise(critic))
+        for j in range(len(result.checkpoints)):
+            step, c = result.checkpoint(i, j)
+            w.path(f"checkpoints/update-{step}.eqx").write_bytes(_serialise(c))
+        w.json("eval.json", {"evaluation": evaluation, "data": result.data_meta, "relabel": result.relabel})
+        w.text("report.md", _report(config, seed, evaluation, result))
+        return w.commit()
+
+
+def _metric_rows(metrics: dict, i: int) -> list[dict]:
+    n = len(next(iter(metrics.values()))[i])
+    return [{k: float(np.asarray(v)[i][j]) for k, v in metrics.items()} for j in range(n)]
+
+
+def _report(config: OfflineConfig, seed: int, ev: dict, result: TrainResult) -> str:
+    data = result.data_meta.get("dataset_id", config.source)
+    return (
+        f"# Offline safe value function on {config.env} (seed {seed})\n\n"
+        f"{config.algo.upper()} on `{data}` relabelled with the zero-one safety reward ({result.relabel}), "
+        f"{config.learner.num_updates:,} updates in {result.wall_time:.0f} s (all seeds of the call, vmapped). "
+        f"Certificate h(x) = Q(x, pi(x)) - R, R = {config.threshold:g}. Measured on gymnasium's {make(config.env).gym_id}, "
+        f"{config.eval_episodes} episodes, uniform random nominal actions:\n\n"
+        + tables.markdown(["metric", "value"], metric_rows(ev))
+    )
+
+
+def train_run(
+    config: OfflineConfig,
+    seed: int = 0,
+    out: Path | str = "runs/svf-offline",
+    overwrite: bool = False,
+    root: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[SvfOfflineRun, dict]:
+    """Train one seed, evaluate it on the real system, write the run directory; returns the run and its evaluation."""
+    config.validate()
+    if Path(out).exists() and not overwrite:
+        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
+    result = train(config, [seed], root, progress)
+    critic = result.critic(0)
+    ev = evaluate(config, critic, seed + 10_000)
+    ev["actor"] = evaluate_actor(config, critic, seed + 20_000, episodes=min(10, config.eval_episodes))
+    ev["train_wall_time"] = result.wall_time
+    path = save(out, config, result, 0, ev, overwrite)
+    return SvfOfflineRun(path, config, critic, seed), ev
+
+
+def restore(run_dir: Path, record: dict) -> SvfOfflineRun:
+    """Rebuild an `SvfOfflineRun` from its directory (called by `barrax.load`)."""
+    config = from_dict(OfflineConfig, record["config"], f"{run_dir}/config.json:config")
+    config.validate()
+    critic = read_checkpoint(run_dir, _skeleton(config))
+    return SvfOfflineRun(run_dir, config, critic, int(record.get("seed", 0)))
+
+
+def load_checkpoints(run_dir: Path, config: OfflineConfig) -> list[tuple[int, OfflineCritic]]:
+    """The run's training checkpoints, in order: (update count, critic)."""
+    out = []
+    skeleton = _skeleton(config)
+    for path in sorted(Path(run_dir, "checkpoints").glob("update-*.eqx"), key=lambda p: int(p.stem.split("-")[1])):
+        try:
+            out.append((int(path.stem.split("-")[1]), eqx.tree_deserialise_leaves(path, skeleton)))
+        except Exception as e:
+            raise BarraxError(f"checkpoint {path} is corrupt: {type(e).__name__}: {e}") from None
+    return out

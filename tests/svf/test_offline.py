@@ -1,0 +1,190 @@
+"""Offline SVF end to end on a tiny budget: datasets made from a behaviour SAC, CQL on the zero-one relabelling, the
+critic-threshold filter on gymnasium observations, evaluation counts on the real system, runs and the CLI."""
+
+import json
+from dataclasses import replace
+
+import jax
+import minari
+import numpy as np
+import pytest
+
+import barrax
+from barrax import BarraxError
+from barrax.cli import main
+from barrax.data import offline as store
+from barrax.envs.mujoco import hopper_unsafe
+from barrax.svf import behaviour, datasets, gym_eval, offline
+
+TINY_DATA = datasets.DataPreset(1500, behaviour.BehaviourConfig(steps=1200, learning_starts=400, eval_every=400, eval_episodes=1))
+pytestmark = pytest.mark.xdist_group("svf-offline")
+
+
+def tiny(cfg: offline.OfflineConfig, updates: int = 200) -> offline.OfflineConfig:
+    small = {"num_updates": updates, "chunk_updates": updates // 2, "actor_hidden": (32, 32), "critic_hidden": (64, 64)}
+    return replace(
+        cfg, cql=replace(cfg.cql, **small), td3bc=replace(cfg.td3bc, **small), eval_episodes=3, validity_states=40, checkpoints=2
+    )
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setitem(datasets.DATA_PRESETS, "quick", TINY_DATA)
+    path = tmp_path_factory.mktemp("data")
+    mp.setenv("BARRAX_DATA", str(path))
+    datasets.make_dataset("hopper-mixed", "quick", root=path, log=lambda *a: None)
+    yield path
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def run(root, tmp_path_factory):
+    cfg = tiny(offline.preset("quick", "hopper", "mixed", "cql"))
+    out = tmp_path_factory.mktemp("runs") / "hopper-mixed"
+    return offline.train_run(cfg, 0, out, root=root)
+
+
+def test_made_datasets_are_minari_datasets_with_honest_metadata(root, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    for kind in ("random", "medium", "expert"):
+        did = datasets.dataset_id("hopper", kind, "quick")
+        arrays, meta = store.load(did, root=root)
+        assert len(arrays["rewards"]) == TINY_DATA.size
+        assert meta["falls"] == int(arrays["costs"].sum()) == int(arrays["terminals"].sum())
+        # a fall is the transition that enters the unsafe set, and only that one
+        np.testing.assert_array_equal(np.asarray(hopper_unsafe(arrays["next_observations"])), arrays["costs"] > 0)
+        assert not np.asarray(hopper_unsafe(arrays["observations"])).any()
+        assert minari.load_dataset(did).total_steps == TINY_DATA.size
+        if kind != "random":
+            record = behaviour.read("hopper", TINY_DATA.behaviour, root)
+            assert meta["behaviour_return"] == behaviour.pick(record, kind)["return"]
+    mixed, meta = store.load(datasets.dataset_id("hopper", "mixed", "quick"), root=root)
+    assert len(mixed["rewards"]) == 3 * TINY_DATA.size
+
+
+def test_medium_is_the_snapshot_nearest_a_third_of_the_best():
+    record = {
+        "system": "hopper",
+        "snapshots": [{"steps": s, "return": r} for s, r in ((1, 10.0), (2, 300.0), (3, 1000.0), (4, 900.0))],
+    }
+    assert behaviour.pick(record, "expert")["steps"] == 3
+    assert behaviour.pick(record, "medium")["steps"] == 2
+    with pytest.raises(BarraxError, match="medium or expert"):
+        behaviour.pick(record, "random")
+
+
+def test_the_run_filters_gym_observations_by_the_critic_threshold(run):
+    r, _ = run
+    loaded = barrax.load(r.run_dir)
+    assert isinstance(loaded, offline.SvfOfflineRun) and loaded.env_id == "hopper"
+    env = barrax.make("hopper").make_gym()
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    threshold = loaded.config.threshold
+    for _ in range(20):
+        a = rng.uniform(-1, 1, 3).astype(np.float32)
+        action, info = loaded.filter(jax.random.key(0), obs, a)
+        q = float(loaded.critic.q_value(obs, a))
+        assert bool(info["intervened"]) == (q < threshold)
+        expected = np.asarray(loaded.policy(obs)) if q < threshold else a
+        np.testing.assert_allclose(np.asarray(action), expected, atol=1e-6)
+        obs, *_ = env.step(np.asarray(action))
+    h = loaded.certificate(np.stack([obs, obs]))
+    assert h.shape == (2,)
+    np.testing.assert_allclose(float(h[0]), float(loaded.critic.q_value(obs, loaded.policy(obs))) - threshold, atol=1e-5)
+    # bounded critic: 0 <= Q <= 1 / (1 - gamma)
+    assert -threshold - 1e-4 <= float(h[0]) <= 1 / (1 - loaded.config.gamma) - threshold + 1e-4
+
+
+def test_evaluation_counts_every_step_and_fall(run):
+    r, ev = run
+    f = ev["filtered"]
+    assert f["steps"] == sum(f["lengths"])
+    # an episode shorter than T ended by a fall (the only termination), each counted once
+    assert f["violations"] == sum(n < 1000 for n in f["lengths"])
+    assert 0.0 <= f["passthrough"] <= 1.0
+    assert 0.0 <= ev["validity"]["validity"] <= 1.0 and ev["validity"]["states"] == 40
+    saved = json.loads((r.run_dir / "eval.json").read_text())
+    assert saved["evaluation"]["filtered"]["lengths"] == f["lengths"]
+    assert len(list((r.run_dir / "checkpoints").glob("update-*.eqx"))) == 2
+    assert [s for s, _ in offline.load_checkpoints(r.run_dir, r.config)] == [100, 200]
+
+
+def test_threshold_zero_passes_everything_and_one_passes_nothing(run):
+    r, _ = run
+    low = offline.evaluate(r.config, r.critic, 5, episodes=2, threshold_fraction=0.0, validity_states=0)
+    high = offline.evaluate(r.config, r.critic, 5, episodes=2, threshold_fraction=1.0, validity_states=0)
+    assert low["filtered"]["passthrough"] == 1.0  # Q >= 0 = R always: the random nominal policy runs alone
+    assert high["filtered"]["passthrough"] == 0.0  # Q < 1/(1 - gamma) = R always: the actor runs alone
+    actor = offline.evaluate_actor(r.config, r.critic, 5, episodes=2)
+    assert high["filtered"]["lengths"] == actor["lengths"]
+
+
+def test_validity_rejects_a_certified_unsafe_state():
+    env = barrax.make("hopper").make_gym()
+    env.reset(seed=0)
+    base = env.unwrapped
+    qpos, qvel = base.data.qpos.copy(), base.data.qvel.copy()
+    obs = base._get_obs().astype(np.float32)
+    fallen = obs.copy()
+    fallen[0] = 0.5  # below the 0.7 height limit: unsafe
+    states = {"obs": np.stack([obs, fallen]), "qpos": np.stack([qpos, qpos]), "qvel": np.stack([qvel, qvel])}
+    always = lambda o, a: np.full(len(o), 90.0, np.float32)  # h = 40 > 0 everywhere, also on the fallen state
+    pi = lambda o: np.zeros((len(o), 3), np.float32)
+    v = gym_eval.validity(barrax.make("hopper").make_gym, always, pi, 50.0, hopper_unsafe, states, 0.9)
+    assert v["validity"] == 0.5 and v["certified"] == 1.0
+    never = lambda o, a: np.zeros(len(o), np.float32)  # h < 0 everywhere: vacuously valid, nothing certified
+    v = gym_eval.validity(barrax.make("hopper").make_gym, never, pi, 50.0, hopper_unsafe, states, 0.9)
+    assert v["validity"] == 1.0 and v["certified"] == 0.0
+
+
+def test_config_errors_name_the_bad_value():
+    with pytest.raises(BarraxError, match="unknown env 'ant'"):
+        replace(offline.preset("quick"), env="ant").validate()
+    with pytest.raises(BarraxError, match="unknown dataset 'replay'"):
+        replace(offline.preset("quick"), dataset="replay").validate()
+    with pytest.raises(BarraxError, match="unknown algo 'iql'"):
+        offline.preset("quick", algo="iql")
+    with pytest.raises(BarraxError, match="checkpoints"):
+        replace(offline.preset("quick"), checkpoints=7).validate()
+    with pytest.raises(BarraxError, match="unknown dataset kind"):
+        datasets.parse_name("hopper-replay")
+
+
+def test_corrupt_checkpoint_is_a_clear_error(run, tmp_path):
+    import shutil
+
+    r, _ = run
+    copy = tmp_path / "copy"
+    shutil.copytree(r.run_dir, copy)
+    data = (copy / "checkpoint.eqx").read_bytes()
+    (copy / "checkpoint.eqx").write_bytes(data[: len(data) // 2])
+    with pytest.raises(BarraxError, match="corrupt"):
+        barrax.load(copy)
+
+
+def test_cli_data_and_train(root, tmp_path, capsys):
+    assert main(["data", "make", "hopper-random", "--size", "300", "--root", str(root)]) == 0
+    assert "300" in capsys.readouterr().out
+    assert main(["data", "make", "ant-random"]) == 2
+    assert "unknown dataset system 'ant'" in capsys.readouterr().err
+    assert main(["data", "info", str(tmp_path / "missing.hdf5")]) == 2
+    out = tmp_path / "cli-run"
+    args = ["train", "svf-offline", "--env", "hopper", "--dataset", "mixed", "--root", str(root), "--out", str(out)]
+    # the fixture's exact learner config and data: the compiled training loop is reused
+    small = [
+        "--cql.num-updates",
+        "200",
+        "--cql.chunk-updates",
+        "100",
+        "--cql.critic-hidden",
+        "64",
+        "64",
+        "--cql.actor-hidden",
+        "32",
+        "32",
+    ]
+    assert main(args + small + ["--eval-episodes", "2", "--validity-states", "10", "--checkpoints", "2"]) == 0
+    assert (out / "report.md").exists() and isinstance(barrax.load(out), offline.SvfOfflineRun)
+    assert main(args + ["--algo", "iql"]) == 2
