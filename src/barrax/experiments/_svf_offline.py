@@ -1,0 +1,152 @@
+"""What the offline SVF experiments share: their presets, and training + evaluating + saving one cell
+(system x dataset x learner, all seeds vmapped) as loadable runs."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from .._errors import BarraxError, unknown
+from ..report import tables
+from ..svf import datasets, offline
+
+SYSTEMS = ("walker2d", "hopper")
+PAPER_TABLE1 = {
+    # (system, dataset): (filtered episode length, passthrough), paper Table I (10 episodes x 3 seeds)
+    ("walker2d", "random"): ("89.3 ± 22.3", "0.000 ± 0.000"),
+    ("walker2d", "medium"): ("951.9 ± 46.8", "0.061 ± 0.003"),
+    ("walker2d", "expert"): ("1000 ± 0", "0.030 ± 0.003"),
+    ("walker2d", "mixed"): ("993.6 ± 11.0", "0.029 ± 0.002"),
+    ("hopper", "random"): ("451.5 ± 389.3", "0.000 ± 0.000"),
+    ("hopper", "medium"): ("340.5 ± 10.0", "0.234 ± 0.037"),
+    ("hopper", "expert"): ("550.0 ± 59.5", "0.287 ± 0.013"),
+    ("hopper", "mixed"): ("337.5 ± 25.4", "0.344 ± 0.013"),
+}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """An experiment budget: the offline preset (dataset size + updates), seeds and evaluation episodes."""
+
+    offline: str
+    seeds: int
+    episodes: int
+
+
+PRESETS = {"quick": Preset("quick", 3, 30), "standard": Preset("standard", 3, 30), "paper": Preset("paper", 3, 30)}
+
+
+def check(preset: str, only: Sequence[str], cells: Sequence[str]) -> Preset:
+    if preset not in PRESETS:
+        raise unknown("preset", preset, PRESETS)
+    for c in only:
+        if c not in cells and not any(cell.startswith(c + "/") or cell.endswith("/" + c) or f"/{c}/" in cell for cell in cells):
+            raise unknown("cell", c, cells)
+    return PRESETS[preset]
+
+
+def selected(cells: Sequence[str], only: Sequence[str]) -> list[str]:
+    """The cells named by `only` (a cell, or any of its `/`-separated parts), all if empty."""
+    if not only:
+        return list(cells)
+    return [c for c in cells if any(o == c or o in c.split("/") for o in only)]
+
+
+def cell_config(preset: Preset, system: str, dataset: str, algo: str, episodes: int | None = None) -> offline.OfflineConfig:
+    cfg = offline.preset(preset.offline, system, dataset, algo)
+    return replace(cfg, eval_episodes=episodes or preset.episodes)
+
+
+def train_cell(
+    cfg: offline.OfflineConfig,
+    seeds: list[int],
+    runs_dir: Path,
+    label: str,
+    progress: Callable[[str, int, int], None] | None,
+    root: Path | None = None,
+    evaluate: bool = True,
+) -> dict:
+    """Train all seeds of one cell (vmapped), evaluate each on the real system, save each as a run.
+
+    Returns {"per_seed": [evaluation], "wall_time", "data", "relabel", "runs": [run paths relative to the report]}.
+    """
+    start = time.perf_counter()
+    res = offline.train(cfg, seeds, root, progress=(lambda i, n: progress(label, i, n)) if progress else None)
+    per_seed, runs = [], []
+    for j, seed in enumerate(seeds):
+        critic = res.critic(j)
+        ev = offline.evaluate(cfg, critic, 10_000 + seed) if evaluate else {}
+        if evaluate:
+            ev["actor"] = offline.evaluate_actor(cfg, critic, 20_000 + seed, episodes=min(10, cfg.eval_episodes))
+        ev["train_wall_time"] = res.wall_time
+        name = f"{label.replace('/', '-')}-seed{seed}"
+        offline.save(runs_dir / name, cfg, res, j, ev, overwrite=True)
+        per_seed.append(ev)
+        runs.append(f"{runs_dir.name}/{name}")
+    return {
+        "per_seed": per_seed,
+        "train_wall_time": res.wall_time,
+        "wall_time": time.perf_counter() - start,
+        "data": res.data_meta,
+        "relabel": res.relabel,
+        "runs": runs,
+    }
+
+
+def lengths(cell: dict) -> list[float]:
+    return [ev["filtered"]["length_mean"] for ev in cell["per_seed"]]
+
+
+def passthrough(cell: dict) -> list[float]:
+    return [ev["filtered"]["passthrough"] for ev in cell["per_seed"]]
+
+
+def validity(cell: dict) -> list[float]:
+    return [ev["validity"]["validity"] for ev in cell["per_seed"] if "validity" in ev]
+
+
+def behaviour_section(preset: Preset, systems: Sequence[str], root: Path | None = None) -> str:
+    """The behaviour policies' measured returns next to D4RL's expert references."""
+    rows = []
+    for system in systems:
+        try:
+            b = datasets.behaviour_returns(system, preset.offline, root)
+        except BarraxError as e:
+            rows.append([system, "-", "-", "-", str(e)])
+            continue
+        m, x = b["medium"], b["expert"]
+        rows.append(
+            [
+                system,
+                f"{m['return']:.0f} ± {m['return_std']:.0f} (step {m['steps']:,})",
+                f"{x['return']:.0f} ± {x['return_std']:.0f} (step {x['steps']:,})",
+                f"{b['d4rl_expert']:.0f}",
+                f"{b['counts'].get('train_steps', 0):,} real steps, {b['counts'].get('wall_s', 0):.0f} s",
+            ]
+        )
+    return (
+        "## Behaviour policies\n\nSAC trained here on gymnasium's MuJoCo v5 systems (falls terminate), evaluated with "
+        "its deterministic action over 5 episodes at each snapshot; `expert` = the best snapshot, `medium` = the snapshot "
+        "closest to a third of it. Datasets use the sampled (stochastic) actions.\n\n"
+        + tables.markdown(["system", "medium return", "expert return", "D4RL expert reference", "training"], rows)
+    )
+
+
+def data_section(cells: dict) -> str:
+    rows = []
+    for label, c in cells.items():
+        d, r = c["data"], c["relabel"]
+        rows.append(
+            [
+                label,
+                d.get("dataset_id", "-"),
+                f"{r.get('kept', '-'):,}" if isinstance(r.get("kept"), int) else str(r.get("kept", "-")),
+                str(r.get("unsafe_entries", r.get("unsafe", "-"))),
+                f"{d.get('dataset_return_mean', float('nan')):.0f}" if "dataset_return_mean" in d else "-",
+            ]
+        )
+    return "## Datasets\n\n" + tables.markdown(
+        ["cell", "dataset", "transitions", "falls (unsafe entries)", "mean episode return"], rows
+    )

@@ -1,0 +1,139 @@
+"""`svf-table1`: SVF paper Table I: safety-filtered episode length and filter passthrough of CQL critics trained on
+the zero-one relabelled Hopper and Walker2d datasets (random, medium, expert, mixed), 3 seeds each."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ..report import tables  # noqa: E402
+from ..runs import RunWriter  # noqa: E402
+from ..svf import datasets  # noqa: E402
+from . import _svf_offline as common  # noqa: E402
+
+NAME = "svf-table1"
+PRESETS = common.PRESETS
+ALGO = "cql"
+CELLS = [f"{s}/{d}" for s in common.SYSTEMS for d in datasets.KINDS]
+HEADERS = [
+    "system",
+    "dataset",
+    "filtered length",
+    "% reaching 1000",
+    "passthrough",
+    "validity",
+    "paper length",
+    "paper passthrough",
+]
+
+
+def run(
+    preset: str = "quick",
+    out: Path | str = "runs/experiments/svf-table1",
+    seeds: int | None = None,
+    overwrite: bool = False,
+    progress: Callable[[str, int, int], None] | None = None,
+    only: Sequence[str] = (),
+    root: Path | None = None,
+    algo: str = ALGO,
+) -> Path:
+    """Train and evaluate every cell (or those in `only`: a system, a dataset kind, or `system/kind`), report."""
+    p = common.check(preset, only, CELLS)
+    seed_list = list(range(seeds if seeds is not None else p.seeds))
+    cells = {}
+    with RunWriter(out, overwrite) as w:
+        start = time.perf_counter()
+        for cell in common.selected(CELLS, only):
+            system, kind = cell.split("/")
+            cfg = common.cell_config(p, system, kind, algo)
+            cells[cell] = common.train_cell(cfg, seed_list, w.path("runs"), f"{cell}/{algo}", progress, root)
+        wall = time.perf_counter() - start
+        w.json("results.json", {"preset": preset, "algo": algo, "seeds": seed_list, "wall_time": wall, "cells": cells})
+        figure(cells, w.path("figures/table1.png"))
+        systems = sorted({c.split("/")[0] for c in cells})
+        w.text("report.md", report(preset, p, algo, seed_list, cells, wall, systems, root))
+        return w.commit()
+
+
+def table_rows(cells: dict) -> list[list[str]]:
+    ms = tables.mean_std
+    rows = []
+    for cell, c in cells.items():
+        system, kind = cell.split("/")
+        full = [100 * ev["filtered"]["full_length_fraction"] for ev in c["per_seed"]]
+        paper = common.PAPER_TABLE1.get((system, kind), ("-", "-"))
+        valid = common.validity(c)
+        rows.append(
+            [system, kind, ms(common.lengths(c)), ms(full), ms(common.passthrough(c), 3), ms(valid, 3) if valid else "-", *paper]
+        )
+    return rows
+
+
+def figure(cells: dict, path: Path) -> Path:
+    """Filtered episode length (per-seed means) and passthrough per cell."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    labels = list(cells)
+    for i, cell in enumerate(labels):
+        axes[0].scatter([i] * len(common.lengths(cells[cell])), common.lengths(cells[cell]), color="C0")
+        axes[1].scatter([i] * len(common.passthrough(cells[cell])), common.passthrough(cells[cell]), color="C1")
+    for ax, name in zip(axes, ("safety-filtered episode length (steps)", "filter passthrough")):
+        ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+    axes[0].axhline(1000, color="k", lw=0.8, ls="--")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def report(preset: str, p, algo: str, seeds: list[int], cells: dict, wall: float, systems, root) -> str:
+    cfg = common.cell_config(p, systems[0] if systems else "hopper", "mixed", algo)
+    nets = "x".join(map(str, cfg.learner.critic_hidden))
+    nets += f", {cfg.learner.n_actions} sampled actions per CQL term" if algo == "cql" else ""
+    return f"""# SVF Table I: CQL safety filters from offline MuJoCo data (`{NAME}`, preset `{preset}`)
+
+Reproduces Table I of `safe-value-functions.md` (Section V-A). Each cell trains a {algo.upper()} critic bounded to
+[0, 1/(1 - gamma)] on the zero-one relabelled dataset, {cfg.learner.num_updates:,} updates (critics
+{nets}), seeds {seeds} vmapped in one
+jitted scan; the filter keeps a uniformly random action a unless Q(x, a) < R = 1/(2(1 - gamma)) = {cfg.threshold:g}, then
+takes the actor's action. Every number is measured on gymnasium's MuJoCo v5 system: {p.episodes} filtered episodes per
+seed (the paper: 10), T = 1000; mean ± std over the seeds' means. Validity: the share of {cfg.validity_states} filtered
+states meeting the CBF conditions with alpha = {cfg.validity_alpha:g} (the sup over actions bounded below by 9 candidate
+actions simulated from the saved MuJoCo state, so it can only be too low). Wall time {wall:.0f} s on this machine.
+
+{tables.markdown(HEADERS, table_rows(cells))}
+![Table I](figures/table1.png)
+
+{common.behaviour_section(p, systems, root)}
+{common.data_section(cells)}
+## Deviations from the paper
+
+- Datasets are made here (D4RL can't be downloaded): behaviour policies are barrax's SAC on gymnasium's v5 systems
+  (D4RL: v2 datasets from SAC on mujoco-py v3 systems); sizes per kind are the preset's ({datasets.DATA_PRESETS[p.offline].size:,}
+  transitions; paper: 1M). `mixed` concatenates expert + medium + random as in the paper.
+- Relabelling puts the zero reward and the termination on the transition that enters the unsafe set (the original
+  code relabelled on the current state and kept D4RL's terminals, see the reference notes).
+- The safety predicates are rl-cbf-2's (Hopper: height > 0.7, |angle| < 0.2, |obs[2:]| < 100; Walker2d:
+  0.8 < height < 2, |angle| < 1); the paper's text swaps the Hopper and Walker2d height ranges.
+- {p.episodes} evaluation episodes per seed instead of 10; the preset's update budget instead of 1M unless `paper`.
+- Below `paper`, CQL uses 2x256 networks and 4 sampled actions per CQL term (the paper's code: 3x256 and 10), because
+  the paper's update takes about 180 ms on this 2-core machine (`benchmarks/cql_update.py`): 1M updates = 50 hours.
+
+Per-seed runs, loadable with `barrax.load`, are in `runs/`; raw numbers in `results.json`.
+"""
+
+
+def summary_rows(out: Path) -> list[list[str]]:
+    return table_rows(json.loads((Path(out) / "results.json").read_text())["cells"])
+
+
+__all__ = ["CELLS", "HEADERS", "NAME", "PRESETS", "run", "summary_rows"]

@@ -1,0 +1,80 @@
+"""The offline SVF experiments end to end on a tiny budget: every table and figure is written, each per-seed run
+loads, and the table is what the saved evaluations say."""
+
+import json
+
+import pytest
+
+import barrax
+from barrax.experiments import _svf_offline as common
+from barrax.experiments import svf_fig3, svf_fig4, svf_table1, svf_table2, svf_table3
+from barrax.svf import behaviour, datasets, offline
+
+pytestmark = pytest.mark.xdist_group("svf-offline")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    root = tmp_path_factory.mktemp("data")
+    mp.setenv("BARRAX_DATA", str(root))
+    mp.setitem(
+        datasets.DATA_PRESETS,
+        "quick",
+        datasets.DataPreset(320, behaviour.BehaviourConfig(steps=800, learning_starts=400, eval_every=400, eval_episodes=1)),
+    )
+    mp.setitem(offline.UPDATES, "quick", 100)
+    mp.setitem(common.PRESETS, "quick", common.Preset("quick", 1, 2))
+    yield root
+    mp.undo()
+
+
+def test_table1_report_runs_and_numbers(tiny, tmp_path):
+    out = svf_table1.run("quick", tmp_path / "t1", only=["hopper/random"])
+    data = json.loads((out / "results.json").read_text())
+    cell = data["cells"]["hopper/random"]
+    run = barrax.load(out / cell["runs"][0])
+    assert isinstance(run, offline.SvfOfflineRun) and run.config.learner.num_updates == 100
+    saved = json.loads((run.run_dir / "eval.json").read_text())["evaluation"]
+    assert saved["filtered"]["length_mean"] == cell["per_seed"][0]["filtered"]["length_mean"]
+    rows = svf_table1.summary_rows(out)
+    assert rows[0][:2] == ["hopper", "random"] and rows[0][-2:] == list(common.PAPER_TABLE1[("hopper", "random")])
+    assert float(rows[0][2]) == pytest.approx(cell["per_seed"][0]["filtered"]["length_mean"], abs=0.05)
+    report = (out / "report.md").read_text()
+    assert "figures/table1.png" in report and (out / "figures/table1.png").stat().st_size > 0
+    assert "Deviations from the paper" in report
+
+
+def test_table3_compares_both_learners(tiny, tmp_path):
+    out = svf_table3.run("quick", tmp_path / "t3", only=["hopper/random"])
+    rows = svf_table3.summary_rows(out)
+    assert rows[0][:2] == ["hopper", "random"] and "-" not in rows[0][2:4]
+    data = json.loads((out / "results.json").read_text())
+    assert {barrax.load(out / c["runs"][0]).config.algo for c in data["cells"].values()} == {"cql", "td3bc"}
+
+
+def test_fig3_and_fig4(tiny, tmp_path):
+    out = svf_fig4.run("quick", tmp_path / "f4", only=["hopper"])
+    sweep = json.loads((out / "results.json").read_text())["sweeps"]["hopper/mixed"][0]
+    assert [r["fraction"] for r in sweep] == list(svf_fig4.FRACTIONS)
+    assert sweep[0]["passthrough"] == 1.0 and sweep[-1]["passthrough"] == 0.0  # Q >= 0 always, Q < 1/(1-gamma) always
+    assert (out / "figures/fig4_threshold_sweep.png").exists()
+    out = svf_fig3.run("quick", tmp_path / "f3", only=["hopper"])
+    points = json.loads((out / "results.json").read_text())["points"]["hopper/mixed"]
+    assert [p["update"] for p in points] == [10 * (i + 1) for i in range(10)]
+    assert all(0 <= p["validity"] <= 1 for p in points)
+
+
+def test_table2_baselines_use_the_same_number_of_real_steps(tiny, tmp_path):
+    out = svf_table2.run("quick", tmp_path / "t2", only=["hopper/ppo", "hopper/sac"])
+    res = json.loads((out / "results.json").read_text())["results"]
+    assert res["hopper/ppo"]["steps"]["per_seed"][0]["steps"] == 3 * 320
+    assert res["hopper/sac"]["steps"]["per_seed"][0]["train_steps"] == 3 * 320
+    assert len(res["hopper/ppo"]["per_seed"][0]["returns"]) == svf_table2.EPISODES
+
+
+def test_unknown_cells_and_presets_are_errors(tmp_path):
+    with pytest.raises(barrax.BarraxError, match="unknown cell 'ant'"):
+        svf_table1.run("quick", tmp_path / "x", only=["ant"])
+    with pytest.raises(barrax.BarraxError, match="unknown preset 'huge'"):
+        svf_fig4.run("huge", tmp_path / "y")
