@@ -513,6 +513,15 @@ def run_eval(cmd: Eval) -> None:
     if cmd.episodes < 1 or cmd.gym_episodes < 0:
         raise BarraxError(f"--episodes must be >= 1 and --gym-episodes >= 0, got {cmd.episodes} and {cmd.gym_episodes}")
     run = load(cmd.run_dir)
+    if run.method == "svf-offline":  # a black-box MuJoCo system: filtered episodes on gymnasium's
+        from .svf import offline
+
+        ev = offline.evaluate(replace(run.config, eval_episodes=cmd.episodes), run.critic, cmd.seed)
+        title = f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes"
+        tables.show(title, ["metric", "value"], offline.metric_rows(ev), _out())
+        return
+    if run.method != "svf":
+        raise BarraxError(f"barrax eval re-evaluates svf and svf-offline runs; {cmd.run_dir} is a {run.method} run")
     cfg = replace(run.config, eval_episodes=cmd.episodes)
     evaluation = svf.evaluate(cfg, run.q, jax.random.key(cmd.seed))
     rows = metric_rows(evaluation, cfg.validity_alpha)

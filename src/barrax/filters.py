@@ -91,8 +91,8 @@ class NextStateShield(eqx.Module):
 
 
 class ShieldedRun:
-    """What the runs whose filter is a `NextStateShield` serve (CRABS, soft barriers): jitted, batched
-    `certificate` and `policy`, and the one-step `filter`. Subclasses call `_serve` once their networks are loaded."""
+    """What a run with a continuous-action filter serves (CRABS, soft barriers, offline SVF): jitted, batched
+    `certificate` and `policy`, and its `filter`. Subclasses call `_serve` once their networks are loaded."""
 
     def _serve(self, h, policy, safety_filter) -> None:
         from ._batch import over_leading_axes
@@ -110,5 +110,5 @@ class ShieldedRun:
         return self._pi(jnp.asarray(obs, jnp.float32))
 
     def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action if every predicted next state is certified, else the fallback's."""
+        """`(action, info)`: the nominal action unless the run's filter rejects it (see its `safety_filter`)."""
         return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))

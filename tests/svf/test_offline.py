@@ -188,3 +188,5 @@ def test_cli_data_and_train(root, tmp_path, capsys):
     assert main(args + small + ["--eval-episodes", "2", "--validity-states", "10", "--checkpoints", "2"]) == 0
     assert (out / "report.md").exists() and isinstance(barrax.load(out), offline.SvfOfflineRun)
     assert main(args + ["--algo", "iql"]) == 2
+    assert main(["eval", str(out), "--episodes", "2"]) == 0
+    assert "filter passthrough" in capsys.readouterr().out

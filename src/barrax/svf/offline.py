@@ -24,12 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make
-from ..filters import ValueThresholdFilter
+from ..filters import ShieldedRun, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
@@ -296,8 +295,9 @@ def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, epis
 # Runs
 
 
-class SvfOfflineRun:
-    """A restored offline SVF run: certificate h(obs) = Q(obs, pi(obs)) - R, the actor, the value-threshold filter."""
+class SvfOfflineRun(ShieldedRun):
+    """A restored offline SVF run: certificate h(obs) = Q(obs, pi(obs)) - R, the actor as `policy`, and the
+    value-threshold `filter` (the nominal action unless Q(obs, nominal) < R, then the actor's), on gymnasium obs."""
 
     method = "svf-offline"
 
@@ -305,21 +305,7 @@ class SvfOfflineRun:
         self.run_dir, self.config, self.critic, self.seed = run_dir, config, critic, seed
         self.env_id = config.env
         self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32))
-        self._h = jax.jit(over_leading_axes(lambda o: critic.certificate(o, config.threshold)))
-        self._pi = jax.jit(over_leading_axes(critic.safe_action))
-        self._filter = eqx.filter_jit(self.safety_filter.__call__)
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes of gymnasium observations."""
-        return self._h(jnp.asarray(obs, jnp.float32))
-
-    def policy(self, obs) -> jax.Array:
-        """The actor's deterministic action (the filter's safe action); batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action unless Q(obs, nominal) < R, then the actor's action."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+        self._serve(lambda o: critic.certificate(o, config.threshold), critic.safe_action, self.safety_filter)
 
     @property
     def metrics(self) -> list[dict]:
