@@ -597,7 +597,6 @@ def run_data(args: list[str]) -> None:
 def run_data_make(cmd: DataMake) -> None:
     from .svf import datasets
 
-    datasets.parse_name(cmd.name)
     did = datasets.make_dataset(
         cmd.name, cmd.preset, size=cmd.size, root=cmd.root, seed=cmd.seed, overwrite=cmd.overwrite, log=console.print
     )

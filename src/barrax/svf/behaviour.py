@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import equinox as eqx
@@ -128,7 +128,7 @@ def load_actor(system: str, cfg: BehaviourConfig, root: Path, kind: str) -> tupl
     snap = pick(record, kind)
     path = run_dir(system, cfg, root) / f"snap-{snap['steps']}.eqx"
     try:
-        actor = eqx.tree_deserialise_leaves(path, _skeleton(system, replace(cfg)))
+        actor = eqx.tree_deserialise_leaves(path, _skeleton(system, cfg))
     except Exception as e:  # a truncated or foreign file: say which
         raise BarraxError(f"behaviour snapshot {path} can't be read ({type(e).__name__}: {e}); retrain it") from None
     return actor, snap
