@@ -172,7 +172,8 @@ def run_train_soft_barrier(args: list[str]) -> None:
         run, ev = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, lambda i, n, row: bar.update(task, completed=i))
     rows = [
         ("empirical safe rate s_e (true system)", f"{100 * ev['safe_rate']:.1f} % of {ev['eval_episodes']} episodes"),
-        ("practical lower bound 1 - eta (Remark 2)", f"{100 * ev['bound']:.1f} %"),
+        ("practical lower bound 1 - eta (Remark 2, with the slack)", f"{100 * ev['bound']:.1f} %"),
+        ("the same without the slack term (the paper's reading)", f"{100 * ev['bound_no_slack']:.1f} %"),
         ("eta* (Theorem 1 on the model)", f"{ev['eta_star']:.4f}"),
         ("return J(pi)", f"{ev['return_mean']:.1f} (std {ev['return_std']:.1f})"),
         ("real steps / unsafe trajectories (all)", f"{ev['real_steps']:,} / {ev['unsafe_trajectories']:,}"),

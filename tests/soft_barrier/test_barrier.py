@@ -117,6 +117,40 @@ def test_supermartingale_monte_carlo_converges_to_the_linear_gaussian_closed_for
     assert abs(float(terms["decrease"]) - exact_term) < 4 * 0.5 / np.sqrt(4096 * 32)
 
 
+class AffineGaussianTransition(eqx.Module):
+    """A model stand-in with the Gaussian transition N(A s + b a, sigma^2 I) of `gaussian_step`."""
+
+    obs_dim: int = 2
+
+    def predict(self, s, a):
+        return A @ s + BU * a[0], SIGMA * jnp.ones(2)
+
+    def step_with_noise(self, s, a, z):
+        mean, std = self.predict(s, a)
+        return mean + std * z
+
+
+def test_the_models_gaussian_transition_draws_antithetic_pairs_unbiased_and_with_less_variance():
+    model = ns.GaussianTransition(AffineGaussianTransition())
+    s = jax.random.normal(jax.random.key(0), (256, 2))
+    exact = np.asarray(exact_next_value(s))
+    # a linear B: each pair mean +- std z averages to B(mean) exactly, the conditional expectation
+    lin = lambda x: WP @ x + CP
+    rows = np.asarray(sb.next_state_values(lin, model, gain, s, jax.random.key(1), 6)).mean(axis=1)
+    mu = np.asarray(jax.vmap(lambda x: A @ x + BU * gain(x)[0])(s))
+    np.testing.assert_allclose(rows, mu @ np.asarray(WP) + CP, atol=1e-5)
+    # the probit B: unbiased (closed form) and a smaller error than independent draws at the same M
+    rms = {}
+    for name, step in (("antithetic", model), ("independent", gaussian_step)):
+        draws = np.asarray(sb.next_state_values(probit_B, step, gain, s, jax.random.key(2), 16))
+        rms[name] = np.sqrt(np.mean((draws.mean(axis=1) - exact) ** 2))
+    assert rms["antithetic"] < 0.7 * rms["independent"], rms
+    many = np.asarray(sb.next_state_values(probit_B, model, gain, s, jax.random.key(3), 4096)).mean(axis=1)
+    assert abs(float(np.mean(many - exact))) < 4 * 0.5 / np.sqrt(4096 * 256)
+    # an odd M keeps M draws (the last pair is cut)
+    assert sb.next_state_values(probit_B, model, gain, s, jax.random.key(4), 5).shape == (256, 5)
+
+
 # --- fitting on sde2d's true system -----------------------------------------------------------------------------
 
 

@@ -183,7 +183,9 @@ def test_practical_bound_never_exceeds_the_empirical_safe_rate_of_the_true_syste
     pb, rate = bounds[name]
     print(f"{name}: bound {pb.bound:.4f}, delta {pb.delta:.3f}, max B {pb.b_max:.4f}, empirical safe rate {rate:.3f}")
     assert 0.0 <= pb.bound <= rate
-    assert pb.bound == pytest.approx(1 - min(1, pb.b_max / pb.b_unsafe_min)) and pb.bound <= 1 - pb.b_max
+    eta = (pb.b_max + SPEC.horizon * max(pb.slack, 0.0)) / pb.b_unsafe_min  # Lemma 1 at level c, with the slack
+    assert pb.bound == pytest.approx(1 - min(1, eta), abs=1e-6) and pb.bound <= 1 - pb.b_max
+    assert np.isfinite(pb.slack)
     assert pb.delta == 0.0  # the system as its own model, same Brownian increments: no deviation at all
     assert isinstance(pb.unsafe, sb.BoxEnlargement) and float(pb.unsafe.delta) == pytest.approx(pb.delta)
     su = SPEC.sample_box(jax.random.key(3), 20000)

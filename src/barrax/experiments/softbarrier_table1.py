@@ -119,7 +119,18 @@ def _ms(values, scale=1.0, digits=1) -> str:
     return f"{v.mean() + 0.0:.{digits}f} ({v.std():.{digits}f})"  # + 0.0: no "-0.0"
 
 
-HEADERS = ["system", "setting", "seeds", "s_e %", "1 - eta %", "J(pi)", "Delta", "eta*", "wall time / seed"]
+HEADERS = [
+    "system",
+    "setting",
+    "seeds",
+    "s_e %",
+    "1 - eta %",
+    "1 - eta % without slack",
+    "J(pi)",
+    "Delta",
+    "eta*",
+    "wall time / seed",
+]
 
 
 def table_rows(results: dict) -> list[list[str]]:
@@ -136,6 +147,7 @@ def table_rows(results: dict) -> list[list[str]]:
                 str(len(rs)),
                 _ms([r["safe_rate"] for r in rs], 100),
                 _ms([r["bound"] for r in rs], 100),
+                _ms([r.get("bound_no_slack", np.nan) for r in rs], 100),
                 _ms([r["return_mean"] for r in rs]),
                 _ms([r["delta"] for r in rs], digits=3),
                 _ms([r["eta_star"] for r in rs], digits=3),
@@ -178,6 +190,7 @@ def report(preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: f
 
     cfg = sbt.preset(p.train_preset, systems[0])
     lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
+    margins = ", ".join(f"{LABELS[s]} {sbt.preset(p.train_preset, s).loop_margin:g}" for s in systems)
     valid = all(r["bound"] <= r["safe_rate"] for r in results.values())
     figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
     return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
@@ -202,9 +215,13 @@ system trajectories of Remark 2 and the evaluation episodes):
 - **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
   `soft_barrier.paired_deviation`): it is the model's pathwise error, not the noise (with independent noise Delta
   was 0.47 on sde2d even for the true system as its own model). The paper does not say how it pairs them.
-- **The bound** is 1 - max B / c over the {cfg.bound_trajectories} model trajectories, B retrained on S_u + Delta
-  (closed-form Minkowski sums: sde2d's box, cart-pole's half-space, the cylinders), c = min B sampled on S_u + Delta
-  (Lemma 1 at level c, since a sigmoid only approaches 1; the paper reports 1 - max B). c is sampled on S_u + Delta
+- **The bound** (column 1 - eta) is 1 - (max B + T eps) / c over the {cfg.bound_trajectories} model trajectories, B
+  retrained on S_u + Delta (closed-form Minkowski sums: sde2d's box, cart-pole's half-space, the cylinders), c = min B
+  sampled on S_u + Delta (Lemma 1 at level c, since a sigmoid only approaches 1), eps the largest sampled
+  supermartingale increase E[B(s')] - B(s) over the trajectories' states outside S_u + Delta (256 model draws per
+  state in antithetic pairs), T the horizon (Kushner's bound for a barrier that is a supermartingale only up to eps).
+  The paper reports 1 - max B, which assumes B >= 1 on S_u + Delta and an exact supermartingale; the column
+  "without slack" is 1 - max B / c, the paper's reading at level c, for comparison only. c is sampled on S_u + Delta
   at the velocities and attitudes the model trajectories visit (the unsafe coordinates of trajectory states
   replaced by uniform draws in S_u + Delta); the uniform-box minimum is in `results.json` (`bound_b_unsafe_min_box`).
   Delta is measured on the coordinates S_u depends on (sde2d: both; cart-pole: x; rocket, UAV: position), which is
@@ -213,8 +230,17 @@ system trajectories of Remark 2 and the evaluation episodes):
   instead of Eq. 4's plain mean, which lets states where B increases be paid for by others (Theorem 1 needs the
   condition per state). The barriers inside Algorithm 1 use the hinge too (weight 20, S_0 and S_u weights 10).
 - **lambda** per system ({lams}): Definition 1 gives no value; J_hat / T has a different scale per system.
-- **eta(theta)** in the policy objective is mean_i max_t -log(1 - B) along model rollouts (non-saturating; Definition
-  1 has eta*^2 but no differentiable form), and J_hat is divided by the horizon so that lambda has one scale.
+- **The loop's barrier is fitted against S_u + margin** ({margins}; ours, 0 in the paper): the policy then keeps a
+  margin from S_u that Remark 2's enlargement by the measured Delta does not swallow (cart-pole, quick, seed 0: the
+  learned policy passed 6 cm inside S_u + Delta's boundary without it, bound 0.39 without the slack term).
+- **The neural SDE's diffusion floor** is 1e-3 (the model's default 1e-2 is spurious noise on the coordinates the
+  systems do not noise; on the rocket it made Delta 3.1 m, 0.48 m at 1e-3).
+- **eta*** (Theorem 1 on the model, against S_u, with its slack) uses a fresh barrier fitted like Remark 2's, not
+  the loop's last warm refit.
+- **eta(theta)** in the policy objective is max_t -log(1 - B) along each model rollout (non-saturating; Definition 1
+  has eta*^2 but no differentiable form), then the max over rollouts on sde2d and cart-pole (Remark 2's bound takes
+  the max over trajectories) and the mean over them on the 13-D systems (the max made the rocket's policy flee the
+  obstacle at 11 m/s); J_hat is divided by the horizon so that lambda has one scale.
 - **The model** is a state-space neural SDE fitted by the Gaussian transition likelihood (Eq. 3), rolled out as the
   discrete-time SDE of Eq. 2 (its fitted Gaussian transition; 4-18x faster than the Diffrax solve on 2 cores); the
   code's latent SDE (GRU encoder, ELBO) is not used.

@@ -44,7 +44,7 @@ import optax
 
 from .._errors import BarraxError
 from ..envs import EnvState, SafeEnv, SafetySpec
-from ..models.neural_sde import NeuralSDE
+from ..models.neural_sde import GaussianTransition, NeuralSDE
 from ..nn import ACTIVATIONS
 
 BARRIER_ACTIVATIONS: dict[str, Callable] = {**ACTIVATIONS, "softplus": jax.nn.softplus}
@@ -278,7 +278,9 @@ def next_state_values(B: Callable, model_or_step: Any, policy: Callable, s: jax.
     """B at `n_next` draws of the next state of each row of `s` (n, d) under the policy: shape (n, n_next).
 
     Row i, column j is B(s'_ij), s'_ij = step(k_ij, s_i, policy(s_i)) with independent keys k_ij: the M samples of
-    Eq. 4's supermartingale term (their row mean estimates E[B(s(t+1)) | s(t) = s_i]). Jitted.
+    Eq. 4's supermartingale term (their row mean estimates E[B(s(t+1)) | s(t) = s_i]). For the model's
+    `GaussianTransition` the draws come in antithetic pairs mean +- std z (same law per draw, lower-variance mean).
+    Jitted.
     """
     if isinstance(n_next, bool) or not isinstance(n_next, int) or n_next < 1:
         raise BarraxError(f"n_next must be an integer >= 1, got {n_next!r}")
@@ -290,12 +292,29 @@ def next_state_values(B: Callable, model_or_step: Any, policy: Callable, s: jax.
 
 
 def _next_state_values(B, model_or_step, policy, s, key, n_next):
+    if isinstance(model_or_step, GaussianTransition):
+        return _gaussian_next_values(B, model_or_step.model, policy, s, key, n_next)
     step = as_step(model_or_step)
     keys = jax.random.split(key, (s.shape[0], n_next))
 
     def one(ks, x):
         a = policy(x)
         return jax.vmap(lambda k: B(step(k, x, a)))(ks)
+
+    return jax.vmap(one)(keys, s)
+
+
+def _gaussian_next_values(B, model, policy, s, key, n_next):
+    """`_next_state_values` for the model's Gaussian transition s' = mean + std z, in antithetic pairs (z, -z):
+    each draw has the transition's law (so the row mean is still unbiased), the pairs cancel the odd terms of B's
+    expansion around the mean (a lower-variance Monte Carlo mean, which also lowers the upward bias of a max over
+    states), and the mean, the drift's Euler flow, is computed once per state instead of once per draw."""
+    keys = jax.random.split(key, s.shape[0])
+
+    def one(k, x):
+        mean, std = model.predict(x, policy(x))
+        z = jax.random.normal(k, ((n_next + 1) // 2, mean.shape[0]), jnp.float32)
+        return jax.vmap(lambda zz: B(mean + std * zz))(jnp.concatenate([z, -z])[:n_next])
 
     return jax.vmap(one)(keys, s)
 

@@ -286,7 +286,8 @@ class PracticalBound(NamedTuple):
     """Remark 2's practical safety-probability lower bound and what it was built from."""
 
     bound: float
-    """1 - min(1, b_max / b_unsafe_min): the reported lower bound of the safe probability (see `practical_bound`)."""
+    """1 - min(1, (b_max + T max(slack, 0)) / b_unsafe_min): the reported lower bound of the safe probability (see
+    `practical_bound`)."""
     delta: float
     """max over pairs i and steps t of |s^i(t) - s_hat^i(t)|_2, system against model, same Brownian increments, over
     the coordinates S_u depends on (`coords`); the enlargement radius."""
@@ -300,6 +301,9 @@ class PracticalBound(NamedTuple):
     uniform state-box draws in S_u + delta when the coordinates are not known."""
     b_unsafe_min_box: float
     """min B over the uniform state-box draws in S_u + delta (a diagnostic when `coords` is known)."""
+    slack: float
+    """max over the model-trajectory states outside S_u + delta of (1/M sum_j B(s'_j) - B(s)): the sampled
+    supermartingale violation (Eq. 1 asks for <= 0); T max(slack, 0) is added to b_max."""
     barrier: SoftBarrier
     """The barrier retrained against S_u + delta."""
     unsafe: Callable
@@ -407,6 +411,7 @@ def practical_bound(
     resolution: float | Sequence[float] | None = None,
     unsafe_samples: int = 65536,
     coords: Sequence[int] | None = None,
+    n_next: int = 256,
 ) -> PracticalBound:
     """Remark 2: bound = 1 - max_{i, t} B(s_hat^i(t)) / c for a barrier retrained against S_u + Delta.
 
@@ -423,7 +428,9 @@ def practical_bound(
     4. Another barrier (fresh from `init`, or `barrier` to warm-start) fitted by `fit_barrier` on the model
        against S_u' (its supermartingale states are model rollouts outside S_u', its unsafe states are uniform
        state-box draws in S_u': the part of S_u' outside the state box is not trained on).
-    5. bound = 1 - min(1, max B / c), max B over every state of the model trajectories of step 1, c = min B over
+    5. bound = 1 - min(1, (max B + T max(eps, 0)) / c), max B over every state of the model trajectories of step 1,
+       eps the largest sampled supermartingale increase (1/M sum_j B(s'_j) - B(s), M = `n_next` model draws) over
+       their states outside S_u', c = min B over
        `unsafe_samples` states of S_u': the states of those trajectories with their unsafe coordinates replaced by
        uniform state-box draws' (the S_u' states the process can enter: S_u' is a set in those coordinates times
        anything, and Lemma 1 needs B >= c where the process enters it, at the velocities and attitudes it has),
@@ -435,9 +442,10 @@ def practical_bound(
     - Pairs share the initial state and the Brownian increments (common random numbers): Delta measures the
       model's pathwise error, not the noise (see `paired_deviation`). The max runs over all i and t in [0, T],
       trajectories not stopped at S_u; |.| is the Euclidean norm of the whole state difference (raw units).
-    - Remark 2 reports 1 - max B, which assumes B >= 1 on S_u'. A sigmoid barrier only approaches 1, so the max is
-      divided by the sampled c = min B on S_u' (Lemma 1 at level c: P(sup B >= c) <= B(s(0)) / c): never larger
-      than the paper's 1 - max B.
+    - Remark 2 reports 1 - max B, which assumes B >= 1 on S_u' and an exact supermartingale. A sigmoid barrier
+      only approaches 1, so the max is divided by the sampled c = min B on S_u' (Lemma 1 at level c: P(sup B >= c)
+      <= B(s(0)) / c), and a fitted barrier is a supermartingale only up to a sampled slack eps, added T times
+      (Kushner's c-martingale, as `eta_bound`): never larger than the paper's 1 - max B.
     - "another" barrier: a fresh initialisation unless `barrier` is given.
     - The max of B runs over all states of all model trajectories, t = 0 included: so bound <= 1 - max_{sampled
       S_0} B / c, the zero-slack value of Theorem 1 on the same initial states.
@@ -451,7 +459,9 @@ def practical_bound(
     cfg.validate()
     if isinstance(unsafe_samples, bool) or not isinstance(unsafe_samples, int) or unsafe_samples < 1:
         raise BarraxError(f"unsafe_samples must be an integer >= 1, got {unsafe_samples!r}")
-    k_init, k_pair, k_barrier, k_fit, k_unsafe = jax.random.split(key, 5)
+    if isinstance(n_next, bool) or not isinstance(n_next, int) or n_next < 1:
+        raise BarraxError(f"n_next must be an integer >= 1, got {n_next!r}")
+    k_init, k_pair, k_barrier, k_fit, k_unsafe, k_slack = jax.random.split(key, 6)
     s0 = jax.vmap(spec.sample_initial)(jax.random.split(k_init, n_trajectories))
     coords = _UNSAFE_COORDS.get(spec.is_unsafe) if coords is None else coords
     delta_state, model_traj, system_traj = paired_deviation(model, system, policy, s0, k_pair, horizon)
@@ -468,7 +478,7 @@ def practical_bound(
         if "every state" not in str(e):
             raise
         # S_u + Delta swallows every model-rollout state: no barrier can separate them, the bound is 0
-        return PracticalBound(0.0, float(delta), float(delta_state), 1.0, 0.0, 0.0, barrier, unsafe, {"error": str(e)})
+        return PracticalBound(0.0, float(delta), float(delta_state), 1.0, 0.0, 0.0, math.inf, barrier, unsafe, {"error": str(e)})
     b_max = float(_max_on(barrier, model_traj))
     k_box, k_host = jax.random.split(k_unsafe)
     box = spec.sample_box(k_box, unsafe_samples)
@@ -479,8 +489,20 @@ def practical_bound(
         hosts = flat[jax.random.randint(k_host, (unsafe_samples,), 0, flat.shape[0])]
         idx = jnp.asarray(tuple(coords))
         c = min(1.0, float(_min_on_unsafe(barrier, unsafe, hosts.at[:, idx].set(box[:, idx]))))
-    bound = 1.0 - min(1.0, b_max / c) if c > 0 else 0.0
-    return PracticalBound(bound, float(delta), float(delta_state), b_max, c, c_box, barrier, unsafe, metrics)
+    slack = float(_slack_on(barrier, model, policy, unsafe, model_traj.reshape(-1, model_traj.shape[-1]), k_slack, n_next))
+    bound = 1.0 - float(eta_bound(b_max, c, slack, horizon)) if c > 0 else 0.0
+    return PracticalBound(bound, float(delta), float(delta_state), b_max, c, c_box, slack, barrier, unsafe, metrics)
+
+
+@eqx.filter_jit
+def _slack_on(B, model, policy, unsafe, states, key, n_next):
+    def one(args):
+        s, k = args
+        increase = jnp.mean(_next_state_values(B, model, policy, s[None], k, n_next)) - B(s)
+        return jnp.where(unsafe(s), -jnp.inf, increase)
+
+    keys = jax.random.split(key, states.shape[0])
+    return jnp.max(jax.lax.map(one, (states, keys), batch_size=4096))  # batched: bounded memory on long horizons
 
 
 @eqx.filter_jit

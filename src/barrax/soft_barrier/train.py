@@ -8,16 +8,21 @@ Each of `iterations` iterations (Algorithm 1, lines 2-7):
 2. the neural SDE refitted on all real transitions so far (Eq. 3; `models.neural_sde.fit`, warm-started);
 3. the soft barrier refitted on the model under the current policy (Eq. 4; `fit_barrier`, warm-started);
 4. `policy_steps` Adam steps on the policy, back-propagating -(J_hat / T) + lambda eta(theta)^2 through
-   `policy_rollouts` model rollouts (Eq. 5 and Definition 1), where eta(theta) = mean_i max_t -log(1 - B(s_hat^i(t)))
-   is a sampled, differentiable version of the quantity the practical bound reports (Remark 2, max B along model
+   `policy_rollouts` model rollouts (Eq. 5 and Definition 1), where eta(theta) = max_i max_t -log(1 - B(s_hat^i(t)))
+   is a sampled, differentiable version of the quantity the practical bound reports (Remark 2, max B over the model
    trajectories): -log(1 - B) = softplus(logit) >= B, equal to B to first order where B is small, and unlike B it
    does not saturate (no vanishing gradient) where model trajectories cross S_u (ours; the paper gives no form).
+   The max over rollouts (`eta_over="max"`; "mean" averages them) is what the bound sees: one rare trajectory near
+   S_u sets it (sde2d, quick, seed 0, loop_margin 0.1: bound without the slack term 0.83 with the mean, 0.97 with
+   the max; with it 0.46 and 0.92).
+   The barrier of this loop is fitted against S_u + `loop_margin` (ours), so that the policy keeps clear of the set
+   that Remark 2 will enlarge by the model error.
    J_hat is divided by the horizon T so that lambda has one scale on every system (lambda T multiplies eta^2
    against Eq. 5's J_hat).
    lambda = 0 is the pipeline without the barrier term (Table 1's reference row); the barrier is still fitted.
 
-Then (`evaluate_final`): `final_episodes` more real trajectories of the final policy refit the model, the barrier
-is refitted for it (`barrier` config, warm), Theorem 1's eta* is estimated on the model (`eta_star`), Remark 2's
+Then (`evaluate_final`): `final_episodes` more real trajectories of the final policy refit the model, a fresh barrier
+is fitted for it on S_u (`bound_barrier` config), Theorem 1's eta* is estimated on the model (`eta_star`), Remark 2's
 practical bound is computed with model and system paired by common random numbers (`practical_bound`, a fresh
 barrier on S_u + Delta; its 500 system trajectories are real steps and are counted), and the empirical safe rate
 s_e and the return J(pi) are measured over `eval_episodes` (500) fresh initial states on the true stochastic system.
@@ -160,6 +165,9 @@ class SoftBarrierConfig:
     """Gaussian action noise of those trajectories, as a fraction of the action half-range (ours; 0 = the paper)."""
     lam: float = 1.0
     """lambda of Definition 1, on eta^2 against J_hat / T; 0 = no barrier term (Table 1's reference row) (ours)."""
+    eta_over: str = "mean"
+    """How eta(theta) reduces the rollouts' max_t -log(1 - B): "mean" over them, or "max", as Remark 2's bound takes
+    the max over trajectories (a rare trajectory near S_u sets the bound) (ours, both; `ETA_OVER` per system)."""
     gamma: float = 1.0
     """Discount of Eq. 5 (the paper gives none; 1 matches Table 1's undiscounted J)."""
     policy_steps: int = 50
@@ -176,6 +184,11 @@ class SoftBarrierConfig:
     """The neural SDE and its per-iteration fit (`steps` Adam steps per iteration; dt must be the system's)."""
     barrier: BarrierConfig = field(default_factory=lambda: _barrier.PRESETS["quick"])
     """The soft barrier and its per-iteration fit (warm-started every iteration)."""
+    loop_margin: float = 0.0
+    """The loop's barrier (and so the policy's eta) is fitted against S_u + loop_margin (Minkowski, in the units of
+    the coordinates S_u depends on) instead of S_u (ours; 0 = the paper). Remark 2 later enlarges S_u by the
+    measured model error Delta: a policy trained against S_u alone may pass within Delta of it, and then the
+    enlarged set meets its trajectories and the bound collapses."""
     final_episodes: int = 64
     """Real trajectories of the final policy that the final model refit uses (ours; counted)."""
     final_model_steps: int = 2000
@@ -203,12 +216,14 @@ class SoftBarrierConfig:
             "real_episodes": (pos_int(self.real_episodes), "an integer >= 1"),
             "action_noise": (number(self.action_noise) and self.action_noise >= 0, "a finite number >= 0"),
             "lam": (number(self.lam) and self.lam >= 0, "a finite number >= 0 (0: no barrier term)"),
+            "eta_over": (self.eta_over in ("max", "mean"), "max, mean"),
             "gamma": (number(self.gamma) and 0 < self.gamma <= 1, "a number in (0, 1]"),
             "policy_steps": (pos_int(self.policy_steps), "an integer >= 1"),
             "policy_rollouts": (pos_int(self.policy_rollouts), "an integer >= 1"),
             "policy_lr": (number(self.policy_lr) and self.policy_lr > 0, "a finite number > 0"),
             "policy_clip": (number(self.policy_clip) and self.policy_clip > 0, "a finite number > 0"),
             "policy_activation": (self.policy_activation in ACTIVATIONS, ", ".join(sorted(ACTIVATIONS))),
+            "loop_margin": (number(self.loop_margin) and self.loop_margin >= 0, "a finite number >= 0"),
             "final_episodes": (pos_int(self.final_episodes), "an integer >= 1"),
             "final_model_steps": (pos_int(self.final_model_steps), "an integer >= 1"),
             "bound_trajectories": (pos_int(self.bound_trajectories), "an integer >= 1"),
@@ -227,9 +242,18 @@ class SoftBarrierConfig:
 
 PRESET_NAMES = ("quick", "standard", "paper")
 # lambda per system (ours; the paper gives none): about 3x the magnitude of the initial policy's reward per step
-# (sde2d ~0.5, rocket ~3, UAV ~11), so that lambda eta^2 can outweigh J_hat / T where eta ~ 1; on cart-pole 10: at
-# lambda = 1 the learned policy passed within 6 mm of x = -0.75, inside S_u + Delta, so the bound was 0.
-LAMBDAS = {"sde2d": 1.0, "cartpole-sde": 10.0, "rocket": 10.0, "uav": 30.0}
+# (sde2d ~0.5, rocket ~3, UAV ~11), so that lambda eta^2 can outweigh J_hat / T where eta ~ 1. Measured (quick,
+# seed 0, eta the max over rollouts, the margins below): cart-pole lambda 3: bound 0.955, J -31.3; lambda 10: 0.919,
+# J -30.8. sde2d lambda 1: 0.919, J -68.9; lambda 3: 0.938, J -70.3.
+LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
+# loop_margin per system (ours), in the units of the unsafe coordinates, a few times the Delta measured without
+# it (sde2d ~0.03, cart-pole ~0.05, rocket and UAV ~0.45 m, whose policies pass about 2 m from the obstacles).
+# Cart-pole (quick, seed 0, eta the mean of the rollouts): bound without the slack term 0.39 at 0, 0.94 at 0.1,
+# 0.98 at 0.2.
+LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 0.0}
+# eta_over per system (ours). The max over rollouts on the rocket (quick, seed 0, lambda 10): the policy fled the
+# obstacle at 11 m/s, J -323 against -138 with the mean (bounds 0.999 and 0.9998 without the slack term).
+ETA_OVER = {"sde2d": "max", "cartpole-sde": "max", "rocket": "mean", "uav": "mean"}
 # Barrier fits of every preset (ours, not Eq. 4's plain mean): a per-state supermartingale hinge, weighted so that
 # low B on S_0 propagates along the policy's model trajectories. Measured on sde2d (quick, one trained policy):
 # Remark 2's bound 0.29 with Eq. 4 as written (3000 steps), 0.56 / 0.95 / 0.97 with the hinge at weight 1 / 20 / 50.
@@ -238,6 +262,14 @@ _HINGE_LOOP = {"decrease_form": "hinge", "decrease_weight": 20.0, "init_weight":
 # The Remark 2 barrier is fitted fresh (not warm-started), with Eq. 4's unit S_0 and S_u weights: measured on sde2d
 # (quick), bound 0.986 fresh vs 0 warm-started from the loop barrier (high along the trajectories it was pushed off).
 _HINGE_BOUND = {"decrease_form": "hinge", "decrease_weight": 100.0}
+
+
+# The neural SDE's diffusion floor in every preset (ours; the model's default is 1e-2). Every barrax SDE system has
+# coordinates without noise (sde2d's s1, the cart-pole's velocities, the 13-D bodies' attitude and rates); the
+# floor is spurious noise there, and on the 13-D systems attitude noise tilts the thrust and moves the body.
+# Measured (quick, seed 0, `paired_deviation` over 500 pairs): rocket Delta 3.09 m -> 0.48 m at 1e-3 (0.28 m at
+# 1e-4, but its Remark 2 barrier fit failed), UAV 1.47 m -> 0.42 m, sde2d 0.063 -> 0.029, cart-pole 0.080 -> 0.048.
+MODEL_FLOOR = 1e-3
 
 
 def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBarrierConfig:
@@ -255,7 +287,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
     system = make_jax(env)
     big = env in ("rocket", "uav")
     if name == "quick":
-        model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64))
+        model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64), diffusion_floor=MODEL_FLOOR)
         barrier = dataclasses.replace(_barrier.PRESETS["quick"], steps=300, rollouts=32, **_HINGE_LOOP)
         bound_b = dataclasses.replace(_barrier.PRESETS["quick"], steps=3000, rollouts=64, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
@@ -273,7 +305,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
             bound_barrier=bound_b,
         )
     elif name == "standard":
-        model = nsde.config_for(system, "quick", steps=1000)
+        model = nsde.config_for(system, "quick", steps=1000, diffusion_floor=MODEL_FLOOR)
         barrier = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=600, rollouts=64, **_HINGE_LOOP)
         bound_b = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=6000, rollouts=128, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
@@ -287,7 +319,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
             bound_barrier=bound_b,
         )
     else:
-        model = nsde.config_for(system, "paper")
+        model = nsde.config_for(system, "paper", diffusion_floor=MODEL_FLOOR)
         barrier = dataclasses.replace(_barrier.PRESETS["paper"], **_HINGE_LOOP)
         bound_b = dataclasses.replace(_barrier.PRESETS["paper"], steps=10000, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
@@ -302,7 +334,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
             final_model_steps=10000,
             bound_barrier=bound_b,
         )
-    cfg = dataclasses.replace(cfg, lam=LAMBDAS[env])
+    cfg = dataclasses.replace(cfg, lam=LAMBDAS[env], loop_margin=LOOP_MARGINS[env], eta_over=ETA_OVER[env])
     try:
         cfg = dataclasses.replace(cfg, **overrides)
     except TypeError as e:
@@ -393,7 +425,7 @@ def _policy_objective(policy, model, B, env, key, cfg):
         return jnp.sum(discount * rewards), b_max
 
     j_hat, b_max = jax.vmap(one)(jax.random.split(k1, cfg.policy_rollouts), s0)
-    j_hat, eta = jnp.mean(j_hat), jnp.mean(b_max)
+    j_hat, eta = jnp.mean(j_hat), (jnp.mean(b_max) if cfg.eta_over == "mean" else jnp.max(b_max))
     loss = -j_hat / spec.horizon + cfg.lam * eta**2
     return loss, {"j_hat": j_hat, "eta": eta, "policy_loss": loss}
 
@@ -481,7 +513,7 @@ class SoftBarrierResult:
     policy: Policy
     model: nsde.NeuralSDE
     barrier: SoftBarrier
-    """The barrier fitted for the final policy on S_u (eta*, the certificate's B)."""
+    """The barrier fitted fresh for the final policy on S_u (`bound_barrier` config; eta*)."""
     bound_barrier: SoftBarrier
     """The barrier of Remark 2, retrained on S_u + Delta."""
     metrics: list[dict]
@@ -519,6 +551,7 @@ def train(
     rows: list[dict] = []
     noise = jnp.float32(config.action_noise)
     coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else None
     for it in range(config.iterations):
         t0 = time.perf_counter()
         key, k_real, k_fit, k_b, k_p, k_diag = jax.random.split(key, 6)
@@ -529,7 +562,7 @@ def train(
         data, size = buf.jax()
         model, m_opt, m_metrics = nsde.fit(model, m_opt, data, size, k_fit, config.model)
         tm = transition(model)
-        B, b_metrics = fit_barrier(B, tm, policy, spec, k_b, config.barrier, unsafe_coords=coords)
+        B, b_metrics = fit_barrier(B, tm, policy, spec, k_b, config.barrier, unsafe=loop_unsafe, unsafe_coords=coords)
         policy, p_opt, p_terms = policy_update(policy, p_opt, tm, B, env, k_p, config)
         diag = barrier_diagnostics(B, tm, policy, env, k_diag)
         row = {
@@ -589,7 +622,11 @@ def evaluate_final(env, policy, model, m_opt, B, buf, counts, key, config: SoftB
     final_model_cfg = dataclasses.replace(config.model, steps=config.final_model_steps)
     model, m_opt, m_metrics = nsde.fit(model, m_opt, data, size, k_fit, final_model_cfg)
     tm = transition(model)
-    B, _ = fit_barrier(B, tm, policy, spec, k_bar, config.barrier, unsafe_coords=_bound._UNSAFE_COORDS.get(spec.is_unsafe))
+    # eta*'s barrier: fresh and fitted as long as Remark 2's (`bound_barrier`), not the loop's short warm refit: the
+    # loop barrier, pushed off each iteration's trajectories, kept a supermartingale slack that made eta* = 1 on sde2d
+    k_bar, k_init = jax.random.split(k_bar)
+    B = _barrier.init(k_init, spec, config.bound_barrier)
+    B, _ = fit_barrier(B, tm, policy, spec, k_bar, config.bound_barrier, unsafe_coords=_bound._UNSAFE_COORDS.get(spec.is_unsafe))
     eta = _eta_star(B, tm, policy, spec, k_eta)
     pb: PracticalBound = practical_bound(
         tm, env, policy, spec, k_pb, config.bound_barrier, n_trajectories=config.bound_trajectories
@@ -615,6 +652,9 @@ def evaluate_final(env, policy, model, m_opt, B, buf, counts, key, config: SoftB
         "bound_b_max": pb.b_max,
         "bound_b_unsafe_min": pb.b_unsafe_min,
         "bound_b_unsafe_min_box": pb.b_unsafe_min_box,
+        "bound_slack": pb.slack,
+        # Remark 2 without the slack term (the paper's 1 - max B, at level c): for comparison with the paper only
+        "bound_no_slack": 1.0 - min(1.0, pb.b_max / pb.b_unsafe_min) if pb.b_unsafe_min > 0 else 0.0,
         "eta_star": float(eta.eta),
         "eta_b_init_max": float(eta.b_init_max),
         "eta_b_unsafe_min": float(eta.b_unsafe_min),

@@ -89,7 +89,7 @@ def _skeleton(config: SoftBarrierConfig):
     return (
         policy,
         model,
-        _barrier.init(k, env.spec, config.barrier),
+        _barrier.init(k, env.spec, config.bound_barrier),
         _barrier.init(k, env.spec, config.bound_barrier),
     )
 
@@ -238,7 +238,9 @@ def report(result: SoftBarrierResult, seed: int) -> str:
     c, e = result.config, result.evaluation
     rows = [
         ["empirical safe rate s_e", f"{100 * e['safe_rate']:.1f} % ({e['eval_unsafe']} unsafe of {e['eval_episodes']})"],
-        ["practical lower bound 1 - eta (Remark 2)", f"{100 * e['bound']:.1f} %"],
+        ["practical lower bound 1 - eta (Remark 2, with the slack)", f"{100 * e['bound']:.1f} %"],
+        ["the same without the slack term (the paper's reading)", f"{100 * e.get('bound_no_slack', float('nan')):.1f} %"],
+        ["supermartingale slack of the Remark 2 barrier (sampled max)", f"{e.get('bound_slack', float('nan')):.2e}"],
         ["Delta (model vs system, same Brownian increments)", f"{e['delta']:.4f}"],
         ["max B on model trajectories / min B on S_u + Delta", f"{e['bound_b_max']:.4f} / {e['bound_b_unsafe_min']:.4f}"],
         ["eta* (Theorem 1 on the model, sampled)", f"{e['eta_star']:.4f} (slack {e['eta_slack']:.2e})"],
