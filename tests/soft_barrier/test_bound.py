@@ -168,14 +168,24 @@ def empirical_safe_rate(policy, key):
     return 1.0 - jnp.mean(jax.vmap(episode)(jax.random.split(key, 500)))
 
 
-@pytest.fixture(scope="module")
-def bounds():
-    cfg = sb.preset("quick")
+def _bounds(cfg):
     out = {}
     for name, k in (("learned", LEARNED_K), ("risky", RISKY_K)):
         pb = sb.practical_bound(ENV, ENV, linear(k), SPEC, jax.random.key(0), cfg, n_trajectories=500)
         out[name] = (pb, float(empirical_safe_rate(linear(k), jax.random.key(99))))
     return out
+
+
+@pytest.fixture(scope="module")
+def bounds():
+    return _bounds(sb.preset("quick"))  # Eq. 4 as written (plain mean)
+
+
+@pytest.fixture(scope="module")
+def hinge_bounds():
+    # the per-state supermartingale hinge of the pipeline's Remark 2 barrier: with Eq. 4's plain mean the barrier
+    # keeps a sampled slack of ~1e-3 per step, and the bound, which counts it T times, is 0 for both policies
+    return _bounds(sb.preset("quick", decrease_form="hinge", decrease_weight=100.0))
 
 
 @pytest.mark.parametrize("name", ["learned", "risky"])
@@ -194,9 +204,11 @@ def test_practical_bound_never_exceeds_the_empirical_safe_rate_of_the_true_syste
     assert float(jnp.min(predicate(pb.barrier, su))) > 0.5  # and the retrained barrier is high on it
 
 
-def test_practical_bound_reacts_to_the_policy(bounds):
-    (safe, safe_rate), (risky, risky_rate) = bounds["learned"], bounds["risky"]
-    # measured (quick barrier, Eq. 4's mean form): learned K: safe rate 1.0, Delta 0, bound 0.36; risky K: ~0.96, ~0
+def test_practical_bound_reacts_to_the_policy(hinge_bounds):
+    (safe, safe_rate), (risky, risky_rate) = hinge_bounds["learned"], hinge_bounds["risky"]
+    print(f"learned: bound {safe.bound:.4f} (safe rate {safe_rate:.3f}); risky: {risky.bound:.4f} ({risky_rate:.3f})")
+    assert safe.bound <= safe_rate and risky.bound <= risky_rate
+    # learned K: safe rate 1.0, Delta 0; risky K: ~0.96
     assert safe_rate == 1.0 and risky_rate < 1.0
     assert safe.bound > risky.bound
 

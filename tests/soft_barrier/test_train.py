@@ -32,8 +32,10 @@ def test_quick_preset_on_sde2d_is_safe_and_its_bound_is_valid_and_useful(quick):
     assert e["eval_episodes"] == 500
     assert e["safe_rate"] >= 0.999
     assert 0.0 <= e["bound"] <= e["safe_rate"]  # the bound never exceeds the measured safe rate
-    assert e["bound"] >= 0.9  # and says something (the paper: 97.6 %)
-    assert e["bound"] <= 1 - e["bound_b_max"] + 1e-9  # dividing by c < 1 only lowers Remark 2's 1 - max B
+    # Remark 2 at level c (1 - max B / c, the paper's reading) says something (the paper: 97.6 %) ...
+    assert e["bound_no_slack"] >= 0.9
+    # ... and the reported bound adds the sampled supermartingale slack: lower, still informative (seed 0: 0.648)
+    assert 0.5 < e["bound"] <= e["bound_no_slack"] <= 1 - e["bound_b_max"] + 1e-9  # dividing by c < 1 only lowers it
     assert 0 < e["delta"] < 0.3  # common random numbers: the model's pathwise error, not the noise
     assert e["eta_star"] <= 1.0 and e["eta_b_init_max"] < 0.05
     assert -100 < e["return_mean"] < -40  # the paper: -67.3 (4.9)
@@ -106,6 +108,25 @@ def test_lambda_zero_is_a_supported_setting():
     assert not np.allclose(new.gain, pol.gain)  # J_hat alone moves the policy
 
 
+def test_eta_takes_the_max_or_the_mean_over_the_rollouts():
+    env = barrax.envs.make_jax("sde2d")
+    cfg = sbt.preset("quick", "sde2d", policy_rollouts=8)
+    pol = sbt.init_policy(jax.random.key(0), env)
+    model = sbt.transition(barrax.models.neural_sde.init(jax.random.key(1), 2, 1, cfg.model))
+    B = barrax.soft_barrier.init(jax.random.key(2), env.spec, cfg.barrier)
+    eta = {}
+    for over in ("max", "mean"):
+        c = dataclasses.replace(cfg, eta_over=over)
+        eta[over] = float(sbt._policy_objective(pol, model, B, env, jax.random.key(3), c)[1]["eta"])
+    assert eta["max"] > eta["mean"] > 0  # same rollouts (same key): the max over 8 exceeds their mean
+    one = dataclasses.replace(cfg, policy_rollouts=1)
+    same = [
+        float(sbt._policy_objective(pol, model, B, env, jax.random.key(3), dataclasses.replace(one, eta_over=o))[1]["eta"])
+        for o in ("max", "mean")
+    ]
+    assert same[0] == same[1]
+
+
 def test_initial_policies_are_the_codes_gains_and_the_pd_controllers():
     sde = sbt.init_policy(jax.random.key(0), barrax.envs.make_jax("sde2d"))
     np.testing.assert_allclose(sde(jnp.asarray([1.0, 2.0])), [-3.0])
@@ -124,6 +145,8 @@ def test_initial_policies_are_the_codes_gains_and_the_pd_controllers():
         ({"gamma": 0.0}, "bad soft-barrier config value gamma=0.0; allowed: a number in (0, 1]"),
         ({"iterations": 0}, "bad soft-barrier config value iterations=0; allowed: an integer >= 1"),
         ({"policy_activation": "gelu"}, "bad soft-barrier config value policy_activation='gelu'"),
+        ({"loop_margin": -0.1}, "bad soft-barrier config value loop_margin=-0.1; allowed: a finite number >= 0"),
+        ({"eta_over": "median"}, "bad soft-barrier config value eta_over='median'; allowed: max, mean"),
         ({"itterations": 3}, "bad soft-barrier config override"),
     ],
 )

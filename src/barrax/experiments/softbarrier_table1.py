@@ -191,6 +191,7 @@ def report(preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: f
     cfg = sbt.preset(p.train_preset, systems[0])
     lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
     margins = ", ".join(f"{LABELS[s]} {sbt.preset(p.train_preset, s).loop_margin:g}" for s in systems)
+    floors = ", ".join(f"{LABELS[s]} {sbt.MODEL_FLOORS[s]:g}" for s in systems)
     valid = all(r["bound"] <= r["safe_rate"] for r in results.values())
     figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
     return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
@@ -233,8 +234,8 @@ system trajectories of Remark 2 and the evaluation episodes):
 - **The loop's barrier is fitted against S_u + margin** ({margins}; ours, 0 in the paper): the policy then keeps a
   margin from S_u that Remark 2's enlargement by the measured Delta does not swallow (cart-pole, quick, seed 0: the
   learned policy passed 6 cm inside S_u + Delta's boundary without it, bound 0.39 without the slack term).
-- **The neural SDE's diffusion floor** is 1e-3 (the model's default 1e-2 is spurious noise on the coordinates the
-  systems do not noise; on the rocket it made Delta 3.1 m, 0.48 m at 1e-3).
+- **The neural SDE's diffusion floor** is per system ({floors}; the model's default 1e-2 is spurious noise on the
+  coordinates the systems do not noise: on the rocket it made Delta 3.1 m; see `soft_barrier.train.MODEL_FLOORS`).
 - **eta*** (Theorem 1 on the model, against S_u, with its slack) uses a fresh barrier fitted like Remark 2's, not
   the loop's last warm refit.
 - **eta(theta)** in the policy objective is max_t -log(1 - B) along each model rollout (non-saturating; Definition 1

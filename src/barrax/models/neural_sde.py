@@ -76,7 +76,7 @@ class NeuralSDEConfig:
     on noiseless coordinates. A tiny floor lets those coordinates dominate the loss (on `sde2d`, 1e-3 instead of
     1e-2 raised the drift error on s2 from about 2 % to 3 %) and a large one adds spurious noise to rollouts (on the
     13-D rigid bodies 1e-2 of attitude noise moved the rocket's model 3 m off the system in 40 steps: the soft-barrier
-    presets use 1e-3, see `soft_barrier.train.MODEL_FLOOR`)."""
+    presets set it per system, see `soft_barrier.train.MODEL_FLOORS`)."""
     dt: float = 0.06
     """Seconds per observed transition: the system's `spec.dt` (the default is `sde2d`'s)."""
     substeps: int = 10

@@ -13,8 +13,8 @@ Each of `iterations` iterations (Algorithm 1, lines 2-7):
    trajectories): -log(1 - B) = softplus(logit) >= B, equal to B to first order where B is small, and unlike B it
    does not saturate (no vanishing gradient) where model trajectories cross S_u (ours; the paper gives no form).
    The max over rollouts (`eta_over="max"`; "mean" averages them) is what the bound sees: one rare trajectory near
-   S_u sets it (sde2d, quick, seed 0, loop_margin 0.1: bound without the slack term 0.83 with the mean, 0.97 with
-   the max; with it 0.46 and 0.92).
+   S_u sets it (sde2d, quick, seed 0, loop_margin 0.1, model floor 1e-3: bound without the slack term 0.83 with the
+   mean, 0.97 with the max; with it 0.46 and 0.92).
    The barrier of this loop is fitted against S_u + `loop_margin` (ours), so that the policy keeps clear of the set
    that Remark 2 will enlarge by the model error.
    J_hat is divided by the horizon T so that lambda has one scale on every system (lambda T multiplies eta^2
@@ -216,7 +216,7 @@ class SoftBarrierConfig:
             "real_episodes": (pos_int(self.real_episodes), "an integer >= 1"),
             "action_noise": (number(self.action_noise) and self.action_noise >= 0, "a finite number >= 0"),
             "lam": (number(self.lam) and self.lam >= 0, "a finite number >= 0 (0: no barrier term)"),
-            "eta_over": (self.eta_over in ("max", "mean"), "max, mean"),
+            "eta_over": (self.eta_over in ETA_REDUCTIONS, ", ".join(ETA_REDUCTIONS)),
             "gamma": (number(self.gamma) and 0 < self.gamma <= 1, "a number in (0, 1]"),
             "policy_steps": (pos_int(self.policy_steps), "an integer >= 1"),
             "policy_rollouts": (pos_int(self.policy_rollouts), "an integer >= 1"),
@@ -241,10 +241,11 @@ class SoftBarrierConfig:
 
 
 PRESET_NAMES = ("quick", "standard", "paper")
+ETA_REDUCTIONS = ("max", "mean", "mean+max")
 # lambda per system (ours; the paper gives none): about 3x the magnitude of the initial policy's reward per step
 # (sde2d ~0.5, rocket ~3, UAV ~11), so that lambda eta^2 can outweigh J_hat / T where eta ~ 1. Measured (quick,
 # seed 0, eta the max over rollouts, the margins below): cart-pole lambda 3: bound 0.955, J -31.3; lambda 10: 0.919,
-# J -30.8. sde2d lambda 1: 0.919, J -68.9; lambda 3: 0.938, J -70.3.
+# J -30.8. sde2d (diffusion floor 1e-3) lambda 1: 0.919, J -68.9; lambda 3: 0.938, J -70.3.
 LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
 # loop_margin per system (ours), in the units of the unsafe coordinates, a few times the Delta measured without
 # it (sde2d ~0.03, cart-pole ~0.05, rocket and UAV ~0.45 m, whose policies pass about 2 m from the obstacles).
@@ -264,12 +265,15 @@ _HINGE_LOOP = {"decrease_form": "hinge", "decrease_weight": 20.0, "init_weight":
 _HINGE_BOUND = {"decrease_form": "hinge", "decrease_weight": 100.0}
 
 
-# The neural SDE's diffusion floor in every preset (ours; the model's default is 1e-2). Every barrax SDE system has
+# The neural SDE's diffusion floor per system (ours; the model's default is 1e-2). Every barrax SDE system has
 # coordinates without noise (sde2d's s1, the cart-pole's velocities, the 13-D bodies' attitude and rates); the
 # floor is spurious noise there, and on the 13-D systems attitude noise tilts the thrust and moves the body.
-# Measured (quick, seed 0, `paired_deviation` over 500 pairs): rocket Delta 3.09 m -> 0.48 m at 1e-3 (0.28 m at
-# 1e-4, but its Remark 2 barrier fit failed), UAV 1.47 m -> 0.42 m, sde2d 0.063 -> 0.029, cart-pole 0.080 -> 0.048.
-MODEL_FLOOR = 1e-3
+# Measured (quick, `paired_deviation` over 500 pairs): rocket Delta 3.09 m at 1e-2, 0.48 m at 1e-3 (seed 0), but at
+# 1e-3 two of three seeds' models blew up under their policies (Delta 17 m and 55 m), at 3e-3 0.76 m and 0.97 m
+# (seeds 0, 1); UAV 1.47 m -> 0.42 m at 1e-3; cart-pole 0.080 -> 0.048. sde2d keeps 1e-2: at 1e-3 its model's
+# drift on s2 (the controlled coordinate) is worse and the policy did not become safe in 8 iterations on seeds 1
+# and 2 (training unsafe rate 1.0 until iteration 7; 0 from iteration 6 at 1e-2).
+MODEL_FLOORS = {"sde2d": 1e-2, "cartpole-sde": 1e-3, "rocket": 3e-3, "uav": 1e-3}
 
 
 def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBarrierConfig:
@@ -286,13 +290,15 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
         raise unknown("soft-barrier env", env, SYSTEMS)
     system = make_jax(env)
     big = env in ("rocket", "uav")
+    floor = MODEL_FLOORS[env]
     if name == "quick":
-        model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64), diffusion_floor=MODEL_FLOOR)
+        model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64), diffusion_floor=floor)
         barrier = dataclasses.replace(_barrier.PRESETS["quick"], steps=300, rollouts=32, **_HINGE_LOOP)
         bound_b = dataclasses.replace(_barrier.PRESETS["quick"], steps=3000, rollouts=64, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
             env=env,
-            iterations=8,
+            # sde2d 12: on seed 2 the policy became safe only at iteration 8 of 8 and its bound was 0
+            iterations=12 if env == "sde2d" else 8,
             real_episodes=16,
             policy_steps=40,
             policy_rollouts=32 if big else 64,
@@ -305,7 +311,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
             bound_barrier=bound_b,
         )
     elif name == "standard":
-        model = nsde.config_for(system, "quick", steps=1000, diffusion_floor=MODEL_FLOOR)
+        model = nsde.config_for(system, "quick", steps=1000, diffusion_floor=floor)
         barrier = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=600, rollouts=64, **_HINGE_LOOP)
         bound_b = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=6000, rollouts=128, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
@@ -319,7 +325,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
             bound_barrier=bound_b,
         )
     else:
-        model = nsde.config_for(system, "paper", diffusion_floor=MODEL_FLOOR)
+        model = nsde.config_for(system, "paper", diffusion_floor=floor)
         barrier = dataclasses.replace(_barrier.PRESETS["paper"], **_HINGE_LOOP)
         bound_b = dataclasses.replace(_barrier.PRESETS["paper"], steps=10000, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
@@ -425,7 +431,8 @@ def _policy_objective(policy, model, B, env, key, cfg):
         return jnp.sum(discount * rewards), b_max
 
     j_hat, b_max = jax.vmap(one)(jax.random.split(k1, cfg.policy_rollouts), s0)
-    j_hat, eta = jnp.mean(j_hat), (jnp.mean(b_max) if cfg.eta_over == "mean" else jnp.max(b_max))
+    reduce = {"mean": jnp.mean, "max": jnp.max, "mean+max": lambda x: (jnp.mean(x) + jnp.max(x)) / 2}[cfg.eta_over]
+    j_hat, eta = jnp.mean(j_hat), reduce(b_max)
     loss = -j_hat / spec.horizon + cfg.lam * eta**2
     return loss, {"j_hat": j_hat, "eta": eta, "policy_loss": loss}
 
