@@ -15,6 +15,9 @@ from barrax import BarraxError
 from barrax.soft_barrier import train as sbt
 from barrax.soft_barrier import trained
 
+# one xdist worker for the module: its quick sde2d fixture (~2 min) is then trained once, not once per worker
+pytestmark = pytest.mark.xdist_group("soft-barrier-train")
+
 
 @pytest.fixture(scope="module")
 def quick():
