@@ -241,7 +241,7 @@ class SoftBarrierConfig:
 
 
 PRESET_NAMES = ("quick", "standard", "paper")
-ETA_REDUCTIONS = ("max", "mean", "mean+max")
+ETA_REDUCTIONS = ("max", "mean")
 # lambda per system (ours; the paper gives none): about 3x the magnitude of the initial policy's reward per step
 # (sde2d ~0.5, rocket ~3, UAV ~11), so that lambda eta^2 can outweigh J_hat / T where eta ~ 1. Measured (quick,
 # seed 0, eta the max over rollouts, the margins below): cart-pole lambda 3: bound 0.955, J -31.3; lambda 10: 0.919,
@@ -431,8 +431,7 @@ def _policy_objective(policy, model, B, env, key, cfg):
         return jnp.sum(discount * rewards), b_max
 
     j_hat, b_max = jax.vmap(one)(jax.random.split(k1, cfg.policy_rollouts), s0)
-    reduce = {"mean": jnp.mean, "max": jnp.max, "mean+max": lambda x: (jnp.mean(x) + jnp.max(x)) / 2}[cfg.eta_over]
-    j_hat, eta = jnp.mean(j_hat), reduce(b_max)
+    j_hat, eta = jnp.mean(j_hat), (jnp.max(b_max) if cfg.eta_over == "max" else jnp.mean(b_max))
     loss = -j_hat / spec.horizon + cfg.lam * eta**2
     return loss, {"j_hat": j_hat, "eta": eta, "policy_loss": loss}
 
