@@ -633,9 +633,10 @@ class Experiment:
     """Run a named reproduction of a paper's tables and figures and write its report."""
 
     name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
-    """The experiment: svf-cartpole-ablation, verify-table, crabs-fig2 or crabs-fig3."""
+    """The experiment: svf-cartpole-ablation, svf-table1/2/3, svf-fig3/4, verify-table,
+    crabs-fig2/3, softbarrier-table1 or softbarrier-fig3."""
     preset: str = "quick"
-    """quick (minutes) or paper (the paper's budget)."""
+    """quick (minutes), standard (where the experiment has it) or paper (the paper's budget)."""
     seeds: int | None = None
     """Number of seeds (default: the preset's)."""
     out: Path | None = None

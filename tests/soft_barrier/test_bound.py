@@ -193,9 +193,11 @@ def test_practical_bound_never_exceeds_the_empirical_safe_rate_of_the_true_syste
     pb, rate = bounds[name]
     print(f"{name}: bound {pb.bound:.4f}, delta {pb.delta:.3f}, max B {pb.b_max:.4f}, empirical safe rate {rate:.3f}")
     assert 0.0 <= pb.bound <= rate
-    eta = (pb.b_max + SPEC.horizon * max(pb.slack, 0.0)) / pb.b_unsafe_min  # Lemma 1 at level c, with the slack
+    eta = (pb.b_max + pb.slack_total) / pb.b_unsafe_min  # Lemma 1 at level c, with the per-step slacks
     assert pb.bound == pytest.approx(1 - min(1, eta), abs=1e-6) and pb.bound <= 1 - pb.b_max
     assert np.isfinite(pb.slack)
+    # the per-step slacks sum to at most T times their max, and to at least the max
+    assert max(pb.slack, 0.0) <= pb.slack_total + 1e-9 <= SPEC.horizon * max(pb.slack, 0.0) + 2e-9
     assert pb.delta == 0.0  # the system as its own model, same Brownian increments: no deviation at all
     assert isinstance(pb.unsafe, sb.BoxEnlargement) and float(pb.unsafe.delta) == pytest.approx(pb.delta)
     su = SPEC.sample_box(jax.random.key(3), 20000)
@@ -211,6 +213,30 @@ def test_practical_bound_reacts_to_the_policy(hinge_bounds):
     # learned K: safe rate 1.0, Delta 0; risky K: ~0.96
     assert safe_rate == 1.0 and risky_rate < 1.0
     assert safe.bound > risky.bound
+
+
+def test_per_step_slack_is_the_max_at_each_step_over_trajectories_not_yet_stopped():
+    from barrax.soft_barrier.bound import _slack_per_step
+
+    # deterministic step s' = s + 1 and B(s) = s^2 / 100: the increase at s is (2 s + 1) / 100, exactly
+    def step(k, s, a):
+        return s + 1.0
+
+    def policy(s):
+        return s
+
+    def barrier(s):
+        return s[0] ** 2 / 100.0
+
+    def unsafe(s):
+        return s[0] >= 6.0
+
+    traj = jnp.asarray([[0.0, 1.0, 2.0, 3.0], [5.0, 6.0, 7.0, 8.0]])[..., None]  # the second enters S_u at t = 1
+    eps = np.asarray(_slack_per_step(barrier, step, policy, unsafe, traj, jax.random.key(0), 4))
+    # t = 0: max(0.01, 0.11); t = 1, 2: only the first trajectory (the second is stopped, though it later goes on)
+    np.testing.assert_allclose(eps, [0.11, 0.03, 0.05], rtol=1e-5)
+    both_stopped = jnp.asarray([[6.0, 7.0], [9.0, 10.0]])[..., None]
+    assert np.all(np.isneginf(np.asarray(_slack_per_step(barrier, step, policy, unsafe, both_stopped, jax.random.key(0), 4))))
 
 
 def test_theorem_1_on_the_true_system_is_no_better_than_the_empirical_safe_rate(bounds):

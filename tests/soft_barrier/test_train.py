@@ -60,6 +60,7 @@ def test_every_real_step_and_unsafe_trajectory_is_counted(quick):
 
 def test_the_loop_compiles_once_across_iterations(quick):
     _, traces = quick
+    assert traces.count("iteration") == 1  # Algorithm 1's whole iteration, vmapped over seeds (here one)
     assert traces.count("policy_update") == 1
     assert traces.count("diagnostics") == 1
 

@@ -55,44 +55,52 @@ def run(
             raise unknown("system", name, SYSTEMS)
     p = PRESETS[preset]
     systems = [s for s in SYSTEMS if not only or s in only]
-    jobs = [(s, seed) for s in systems for seed in range(seeds or p.seeds)]
+    n_seeds = seeds or p.seeds
     results: dict[str, dict] = {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         curves: dict[str, dict[str, list]] = {s: {} for s in systems}
-        for i, (system, seed) in enumerate(jobs):
+        for i, system in enumerate(systems):
             if progress:
-                progress(NAME, i, len(jobs))
-            result = sbt.train(sbt.preset(p.train_preset, system, **overrides), seed)
-            trained.save(w.path(f"runs/{system}-seed{seed}"), result, seed)
-            env = make_jax(system)
-            if seed == 0:
-                trained.trajectories_figure(
-                    {"system": result.system_trajectories, "model": result.model_trajectories},
-                    env,
-                    w.path(f"figures/{system}-trajectories.png"),
-                    f"{LABELS[system]}: learned policy on the system (solid) and on the model (dashed),\n"
-                    "same initial states and Brownian increments",
-                )
-            curves[system][f"seed {seed}"] = result.metrics
-            last = result.metrics[-1]
-            results[f"{system}-seed{seed}"] = {
-                "system": system,
-                "seed": seed,
-                **result.evaluation,
-                "final_lie": last["supermartingale"],
-                "final_b_init_max": last["b_init_max"],
-                "final_b_unsafe_min": last["b_unsafe_min"],
-                "metrics": result.metrics,
-            }
+                progress(NAME, i, len(systems))
+            cfg = sbt.preset(p.train_preset, system, **overrides)
+            for seed, result in zip(range(n_seeds), sbt.train_seeds(cfg, tuple(range(n_seeds)))):
+                _collect(w, system, seed, result, curves, results)
         for system in systems:
             trained.barrier_curves(curves[system], w.path(f"figures/{system}-barrier.png"), system)
         if progress:
-            progress(NAME, len(jobs), len(jobs))
+            progress(NAME, len(systems), len(systems))
         wall = time.perf_counter() - start
         w.json("results.json", {"preset": preset, "wall_time": wall, "results": results})
         w.text("report.md", report(preset, p, results, systems, wall))
         return w.commit()
+
+
+def _collect(w, system: str, seed: int, result, curves: dict, results: dict) -> None:
+    """Save one run, its trajectory figure (seed 0) and its table row."""
+    from ..soft_barrier import trained
+
+    trained.save(w.path(f"runs/{system}-seed{seed}"), result, seed)
+    env = make_jax(system)
+    if seed == 0:
+        trained.trajectories_figure(
+            {"system": result.system_trajectories, "model": result.model_trajectories},
+            env,
+            w.path(f"figures/{system}-trajectories.png"),
+            f"{LABELS[system]}: learned policy on the system (solid) and on the model (dashed),\n"
+            "same initial states and Brownian increments",
+        )
+    curves[system][f"seed {seed}"] = result.metrics
+    last = result.metrics[-1]
+    results[f"{system}-seed{seed}"] = {
+        "system": system,
+        "seed": seed,
+        **result.evaluation,
+        "final_lie": last["supermartingale"],
+        "final_b_init_max": last["b_init_max"],
+        "final_b_unsafe_min": last["b_unsafe_min"],
+        "metrics": result.metrics,
+    }
 
 
 def table_rows(results: dict) -> list[list[str]]:

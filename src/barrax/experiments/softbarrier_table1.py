@@ -68,28 +68,29 @@ def run(
     n_seeds = seeds or p.seeds
     systems = [s for s in SYSTEMS if not only or s in only]
     n_ref = min(p.reference_seeds, n_seeds)
-    jobs = [(s, "ours", seed) for s in systems for seed in range(n_seeds)]
-    jobs += [(s, "lambda=0", seed) for s in systems for seed in range(n_ref)]
+    # one job per system and setting: its seeds are trained together (Algorithm 1's loop vmapped over them)
+    jobs = [(s, "ours", tuple(range(n_seeds))) for s in systems]
+    jobs += [(s, "lambda=0", tuple(range(n_ref))) for s in systems if n_ref]
     results: dict[str, dict] = {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
-        for i, (system, setting, seed) in enumerate(jobs):
+        for i, (system, setting, seeds_) in enumerate(jobs):
             if progress:
                 progress(NAME, i, len(jobs))
             cfg = sbt.preset(p.train_preset, system, **overrides)
             if setting == "lambda=0":
                 cfg = sbt.preset(p.train_preset, system, **{**overrides, "lam": 0.0})
-            slug = f"{system}-{setting.replace('=', '')}-seed{seed}"
-            result = sbt.train(cfg, seed)
-            trained.save(w.path(f"runs/{slug}"), result, seed)
-            results[slug] = {
-                "system": system,
-                "setting": setting,
-                "seed": seed,
-                "lam": cfg.lam,
-                **result.evaluation,
-                "metrics": result.metrics,
-            }
+            for seed, result in zip(seeds_, sbt.train_seeds(cfg, seeds_)):
+                slug = f"{system}-{setting.replace('=', '')}-seed{seed}"
+                trained.save(w.path(f"runs/{slug}"), result, seed)
+                results[slug] = {
+                    "system": system,
+                    "setting": setting,
+                    "seed": seed,
+                    "lam": cfg.lam,
+                    **result.evaluation,
+                    "metrics": result.metrics,
+                }
         if progress:
             progress(NAME, len(jobs), len(jobs))
         wall = time.perf_counter() - start
@@ -216,11 +217,15 @@ system trajectories of Remark 2 and the evaluation episodes):
 - **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
   `soft_barrier.paired_deviation`): it is the model's pathwise error, not the noise (with independent noise Delta
   was 0.47 on sde2d even for the true system as its own model). The paper does not say how it pairs them.
-- **The bound** (column 1 - eta) is 1 - (max B + T eps) / c over the {cfg.bound_trajectories} model trajectories, B
-  retrained on S_u + Delta (closed-form Minkowski sums: sde2d's box, cart-pole's half-space, the cylinders), c = min B
-  sampled on S_u + Delta (Lemma 1 at level c, since a sigmoid only approaches 1), eps the largest sampled
-  supermartingale increase E[B(s')] - B(s) over the trajectories' states outside S_u + Delta (256 model draws per
-  state in antithetic pairs), T the horizon (Kushner's bound for a barrier that is a supermartingale only up to eps).
+- **The bound** (column 1 - eta) is 1 - (max B + sum_t eps_t) / c over the {cfg.bound_trajectories} model
+  trajectories, B retrained on S_u + Delta (closed-form Minkowski sums: sde2d's box, cart-pole's half-space, the
+  cylinders), c = min B sampled on S_u + Delta (Lemma 1 at level c, since a sigmoid only approaches 1), eps_t the
+  largest sampled supermartingale increase E[B(s')] - B(s) over the trajectories' states at step t (those not yet
+  in S_u + Delta; 256 model draws per state in antithetic pairs), summed over the T steps where positive: Kushner's
+  bound for a barrier that is a supermartingale only up to eps_t at step t (B(s(t)) + the remaining slacks is a
+  non-negative supermartingale). Counting the largest eps at every step instead (T max eps) is the same bound with
+  a coarser slack (sde2d, quick, seed 0, the same barrier and trajectories: 0.648 with T max eps, 0.925 with the
+  per-step sum).
   The paper reports 1 - max B, which assumes B >= 1 on S_u + Delta and an exact supermartingale; the column
   "without slack" is 1 - max B / c, the paper's reading at level c, for comparison only. c is sampled on S_u + Delta
   at the velocities and attitudes the model trajectories visit (the unsafe coordinates of trajectory states
@@ -248,7 +253,9 @@ system trajectories of Remark 2 and the evaluation episodes):
 - **Initial policies** (Algorithm 1's input): the code's linear gains on sde2d and cart-pole; on rocket and UAV a
   hand-written PD controller plus a zero-initialised MLP residual (the code warm-starts from unpublished
   checkpoints). The real trajectories carry Gaussian action noise ({cfg.action_noise:g} x the half-range) so the
-  model sees action contrast. Seeds run one after another; every jitted body compiles once and is reused.
+  model sees action contrast. The seeds of a row are trained together: Algorithm 1's iteration is one jitted body
+  vmapped over them (`soft_barrier.train.train_seeds`); the final evaluation runs per seed. "wall time / seed" is
+  the loop's time split evenly over the seeds plus the seed's own final evaluation.
 - **Budgets** are ours (`{p.train_preset}` preset: {cfg.iterations} iterations of {cfg.real_episodes} real
   trajectories, policy Adam 3e-3, 1e-3 on the UAV); the paper needed about 8 h (cart-pole) and 1 day (rocket, UAV)
   per run.

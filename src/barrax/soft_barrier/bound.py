@@ -286,7 +286,7 @@ class PracticalBound(NamedTuple):
     """Remark 2's practical safety-probability lower bound and what it was built from."""
 
     bound: float
-    """1 - min(1, (b_max + T max(slack, 0)) / b_unsafe_min): the reported lower bound of the safe probability (see
+    """1 - min(1, (b_max + slack_total) / b_unsafe_min): the reported lower bound of the safe probability (see
     `practical_bound`)."""
     delta: float
     """max over pairs i and steps t of |s^i(t) - s_hat^i(t)|_2, system against model, same Brownian increments, over
@@ -303,7 +303,10 @@ class PracticalBound(NamedTuple):
     """min B over the uniform state-box draws in S_u + delta (a diagnostic when `coords` is known)."""
     slack: float
     """max over the model-trajectory states outside S_u + delta of (1/M sum_j B(s'_j) - B(s)): the sampled
-    supermartingale violation (Eq. 1 asks for <= 0); T max(slack, 0) is added to b_max."""
+    supermartingale violation (Eq. 1 asks for <= 0), the largest of the per-step slacks eps_t."""
+    slack_total: float
+    """sum over t < T of max(eps_t, 0), eps_t that max over the trajectories' states at step t: what is added to
+    b_max (<= T max(slack, 0), the time-constant reading)."""
     barrier: SoftBarrier
     """The barrier retrained against S_u + delta."""
     unsafe: Callable
@@ -428,9 +431,9 @@ def practical_bound(
     4. Another barrier (fresh from `init`, or `barrier` to warm-start) fitted by `fit_barrier` on the model
        against S_u' (its supermartingale states are model rollouts outside S_u', its unsafe states are uniform
        state-box draws in S_u': the part of S_u' outside the state box is not trained on).
-    5. bound = 1 - min(1, (max B + T max(eps, 0)) / c), max B over every state of the model trajectories of step 1,
-       eps the largest sampled supermartingale increase (1/M sum_j B(s'_j) - B(s), M = `n_next` model draws) over
-       their states outside S_u', c = min B over
+    5. bound = 1 - min(1, (max B + sum_{t<T} max(eps_t, 0)) / c), max B over every state of the model trajectories
+       of step 1, eps_t the largest sampled supermartingale increase (1/M sum_j B(s'_j) - B(s), M = `n_next` model
+       draws) over their states at step t, among the trajectories not yet in S_u' (stopped at entry), c = min B over
        `unsafe_samples` states of S_u': the states of those trajectories with their unsafe coordinates replaced by
        uniform state-box draws' (the S_u' states the process can enter: S_u' is a set in those coordinates times
        anything, and Lemma 1 needs B >= c where the process enters it, at the velocities and attitudes it has),
@@ -444,8 +447,12 @@ def practical_bound(
       trajectories not stopped at S_u; |.| is the Euclidean norm of the whole state difference (raw units).
     - Remark 2 reports 1 - max B, which assumes B >= 1 on S_u' and an exact supermartingale. A sigmoid barrier
       only approaches 1, so the max is divided by the sampled c = min B on S_u' (Lemma 1 at level c: P(sup B >= c)
-      <= B(s(0)) / c), and a fitted barrier is a supermartingale only up to a sampled slack eps, added T times
-      (Kushner's c-martingale, as `eta_bound`): never larger than the paper's 1 - max B.
+      <= B(s(0)) / c), and a fitted barrier is a supermartingale only up to a sampled slack: with E[B(s(t+1)) |
+      s(t)] <= B(s(t)) + eps_t at the states of step t, Y_t = B(s(t ^ tau)) + sum_{k >= t ^ tau} max(eps_k, 0) is
+      a non-negative supermartingale (Kushner's c-martingale with a slack per step), so P(reach S_u' by T) <=
+      (B(s(0)) + sum_t max(eps_t, 0)) / c. eps_t is sampled over the trajectories' states at step t (the
+      time-constant T max_t eps_t, as `eta_bound`, is the same bound with a coarser slack; it is reported as
+      `slack`). Never larger than the paper's 1 - max B.
     - "another" barrier: a fresh initialisation unless `barrier` is given.
     - The max of B runs over all states of all model trajectories, t = 0 included: so bound <= 1 - max_{sampled
       S_0} B / c, the zero-slack value of Theorem 1 on the same initial states.
@@ -478,7 +485,9 @@ def practical_bound(
         if "every state" not in str(e):
             raise
         # S_u + Delta swallows every model-rollout state: no barrier can separate them, the bound is 0
-        return PracticalBound(0.0, float(delta), float(delta_state), 1.0, 0.0, 0.0, math.inf, barrier, unsafe, {"error": str(e)})
+        return PracticalBound(
+            0.0, float(delta), float(delta_state), 1.0, 0.0, 0.0, math.inf, math.inf, barrier, unsafe, {"error": str(e)}
+        )
     b_max = float(_max_on(barrier, model_traj))
     k_box, k_host = jax.random.split(k_unsafe)
     box = spec.sample_box(k_box, unsafe_samples)
@@ -489,20 +498,27 @@ def practical_bound(
         hosts = flat[jax.random.randint(k_host, (unsafe_samples,), 0, flat.shape[0])]
         idx = jnp.asarray(tuple(coords))
         c = min(1.0, float(_min_on_unsafe(barrier, unsafe, hosts.at[:, idx].set(box[:, idx]))))
-    slack = float(_slack_on(barrier, model, policy, unsafe, model_traj.reshape(-1, model_traj.shape[-1]), k_slack, n_next))
-    bound = 1.0 - float(eta_bound(b_max, c, slack, horizon)) if c > 0 else 0.0
-    return PracticalBound(bound, float(delta), float(delta_state), b_max, c, c_box, slack, barrier, unsafe, metrics)
+    eps_t = np.asarray(_slack_per_step(barrier, model, policy, unsafe, model_traj, k_slack, n_next))
+    slack, slack_total = float(np.max(eps_t)), float(np.sum(np.maximum(eps_t, 0.0)))
+    bound = 1.0 - min(1.0, (b_max + slack_total) / c) if c > 0 else 0.0
+    return PracticalBound(bound, float(delta), float(delta_state), b_max, c, c_box, slack, slack_total, barrier, unsafe, metrics)
 
 
 @eqx.filter_jit
-def _slack_on(B, model, policy, unsafe, states, key, n_next):
+def _slack_per_step(B, model, policy, unsafe, trajectories, key, n_next):
+    """eps_t, t = 0..T-1: the max over trajectories of the sampled increase 1/M sum_j B(s'_j) - B(s) at s_hat^i(t),
+    over the trajectories that have not entered `unsafe` by step t (the process is stopped there); -inf if none."""
+    n, steps, d = trajectories[:, :-1].shape
+    states = trajectories[:, :-1].reshape(-1, d)
+
     def one(args):
         s, k = args
-        increase = jnp.mean(_next_state_values(B, model, policy, s[None], k, n_next)) - B(s)
-        return jnp.where(unsafe(s), -jnp.inf, increase)
+        return jnp.mean(_next_state_values(B, model, policy, s[None], k, n_next)) - B(s)
 
     keys = jax.random.split(key, states.shape[0])
-    return jnp.max(jax.lax.map(one, (states, keys), batch_size=4096))  # batched: bounded memory on long horizons
+    increase = jax.lax.map(one, (states, keys), batch_size=4096).reshape(n, steps)  # batched: bounded memory
+    stopped = jnp.cumsum(jax.vmap(unsafe)(states).reshape(n, steps), axis=1) > 0
+    return jnp.max(jnp.where(stopped, -jnp.inf, increase), axis=0)
 
 
 @eqx.filter_jit

@@ -20,6 +20,8 @@ Each of `iterations` iterations (Algorithm 1, lines 2-7):
    J_hat is divided by the horizon T so that lambda has one scale on every system (lambda T multiplies eta^2
    against Eq. 5's J_hat).
    lambda = 0 is the pipeline without the barrier term (Table 1's reference row); the barrier is still fitted.
+One iteration (1-4) is one jitted body vmapped over seeds (`train_seeds`; `train` is one seed), with the real
+transitions in a fixed-capacity device buffer per seed.
 
 Then (`evaluate_final`): `final_episodes` more real trajectories of the final policy refit the model, a fresh barrier
 is fitted for it on S_u (`bound_barrier` config), Theorem 1's eta* is estimated on the model (`eta_star`), Remark 2's
@@ -31,7 +33,8 @@ Policies (`Policy`) are `clip(nominal(s) + K s + MLP(box-scaled s))` to the acti
 policy as input; ours per system (`INITIAL_POLICIES`): the code's initial linear gains on sde2d and cartpole-sde
 (`K` trained, no MLP, as the code's linear `Controller`), and on the 13-D systems a hand-written PD controller
 (`nominal`, fixed) plus a zero-initialised MLP residual that is trained (the code warm-starts from unpublished
-pre-trained checkpoints instead). Every jitted body compiles once per config: seeds and iterations reuse it.
+pre-trained checkpoints instead). Every jitted body compiles once per config and number of seeds: iterations
+reuse it.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -294,7 +297,11 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
     if name == "quick":
         model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64), diffusion_floor=floor)
         barrier = dataclasses.replace(_barrier.PRESETS["quick"], steps=300, rollouts=32, **_HINGE_LOOP)
-        bound_b = dataclasses.replace(_barrier.PRESETS["quick"], steps=3000, rollouts=64, **_HINGE_BOUND)
+        # sde2d and cart-pole (cheap steps): 6000 steps on 256 rollouts, 512 states per step. Measured on sde2d
+        # seeds 0 and 1 (two evaluation keys each): bound 0.959 / 0.981 and 0.951 / 0.984 with 3000 steps on 64
+        # rollouts, 128 states per step; 0.996 / 0.987 and 0.997 / 0.985 with these sizes.
+        fit = {"steps": 3000, "rollouts": 64} if big else {"steps": 6000, "rollouts": 256, "decrease_batch": 512}
+        bound_b = dataclasses.replace(_barrier.PRESETS["quick"], **fit, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
             env=env,
             # sde2d 12: on seed 2 the policy became safe only at iteration 8 of 8 and its bound was 0
@@ -539,74 +546,175 @@ def train(
     config: SoftBarrierConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None
 ) -> SoftBarrierResult:
     """Algorithm 1 then the final evaluation (see the module docstring); `progress(i, n, row)` after each iteration."""
+    return train_seeds(config, (seed,), progress)[0]
+
+
+def train_seeds(
+    config: SoftBarrierConfig, seeds: Sequence[int], progress: Callable[[int, int, dict], None] | None = None
+) -> list[SoftBarrierResult]:
+    """`train` for several seeds at once: Algorithm 1's iterations are vmapped over the seeds (one compiled body
+    for all of them), the final evaluation runs per seed. Seed s gets the same keys as `train(config, s)`.
+    `progress(i, n, row)` after each iteration, once per seed (`row["seed"]`)."""
     config.validate()
+    seeds = tuple(seeds)
+    if not seeds or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds):
+        raise BarraxError(f"seeds must be a non-empty sequence of integers >= 0, got {seeds!r}")
     start = time.perf_counter()
     env = make_jax(config.env)
     spec = env.spec
     d, m = spec.dim, int(np.prod(env.action_space.shape))
-    key = jax.random.key(seed)
-    k_pol, k_model, k_bar, key = jax.random.split(key, 4)
-    policy = init_policy(k_pol, env, config.policy_activation)
-    p_opt = init_policy_optimizer(policy, config)
-    model = nsde.init(k_model, d, m, config.model)
-    m_opt = nsde.init_optimizer(model, config.model)
-    B = _barrier.init(k_bar, spec, config.barrier)
     capacity = (config.iterations * config.real_episodes + config.final_episodes) * spec.horizon
-    buf = Buffer(capacity, d, m)
-    counts = {"real_steps": 0, "unsafe_trajectories": 0, "real_episodes": 0}
-    rows: list[dict] = []
-    noise = jnp.float32(config.action_noise)
+    carry, keys = _init_carry(jnp.asarray(seeds, jnp.uint32), env, config, capacity)
+    counts = [{"real_steps": 0, "unsafe_trajectories": 0, "real_episodes": 0} for _ in seeds]
+    rows: list[list[dict]] = [[] for _ in seeds]
     coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
-    loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else None
+    loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else spec.is_unsafe
     for it in range(config.iterations):
         t0 = time.perf_counter()
-        key, k_real, k_fit, k_b, k_p, k_diag = jax.random.split(key, 6)
-        eps = real_episodes(env, policy, k_real, config.real_episodes, noise)
-        counts["real_steps"] += buf.add(eps)
-        counts["unsafe_trajectories"] += int(np.sum(eps["unsafe"]))
-        counts["real_episodes"] += config.real_episodes
-        data, size = buf.jax()
-        model, m_opt, m_metrics = nsde.fit(model, m_opt, data, size, k_fit, config.model)
-        tm = transition(model)
-        B, b_metrics = fit_barrier(B, tm, policy, spec, k_b, config.barrier, unsafe=loop_unsafe, unsafe_coords=coords)
-        policy, p_opt, p_terms = policy_update(policy, p_opt, tm, B, env, k_p, config)
-        diag = barrier_diagnostics(B, tm, policy, env, k_diag)
-        row = {
-            "iteration": it + 1,
-            **counts,
-            "train_unsafe_rate": float(np.mean(eps["unsafe"])),
-            "train_return": float(np.mean(eps["ret"])),
-            "model_nll": float(m_metrics["nll"]),
-            "barrier_loss": float(b_metrics["loss"][-1]),
-            "barrier_init": float(b_metrics["init"][-1]),
-            "barrier_unsafe": float(b_metrics["unsafe"][-1]),
-            "barrier_decrease": float(b_metrics["decrease"][-1]),
-            **_floats(diag),
-            "j_hat": float(p_terms["j_hat"][-1]),
-            "eta": float(p_terms["eta"][-1]),
-            "time": time.perf_counter() - start,
-            "iteration_time": time.perf_counter() - t0,
-        }
-        rows.append(row)
-        if progress:
-            progress(it + 1, config.iterations, row)
+        carry, keys, out = _iteration(carry, keys, env, config, loop_unsafe, coords)
+        out = jax.device_get(out)
+        elapsed = time.perf_counter() - t0
+        for i, seed in enumerate(seeds):
+            o = {k: v[i] for k, v in out.items()}
+            if o["unsafe_pool"] == 0:
+                raise BarraxError(
+                    f"seed {seed}, iteration {it + 1}: none of the {config.barrier.unsafe_candidates} state-box draws "
+                    "of the barrier fit is unsafe; raise barrier.unsafe_candidates or check the unsafe set"
+                )
+            if o["decrease_pool"] == 0:
+                raise BarraxError(
+                    f"seed {seed}, iteration {it + 1}: every state of the barrier's {config.barrier.rollouts} model "
+                    "rollouts is unsafe: no state of S \\ S_u for the supermartingale term"
+                )
+            c = counts[i]
+            c["real_steps"] += int(o["steps"])
+            c["unsafe_trajectories"] += int(o["unsafe"])
+            c["real_episodes"] += config.real_episodes
+            row = {
+                "iteration": it + 1,
+                **c,
+                **{k: float(o[k]) for k in _ROW_KEYS},
+                "time": time.perf_counter() - start,
+                "iteration_time": elapsed,
+            }
+            rows[i].append(row)
+            if progress:
+                progress(it + 1, config.iterations, {**row, "seed": seed})
     train_time = time.perf_counter() - start
-    key, k_final = jax.random.split(key)
-    evaluation, model, B, pb, paired = evaluate_final(env, policy, model, m_opt, B, buf, counts, k_final, config)
-    evaluation["train_time"] = train_time
-    evaluation["wall_time"] = time.perf_counter() - start
-    return SoftBarrierResult(
-        config,
-        policy,
-        model,
-        B,
-        pb.barrier,
-        rows,
-        evaluation,
-        paired[1][:16],
-        paired[0][:16],
-        evaluation["wall_time"],
-    )
+    results = []
+    for i in range(len(seeds)):
+        t0 = time.perf_counter()
+        mine = jax.tree.map(lambda x, i=i: x[i] if eqx.is_array(x) else x, carry)
+        buf = Buffer(capacity, d, m)
+        for k in buf.data:
+            buf.data[k][:] = np.asarray(mine["buffer"][k])
+        buf.size = int(mine["size"])
+        _, k_final = jax.random.split(keys[i])
+        evaluation, model, B, pb, paired = evaluate_final(
+            env, mine["policy"], mine["model"], mine["m_opt"], mine["B"], buf, counts[i], k_final, config
+        )
+        evaluation["train_time"] = train_time  # the vmapped loop's wall time, shared by the seeds
+        evaluation["seeds_together"] = len(seeds)
+        evaluation["eval_time"] = time.perf_counter() - t0
+        # this seed's share: the loop's time split evenly, plus its own final evaluation (they sum to the total)
+        evaluation["wall_time"] = train_time / len(seeds) + evaluation["eval_time"]
+        results.append(
+            SoftBarrierResult(
+                config,
+                mine["policy"],
+                model,
+                B,
+                pb.barrier,
+                rows[i],
+                evaluation,
+                paired[1][:16],
+                paired[0][:16],
+                evaluation["wall_time"],
+            )
+        )
+    return results
+
+
+# The per-iteration metrics of `train` (besides the counts and times).
+_ROW_KEYS = (
+    "train_unsafe_rate", "train_return", "model_nll", "barrier_loss", "barrier_init", "barrier_unsafe",
+    "barrier_decrease", "b_init_max", "b_unsafe_min", "supermartingale", "j_hat", "eta",
+)  # fmt: skip
+
+
+def _init_carry(seeds, env, config, capacity):
+    """The initial networks, optimiser states and an empty device transition buffer of each seed (vmapped, not
+    jitted: the networks' constructors check their shapes on concrete values)."""
+    spec = env.spec
+    d, m = spec.dim, int(np.prod(env.action_space.shape))
+
+    def one(seed):
+        k_pol, k_model, k_bar, key = jax.random.split(jax.random.key(seed), 4)
+        policy = init_policy(k_pol, env, config.policy_activation)
+        model = nsde.init(k_model, d, m, config.model)
+        buffer = {k: jnp.zeros((capacity, n), jnp.float32) for k, n in (("obs", d), ("action", m), ("next_obs", d))}
+        carry = {
+            "policy": policy,
+            "p_opt": init_policy_optimizer(policy, config),
+            "model": model,
+            "m_opt": nsde.init_optimizer(model, config.model),
+            "B": _barrier.init(k_bar, spec, config.barrier),
+            "buffer": buffer,
+            "size": jnp.zeros((), jnp.int32),
+        }
+        return carry, key
+
+    return eqx.filter_vmap(one)(seeds)
+
+
+@eqx.filter_jit
+def _iteration(carry, keys, env, config, loop_unsafe, coords):
+    """Algorithm 1, lines 3-7, for every seed (vmapped): real episodes, model fit, barrier fit, policy update."""
+    _TRACES.append("iteration")
+    spec = env.spec
+
+    def one(c, key):
+        key, k_real, k_fit, k_b, k_p, k_diag = jax.random.split(key, 6)
+        eps = real_episodes(env, c["policy"], k_real, config.real_episodes, jnp.float32(config.action_noise))
+        buffer, size = _buffer_add(c["buffer"], c["size"], eps)
+        model, m_opt, m_metrics = nsde.fit(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
+        tm = transition(model)
+        k_pool, k_train = jax.random.split(k_b)
+        horizon = spec.horizon if config.barrier.horizon is None else config.barrier.horizon
+        extra = () if coords is None else (coords,)
+        pools = _barrier._pools(tm, c["policy"], loop_unsafe, spec, k_pool, config.barrier, horizon, *extra)
+        B, b_metrics = _barrier._train(c["B"], tm, c["policy"], spec, pools, k_train, config.barrier)
+        policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config)
+        diag = barrier_diagnostics(B, tm, policy, env, k_diag)
+        out = {
+            "steps": jnp.sum(eps["alive"]),
+            "unsafe": jnp.sum(eps["unsafe"]),
+            "train_unsafe_rate": jnp.mean(eps["unsafe"]),
+            "train_return": jnp.mean(eps["ret"]),
+            "model_nll": m_metrics["nll"],
+            "barrier_loss": b_metrics["loss"][-1],
+            "barrier_init": b_metrics["init"][-1],
+            "barrier_unsafe": b_metrics["unsafe"][-1],
+            "barrier_decrease": b_metrics["decrease"][-1],
+            "unsafe_pool": jnp.sum(pools["unsafe_mask"]),
+            "decrease_pool": jnp.sum(pools["decrease_mask"]),
+            **diag,
+            "j_hat": p_terms["j_hat"][-1],
+            "eta": p_terms["eta"][-1],
+        }
+        new = {"policy": policy, "p_opt": p_opt, "model": model, "m_opt": m_opt, "B": B, "buffer": buffer, "size": size}
+        return new, key, out
+
+    return eqx.filter_vmap(one)(carry, keys)
+
+
+def _buffer_add(buffer, size, episodes):
+    """Append the taken steps of `episodes` (n, T, ...) to the device buffer (in order, as `Buffer.add`)."""
+    mask = episodes["alive"].reshape(-1)
+    capacity = buffer["obs"].shape[0]
+    pos = jnp.where(mask, size + jnp.cumsum(mask) - 1, capacity)  # capacity: out of bounds, dropped
+    new = {k: v.at[pos].set(episodes[k].reshape(mask.shape[0], -1), mode="drop") for k, v in buffer.items()}
+    return new, size + jnp.sum(mask).astype(jnp.int32)
 
 
 @eqx.filter_jit
@@ -659,6 +767,7 @@ def evaluate_final(env, policy, model, m_opt, B, buf, counts, key, config: SoftB
         "bound_b_unsafe_min": pb.b_unsafe_min,
         "bound_b_unsafe_min_box": pb.b_unsafe_min_box,
         "bound_slack": pb.slack,
+        "bound_slack_total": pb.slack_total,
         # Remark 2 without the slack term (the paper's 1 - max B, at level c): for comparison with the paper only
         "bound_no_slack": 1.0 - min(1.0, pb.b_max / pb.b_unsafe_min) if pb.b_unsafe_min > 0 else 0.0,
         "eta_star": float(eta.eta),
@@ -702,4 +811,5 @@ __all__ = [
     "preset",
     "real_episodes",
     "train",
+    "train_seeds",
 ]

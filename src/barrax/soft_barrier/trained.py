@@ -247,7 +247,10 @@ def report(result: SoftBarrierResult, seed: int) -> str:
         ["return J(pi)", f"{e['return_mean']:.1f} (std {e['return_std']:.1f})"],
         ["real steps (training, final data, bound pairs, evaluation)", f"{e['real_steps']:,}"],
         ["real trajectories / unsafe ones", f"{e['real_episodes']:,} / {e['unsafe_trajectories']:,}"],
-        ["wall time (training / total)", f"{e['train_time']:.0f} s / {e['wall_time']:.0f} s"],
+        [
+            "wall time (training loop / this seed's share)",
+            f"{e['train_time']:.0f} s / {e['wall_time']:.0f} s ({e.get('seeds_together', 1)} seeds vmapped)",
+        ],
     ]
     it = [
         [
