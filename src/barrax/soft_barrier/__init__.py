@@ -4,7 +4,8 @@ the true system), Theorem 1's eta*, Remark 2's practical lower bound on the enla
 Certificate convention: h(s) = (1 - B(s)) - p for a safety-probability level p (`certificate`); h >= 0 is certified.
 
 Algorithm 1 (model fit, barrier fit, policy update through the model) and the final evaluation are in `train`
-(`SoftBarrierConfig`, `train.preset`, `train.train`, `train.train_seeds` for seeds vmapped together); runs (`barrax train soft-barrier`) in `trained`.
+(`SoftBarrierConfig`, `train.preset`, `train.train`, `train.train_seeds` for seeds vmapped together); runs
+(`barrax train soft-barrier`) in `trained`.
 """
 
 from .barrier import (
