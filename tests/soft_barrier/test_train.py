@@ -37,8 +37,10 @@ def test_quick_preset_on_sde2d_is_safe_and_its_bound_is_valid_and_useful(quick):
     assert 0.0 <= e["bound"] <= e["safe_rate"]  # the bound never exceeds the measured safe rate
     # Remark 2 at level c (1 - max B / c, the paper's reading) says something (the paper: 97.6 %) ...
     assert e["bound_no_slack"] >= 0.9
-    # ... and the reported bound adds the sampled supermartingale slack: lower, still informative (seed 0: 0.648)
-    assert 0.5 < e["bound"] <= e["bound_no_slack"] <= 1 - e["bound_b_max"] + 1e-9  # dividing by c < 1 only lowers it
+    # ... and the reported bound adds the sampled per-step supermartingale slacks: lower, and still above the
+    # paper's 97.6 % here (seed 0: 0.984)
+    assert 0.95 <= e["bound"] <= e["bound_no_slack"] <= 1 - e["bound_b_max"] + 1e-9  # dividing by c < 1 only lowers it
+    assert 0 <= e["bound_slack_total"] <= 100 * max(e["bound_slack"], 0.0) + 1e-9
     assert 0 < e["delta"] < 0.3  # common random numbers: the model's pathwise error, not the noise
     assert e["eta_star"] <= 1.0 and e["eta_b_init_max"] < 0.05
     assert -100 < e["return_mean"] < -40  # the paper: -67.3 (4.9)
