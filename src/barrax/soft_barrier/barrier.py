@@ -406,25 +406,38 @@ def fit_barrier(
     if s0.shape != (spec.dim,):
         raise BarraxError(f"spec.sample_initial returned shape {s0.shape}; expected ({spec.dim},)")
     _check_step_shapes(model_or_step, policy, s0)
-    horizon = spec.horizon if cfg.horizon is None else cfg.horizon
-    k_pool, k_fit = jax.random.split(key)
     coords = None if unsafe_coords is None else tuple(int(c) for c in unsafe_coords)
     if coords is not None and (not coords or not all(0 <= c < spec.dim for c in coords)):
         raise BarraxError(f"unsafe_coords must be state indices in [0, {spec.dim}), got {unsafe_coords!r}")
+    B, metrics = _fit_unchecked(B, model_or_step, policy, unsafe, spec, key, cfg, coords)
+    n_unsafe, n_decrease = int(metrics["unsafe_pool"]), int(metrics["decrease_pool"])
+    check_pool_sizes(n_unsafe, n_decrease, cfg)
+    return B, {**metrics, "unsafe_pool": n_unsafe, "decrease_pool": n_decrease}
+
+
+def _fit_unchecked(B, model_or_step, policy, unsafe, spec, key, cfg, coords=None):
+    """`fit_barrier` without its host-side checks (traceable: jit, vmap); the pool sizes are in the metrics, for
+    `check_pool_sizes`."""
+    horizon = spec.horizon if cfg.horizon is None else cfg.horizon
+    k_pool, k_fit = jax.random.split(key)
     extra = () if coords is None else (coords,)  # the same call signature as before `unsafe_coords` existed
     pools = _pools(model_or_step, policy, unsafe, spec, k_pool, cfg, horizon, *extra)
-    n_unsafe, n_decrease = int(pools["unsafe_mask"].sum()), int(pools["decrease_mask"].sum())
+    B, metrics = _train(B, model_or_step, policy, spec, pools, k_fit, cfg)
+    sizes = {"unsafe_pool": jnp.sum(pools["unsafe_mask"]), "decrease_pool": jnp.sum(pools["decrease_mask"])}
+    return B, {**metrics, **sizes}
+
+
+def check_pool_sizes(n_unsafe: int, n_decrease: int, cfg: BarrierConfig, where: str = "") -> None:
+    """Raise `BarraxError` (message prefixed by `where`) if a pool of a barrier fit was empty."""
     if n_unsafe == 0:
         raise BarraxError(
-            f"none of {cfg.unsafe_candidates} uniform draws from the state box is unsafe; raise unsafe_candidates "
-            "or check the unsafe predicate and the state box"
+            f"{where}none of {cfg.unsafe_candidates} uniform draws from the state box is unsafe; raise "
+            "unsafe_candidates or check the unsafe predicate and the state box"
         )
     if n_decrease == 0:
         raise BarraxError(
-            f"every state of the {cfg.rollouts} rollouts is unsafe: no state of S \\ S_u for the supermartingale term"
+            f"{where}every state of the {cfg.rollouts} rollouts is unsafe: no state of S \\ S_u for the supermartingale term"
         )
-    B, metrics = _train(B, model_or_step, policy, spec, pools, k_fit, cfg)
-    return B, {**metrics, "unsafe_pool": n_unsafe, "decrease_pool": n_decrease}
 
 
 @eqx.filter_jit

@@ -538,10 +538,6 @@ class SoftBarrierResult:
     wall_time: float
 
 
-def _floats(d: dict) -> dict:
-    return {k: (float(v) if np.ndim(v) == 0 else [float(x) for x in np.asarray(v).ravel()]) for k, v in d.items()}
-
-
 def train(
     config: SoftBarrierConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None
 ) -> SoftBarrierResult:
@@ -576,16 +572,9 @@ def train_seeds(
         elapsed = time.perf_counter() - t0
         for i, seed in enumerate(seeds):
             o = {k: v[i] for k, v in out.items()}
-            if o["unsafe_pool"] == 0:
-                raise BarraxError(
-                    f"seed {seed}, iteration {it + 1}: none of the {config.barrier.unsafe_candidates} state-box draws "
-                    "of the barrier fit is unsafe; raise barrier.unsafe_candidates or check the unsafe set"
-                )
-            if o["decrease_pool"] == 0:
-                raise BarraxError(
-                    f"seed {seed}, iteration {it + 1}: every state of the barrier's {config.barrier.rollouts} model "
-                    "rollouts is unsafe: no state of S \\ S_u for the supermartingale term"
-                )
+            _barrier.check_pool_sizes(
+                int(o["unsafe_pool"]), int(o["decrease_pool"]), config.barrier, f"seed {seed}, iteration {it + 1}: "
+            )
             c = counts[i]
             c["real_steps"] += int(o["steps"])
             c["unsafe_trajectories"] += int(o["unsafe"])
@@ -679,11 +668,7 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords):
         buffer, size = _buffer_add(c["buffer"], c["size"], eps)
         model, m_opt, m_metrics = nsde.fit(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
         tm = transition(model)
-        k_pool, k_train = jax.random.split(k_b)
-        horizon = spec.horizon if config.barrier.horizon is None else config.barrier.horizon
-        extra = () if coords is None else (coords,)
-        pools = _barrier._pools(tm, c["policy"], loop_unsafe, spec, k_pool, config.barrier, horizon, *extra)
-        B, b_metrics = _barrier._train(c["B"], tm, c["policy"], spec, pools, k_train, config.barrier)
+        B, b_metrics = _barrier._fit_unchecked(c["B"], tm, c["policy"], loop_unsafe, spec, k_b, config.barrier, coords)
         policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config)
         diag = barrier_diagnostics(B, tm, policy, env, k_diag)
         out = {
@@ -696,8 +681,8 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords):
             "barrier_init": b_metrics["init"][-1],
             "barrier_unsafe": b_metrics["unsafe"][-1],
             "barrier_decrease": b_metrics["decrease"][-1],
-            "unsafe_pool": jnp.sum(pools["unsafe_mask"]),
-            "decrease_pool": jnp.sum(pools["decrease_mask"]),
+            "unsafe_pool": b_metrics["unsafe_pool"],
+            "decrease_pool": b_metrics["decrease_pool"],
             **diag,
             "j_hat": p_terms["j_hat"][-1],
             "eta": p_terms["eta"][-1],
