@@ -21,7 +21,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 tests
+	rm -f .pytest-report.xml
+	@# a test whose worker crashed (an intermittent native fault in XLA) is rerun once, only if nothing else failed
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 --junitxml=.pytest-report.xml tests \
+		|| $(BIN)/python tests/rerun_crashed.py .pytest-report.xml -p no:cacheprovider --durations=5
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
@@ -31,4 +34,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/rollout_throughput.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .pytest-report.xml

@@ -11,6 +11,8 @@ import barrax
 from barrax.crabs import BarrierConfig, preset
 from barrax.crabs.trained import train_run
 
+pytestmark = pytest.mark.xdist_group("crabs-tiny-run")  # one worker trains the module's run once
+
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):

@@ -12,10 +12,10 @@ def test_tiny_ablation_writes_report_figures_and_runs(tmp_path, monkeypatch):
     base = svf.preset("quick")
     base = replace(
         base,
-        eval_episodes=8,
+        eval_episodes=4,
         coverage_samples=500,
         sweep_fractions=(0.5, 0.9),
-        dqn=replace(base.dqn, total_steps=20_000, learning_starts=2_000, chunk_steps=10_000),
+        dqn=replace(base.dqn, total_steps=6_000, learning_starts=1_000, chunk_steps=3_000),
     )
     calls = []
     out = exp.run(

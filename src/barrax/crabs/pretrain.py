@@ -119,10 +119,9 @@ def fit(
         )
         pool = jnp.concatenate([pool, extra, jittered])
     labels = viable_labels(env, policy, pool, config.label_margin, config.reach_steps, config.reach_radius)
-    nxt = jax.vmap(lambda s: env.dynamics(s, policy(s)))(pool)
-    eps = config.eps
-
     closed_loop = jax.vmap(lambda s: env.dynamics(s, policy(s)))
+    nxt = jax.jit(closed_loop)(pool)  # eagerly, a learned model's vmap dispatched op by op: ~70 s on the quick pool
+    eps = config.eps
 
     def loss_fn(h, idx, fresh):
         s, y = pool[idx], labels[idx]
