@@ -258,7 +258,9 @@ system trajectories of Remark 2 and the evaluation episodes):
   the loop's time split evenly over the seeds plus the seed's own final evaluation.
 - **Budgets** are ours (`{p.train_preset}` preset: {cfg.iterations} iterations of {cfg.real_episodes} real
   trajectories, policy Adam 3e-3, 1e-3 on the UAV); the paper needed about 8 h (cart-pole) and 1 day (rocket, UAV)
-  per run.
+  per run. The final model refit before the bound (`final_model_steps`) is 1000 Adam steps on sde2d and cart-pole,
+  1500 on the UAV and 6000 on the rocket, whose model was underfit at 1500 (Delta up to 2.3 m, one seed in six with
+  bound 0; see `soft_barrier.train.preset`).
 
 {figures}
 

@@ -253,8 +253,9 @@ LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
 # loop_margin per system (ours), in the units of the unsafe coordinates, a few times the Delta measured without
 # it (sde2d ~0.03, cart-pole ~0.05, rocket and UAV ~0.45 m, whose policies pass about 2 m from the obstacles).
 # Cart-pole (quick, seed 0, eta the mean of the rollouts): bound without the slack term 0.39 at 0, 0.94 at 0.1,
-# 0.98 at 0.2.
-LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 0.0}
+# 0.98 at 0.2. UAV at 0 (quick, seeds 0-2 vmapped): seed 0's policy passed 8 cm from the obstacle on the system
+# (s_e 100 %, but bound 0 with Delta 0.37 m); 1 m keeps it clear.
+LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 1.0}
 # eta_over per system (ours). The max over rollouts on the rocket (quick, seed 0, lambda 10): the policy fled the
 # obstacle at 11 m/s, J -323 against -138 with the mean (bounds 0.999 and 0.9998 without the slack term).
 ETA_OVER = {"sde2d": "max", "cartpole-sde": "max", "rocket": "mean", "uav": "mean"}
@@ -314,7 +315,11 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
             policy_lr=1e-3 if env == "uav" else 3e-3,
             model=model,
             barrier=barrier,
-            final_model_steps=1500 if big else 1000,
+            # The rocket at 1500 (as the UAV): the final model was underfit and Remark 2's Delta took the bound
+            # with it. Measured on the same 6 vmapped seeds' final policies (quick): Delta 0.53-2.26 m, bounds
+            # 0.9955 / 0 / 0.9982 / 0.9994 / 0.9998 / 0.9995 (final NLL -39 to -51); at 6000, Delta 0.59-0.96 m,
+            # bounds 0.9997 / 0.9999 / 0.9991 / 0.9998 / 0.9999 / 0.9998 (NLL -46 to -53).
+            final_model_steps={"rocket": 6000, "uav": 1500}.get(env, 1000),
             bound_barrier=bound_b,
         )
     elif name == "standard":
