@@ -251,10 +251,11 @@ ETA_REDUCTIONS = ("max", "mean")
 # J -30.8. sde2d (diffusion floor 1e-3) lambda 1: 0.919, J -68.9; lambda 3: 0.938, J -70.3.
 LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
 # loop_margin per system (ours), in the units of the unsafe coordinates, a few times the Delta measured without
-# it (sde2d ~0.03, cart-pole ~0.05, rocket and UAV ~0.45 m, whose policies pass about 2 m from the obstacles).
+# it (sde2d ~0.03, cart-pole ~0.05, rocket and UAV ~0.45 m; the rocket's policies pass 1.7-4.5 m from the cylinder).
 # Cart-pole (quick, seed 0, eta the mean of the rollouts): bound without the slack term 0.39 at 0, 0.94 at 0.1,
 # 0.98 at 0.2. UAV at 0 (quick, seeds 0-2 vmapped): seed 0's policy passed 8 cm from the obstacle on the system
-# (s_e 100 %, but bound 0 with Delta 0.37 m); 1 m keeps it clear.
+# (s_e 100 %, but bound 0 with Delta 0.37 m). At 1 m it passes 1.44 m away; bounds 0.989 / 0.997 / 0.999 (seeds
+# 0-2), 0.987-0.9998 over 6 seeds vmapped.
 LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 1.0}
 # eta_over per system (ours). The max over rollouts on the rocket (quick, seed 0, lambda 10): the policy fled the
 # obstacle at 11 m/s, J -323 against -138 with the mean (bounds 0.999 and 0.9998 without the slack term).
