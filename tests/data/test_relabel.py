@@ -5,7 +5,7 @@ import pytest
 
 import barrax
 from barrax import BarraxError
-from barrax.data import collect_gym, load, save, zero_one
+from barrax.data import collect_gym, discounted_returns, load, save, zero_one
 from barrax.policies import Uniform
 
 
@@ -79,6 +79,21 @@ def test_the_last_kept_row_of_a_cut_episode_ends_it():
     np.testing.assert_array_equal(out["actions"][:, 0], [0, 3])
     np.testing.assert_array_equal(out["timeouts"], [True, True])
     assert summary["dropped_unsafe_start"] == 1 and summary["dropped_after_unsafe"] == 1
+
+
+def test_discounted_returns_stop_at_episode_ends_and_breaks():
+    # rows 0-2 one episode (timeout), rows 3-4 the next, but row 4's obs does not continue row 3's next_obs
+    data = _dataset([[0.0, 0.1, 0.2, 0.3], [0.0, 0.1, 1.5]], ["o", "t"])
+    data["rewards"] = np.array([1, 1, 1, 1, 0], np.float32)
+    data["observations"][4, 0] = 0.7
+    g = discounted_returns(data, 0.5)
+    np.testing.assert_allclose(g, [1 + 0.5 + 0.25, 1 + 0.5, 1, 1, 0])
+    data["observations"][4, 0] = 0.1  # now row 3 chains into row 4
+    np.testing.assert_allclose(discounted_returns(data, 0.5)[3:], [1, 0])
+    data["rewards"][4] = 1.0
+    np.testing.assert_allclose(discounted_returns(data, 0.5)[3:], [1.5, 1])
+    with pytest.raises(BarraxError, match=r"gamma must be in \[0, 1\), got 1.0"):
+        discounted_returns(data, 1.0)
 
 
 def test_bad_predicates_and_empty_results():

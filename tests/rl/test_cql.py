@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from barrax import BarraxError
-from barrax.rl import _offline, cql
+from barrax.rl import _offline, cql, td3bc
+
+pytestmark = pytest.mark.xdist_group("test_cql")  # one worker: the module fixtures are computed once
 
 GAMMA = 0.9  # values up to 1 / (1 - gamma) = 10: a short horizon that a few thousand updates propagate
 # the CQL term's push does not scale with Q, the Bellman error's does: with Q in [0, 10] a smaller cql_alpha than the
@@ -202,3 +204,20 @@ def test_bad_config_and_data_are_rejected_with_the_value_and_what_is_allowed():
         cql.train(data, SMALL, jax.random.PRNGKey(0))
     with pytest.raises(BarraxError, match="low < high"):
         cql.init(key, data, 1.0, -1.0, SMALL)
+
+
+@pytest.mark.parametrize("module", [cql, td3bc], ids=["cql", "td3bc"])
+def test_mc_lower_bound_raises_the_target_to_the_data_return_only_where_it_is_higher(module):
+    data = {k: v[:64] for k, v in line_data(jax.random.key(0)).items()}
+    cfg = SMALL if module is cql else td3bc.TD3BCConfig(gamma=GAMMA, actor_hidden=(32,), critic_hidden=(32,))
+    state = module.init(jax.random.key(1), data, -1.0, 1.0, cfg)
+    key, update = jax.random.key(2), eqx.filter_jit(module.update)
+    on, top = replace(cfg, mc_lower_bound=True), 1.0 / (1.0 - GAMMA)
+    high = update(state, dict(data, mc_return=jnp.full(64, top)), key, on)[1]["q_target"]
+    # the fresh critics say about top / 2, so a zero return leaves the Bellman target (r + gamma Q' <= 1 + 4.5) alone
+    low = update(state, dict(data, mc_return=jnp.zeros(64)), key, on)[1]["q_target"]
+    assert float(high) == pytest.approx(top) and 0.5 < float(low) < 0.6 * top
+    with pytest.raises(BarraxError, match=r"mc_lower_bound needs data\['mc_return'\]"):
+        update(state, data, key, on)
+    with pytest.raises(BarraxError, match=r"data\['mc_return'\] must be \(4096,\) finite numbers"):
+        module.train(dict(line_data(jax.random.key(0)), mc_return=jnp.full(4096, jnp.nan)), on, jax.random.key(0))

@@ -3,7 +3,7 @@
 from . import offline, relabel, replay
 from .collect import collect_gym
 from .offline import check_arrays, concat, data_dir, load, save
-from .relabel import zero_one
+from .relabel import discounted_returns, zero_one
 from .replay import Replay
 
 __all__ = [
@@ -12,6 +12,7 @@ __all__ = [
     "collect_gym",
     "concat",
     "data_dir",
+    "discounted_returns",
     "load",
     "offline",
     "relabel",

@@ -75,4 +75,28 @@ def zero_one(arrays, is_unsafe: Callable) -> tuple[dict[str, np.ndarray], dict[s
     return out, summary
 
 
-__all__ = ["zero_one"]
+def discounted_returns(arrays, gamma: float) -> np.ndarray:
+    """The discounted return of each row's own trajectory in the dataset, sum_k gamma^k r_{t+k}, to its episode's end.
+
+    An episode ends at a terminal or a timeout, at the last row, and wherever `next_observations[t]` is not
+    `observations[t + 1]` (rows that do not continue each other are never chained). Nothing is bootstrapped past a
+    timeout. With rewards >= 0 (the zero-one safety reward) and deterministic dynamics, the return of the recorded
+    action sequence from (s_t, a_t) is a lower bound on the optimal Q*(s_t, a_t): the learners' `mc_lower_bound`.
+    """
+    if not 0 <= gamma < 1:
+        raise BarraxError(f"discounted_returns: gamma must be in [0, 1), got {gamma!r}")
+    data = check_arrays(arrays, "discounted_returns")
+    rewards = data["rewards"].astype(np.float64)
+    n = len(rewards)
+    chained = ~(data["terminals"] | data["timeouts"])
+    chained[-1] = False
+    chained[:-1] &= np.all(data["next_observations"][:-1] == data["observations"][1:], axis=1)
+    out = np.empty(n, np.float64)
+    g = 0.0
+    for t in range(n - 1, -1, -1):  # 1M rows take about a second; a scan buys nothing at this size
+        g = rewards[t] + (gamma * g if chained[t] else 0.0)
+        out[t] = g
+    return out.astype(np.float32)
+
+
+__all__ = ["discounted_returns", "zero_one"]

@@ -59,8 +59,9 @@ def check_box(action_low, action_high, action_dim: int | None = None) -> tuple[t
 def check_data(data: Mapping[str, Any], action_low=None, action_high=None) -> tuple[int, int, int]:
     """Raise `BarraxError` unless `data` is a valid offline dataset; returns (N, obs_dim, action_dim).
 
-    It needs `BATCH_KEYS` (other keys are ignored) with shapes (N, obs_dim), (N, act_dim), (N,), (N, obs_dim),
-    (N,), finite obs/action/reward/next_obs, `done` boolean (or 0/1), and, given a box, actions inside it.
+    It needs `BATCH_KEYS` (other keys but an optional `mc_return` (N,) are ignored) with shapes (N, obs_dim),
+    (N, act_dim), (N,), (N, obs_dim), (N,), finite obs/action/reward/next_obs, `done` boolean (or 0/1), and,
+    given a box, actions inside it.
     """
     if not isinstance(data, Mapping):
         raise BarraxError(f"offline data must be a dict with keys {', '.join(BATCH_KEYS)}; got {type(data).__name__}")
@@ -89,6 +90,13 @@ def check_data(data: Mapping[str, Any], action_low=None, action_high=None) -> tu
     if not stats["done"]:
         dtype = jnp.asarray(data["done"]).dtype
         raise BarraxError(f"offline data['done'] must be boolean (terminated) or 0/1, got dtype {dtype} with other values")
+    if "mc_return" in data:
+        mc = np.asarray(data["mc_return"])
+        if mc.shape != (n,) or mc.dtype.kind not in "iuf" or not np.all(np.isfinite(mc)):
+            raise BarraxError(
+                f"offline data['mc_return'] must be ({n},) finite numbers (N = {n} from obs), got shape {mc.shape} "
+                f"dtype {mc.dtype}"
+            )
     if stats["outside"] > 1e-5:
         raise BarraxError(
             f"offline data['action'] leaves the action box low={low}, high={high} (by up to {stats['outside']:.3g})"
@@ -110,10 +118,25 @@ def _data_stats(data, low, high):
 
 
 def to_device(data: Mapping[str, Any]) -> Data:
-    """The `BATCH_KEYS` of a checked dataset on the device: float32 arrays and a bool `done`."""
+    """The `BATCH_KEYS` (and `mc_return` if present) of a checked dataset on the device: float32, `done` bool."""
     out = {k: jnp.asarray(data[k], jnp.float32) for k in ("obs", "action", "reward", "next_obs")}
     out["done"] = jnp.asarray(data["done"]).astype(bool)
+    if "mc_return" in data:
+        out["mc_return"] = jnp.asarray(data["mc_return"], jnp.float32)
     return jax.device_put(out)
+
+
+def lower_bounded(y: jax.Array, batch: Mapping[str, jax.Array], enabled: bool) -> jax.Array:
+    """The Bellman target, raised to the batch's `mc_return` (a lower bound on Q*) if `enabled`.
+
+    Q* = T Q* >= G pointwise, so Q* is still the fixed point of max(T Q, G): the bound only speeds up how fast
+    the value of recorded safe trajectories reaches the critic (1M updates do not fit here).
+    """
+    if not enabled:
+        return y
+    if "mc_return" not in batch:
+        raise BarraxError("mc_lower_bound needs data['mc_return'] (data.relabel.discounted_returns with the learner's gamma)")
+    return jnp.maximum(y, batch["mc_return"])
 
 
 def sample(data: Data, key: jax.Array, batch_size: int) -> Data:

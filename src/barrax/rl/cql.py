@@ -14,9 +14,10 @@ One update (`update`) computes, as CORL, every loss with the parameters at the s
 - the temperature loss -log alpha (log pi(a|s) + target entropy), a ~ pi(s);
 - the actor loss mean(alpha log pi(a|s) - min_i Q_i(s, a));
 - per critic i: the Bellman error (Q_i(s, a) - y)^2 with y = r + gamma (1 - done) min_j Qtarget_j(s', a'),
-  a' ~ pi(s'), plus alpha_cql * mean_s(temp * logsumexp_k(Q_i(s, a_k) / temp) - Q_i(s, a_data)), the a_k being
-  `n_actions` uniform actions (minus their log density log 0.5^|A|), `n_actions` actions of pi(s) and
-  `n_actions` of pi(s') (minus their log-probabilities), all evaluated at s;
+  a' ~ pi(s') (raised to the data's discounted return with `mc_lower_bound`), plus
+  alpha_cql * mean_s(temp * logsumexp_k(Q_i(s, a_k) / temp) - Q_i(s, a_data)), the a_k being `n_actions` uniform
+  actions (minus their log density log 0.5^|A|), `n_actions` actions of pi(s) and `n_actions` of pi(s') (minus
+  their log-probabilities), all evaluated at s;
 then steps temperature, actor and critics, and Polyak-averages the target critics.
 Log-probabilities and the uniform density are those of the squashed action in [-1, 1]^|A|; actions are in env
 units everywhere else.
@@ -84,6 +85,9 @@ class CQLConfig:
     """Subtract alpha log pi(a'|s') in the Bellman target."""
     bounded: bool = True
     """Bound each critic to [0, 1/(1 - gamma)] with a sigmoid (the SVF bounding)."""
+    mc_lower_bound: bool = False
+    """Raise each Bellman target to the data's discounted return `mc_return` (`_offline.lower_bounded`; not in
+    CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics."""
     actor_hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden widths of the Tanh-Gaussian policy MLP."""
     critic_hidden: tuple[int, ...] = (256, 256, 256)
@@ -291,7 +295,9 @@ def update(state: CQLState, batch: Mapping[str, jax.Array], key: jax.Array, cfg:
     if cfg.backup_entropy:
         target_q = target_q - alpha * nxt_logp
     not_done = 1.0 - batch["done"].astype(jnp.float32)
-    y = jax.lax.stop_gradient(batch["reward"] + cfg.gamma * not_done * target_q)
+    y = jax.lax.stop_gradient(
+        _offline.lower_bounded(batch["reward"] + cfg.gamma * not_done * target_q, batch, cfg.mc_lower_bound)
+    )
 
     low, high = jnp.asarray(state.actor.pi.low), jnp.asarray(state.actor.pi.high)
     rand_a = jax.random.uniform(k_rand, (b, n, a_dim), minval=low, maxval=high)

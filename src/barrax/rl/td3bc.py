@@ -59,6 +59,9 @@ class TD3BCConfig:
     """Critic updates per actor (and target) update."""
     bounded: bool = True
     """Bound each critic to [0, 1/(1 - gamma)] with a sigmoid (the SVF bounding)."""
+    mc_lower_bound: bool = False
+    """Raise each Bellman target to the data's discounted return `mc_return` (`_offline.lower_bounded`; not in
+    CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics."""
     actor_hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of the deterministic actor MLP."""
     critic_hidden: tuple[int, ...] = (256, 256)
@@ -199,7 +202,9 @@ def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cf
     next_a = _offline.rescale(next_sq, actor.low, actor.high)
     target_q = jax.vmap(state.target_critics.min_q)(batch["next_obs"], next_a)
     not_done = 1.0 - batch["done"].astype(jnp.float32)
-    y = jax.lax.stop_gradient(batch["reward"] + cfg.gamma * not_done * target_q)
+    y = jax.lax.stop_gradient(
+        _offline.lower_bounded(batch["reward"] + cfg.gamma * not_done * target_q, batch, cfg.mc_lower_bound)
+    )
     (c_loss, q), c_grads = eqx.filter_value_and_grad(critic_loss, has_aux=True)(state.critics, batch, y)
     c_updates, critic_opt = optax.adam(cfg.critic_lr).update(c_grads, state.critic_opt, _offline.params(state.critics))
     critics = eqx.apply_updates(state.critics, c_updates)

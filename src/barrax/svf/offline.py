@@ -182,6 +182,8 @@ def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict
         "next_obs": labelled["next_observations"],
         "done": labelled["terminals"],
     }
+    if config.learner.mc_lower_bound:
+        data["mc_return"] = relabel.discounted_returns(labelled, config.gamma)
     return data, meta, summary
 
 
