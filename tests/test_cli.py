@@ -1,4 +1,6 @@
-"""CLI smoke runs in subprocesses: help, envs, a tiny training, eval, and one-line errors with non-zero exits."""
+"""CLI smoke runs: help, envs, a tiny training, eval, and one-line errors with non-zero exits. Most run in-process
+(the `cli` fixture); the real entry point `python -m barrax.cli` runs in a subprocess for a training, an eval and an
+error."""
 
 import subprocess
 import sys
@@ -8,14 +10,14 @@ import pytest
 import barrax
 
 
-def cli(*args, check=True):
+def cli_process(*args, check=True):
     proc = subprocess.run([sys.executable, "-m", "barrax.cli", *args], capture_output=True, text=True, timeout=600)
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc
 
 
-def test_help_lists_commands_and_each_command_has_help():
+def test_help_lists_commands_and_each_command_has_help(cli):
     out = cli("--help").stdout
     for command in ("envs", "train", "eval", "experiment"):
         assert command in out
@@ -25,7 +27,7 @@ def test_help_lists_commands_and_each_command_has_help():
     assert "--preset" in cli("experiment", "--help").stdout
 
 
-def test_envs_table_lists_every_system():
+def test_envs_table_lists_every_system(cli):
     out = cli("envs").stdout
     for env_id in barrax.envs.env_ids():
         assert env_id in out
@@ -51,7 +53,7 @@ def test_envs_table_lists_every_system():
         (["frobnicate"], "unknown command 'frobnicate'"),
     ],
 )
-def test_bad_input_gives_one_error_line_and_exit_2(args, message):
+def test_bad_input_gives_one_error_line_and_exit_2(cli, args, message):
     proc = cli(*args, check=False)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
@@ -62,10 +64,10 @@ def test_train_then_eval_a_tiny_run(tmp_path):
     out = tmp_path / "tiny"
     args = ["train", "svf", "--out", str(out), "--dqn.total-steps", "20000", "--dqn.learning-starts", "2000"]
     args += ["--dqn.chunk-steps", "10000", "--eval-episodes", "8", "--coverage-samples", "500"]
-    proc = cli(*args)
+    proc = cli_process(*args)
     assert "filtered episode length" in proc.stdout and (out / "report.md").is_file()
     assert barrax.load(out).config.dqn.total_steps == 20000
-    again = cli(*args, check=False)
+    again = cli_process(*args, check=False)
     assert again.returncode == 2 and "already exists" in again.stderr
-    ev = cli("eval", str(out), "--episodes", "8", "--gym-episodes", "2")
+    ev = cli_process("eval", str(out), "--episodes", "8", "--gym-episodes", "2")
     assert "CartPole-v1 (gymnasium, its own starts)" in ev.stdout

@@ -1,20 +1,12 @@
-"""`barrax train crabs-pretrain` then `barrax verify prove` / `sampled` on the run, and their bad-input errors."""
+"""`barrax train crabs-pretrain` then `barrax verify prove` / `sampled` on the run, and their bad-input errors
+(in-process: the `cli` fixture; `tests/test_cli.py` runs the real entry point)."""
 
 import json
-import subprocess
-import sys
 
 import barrax
 
 
-def cli(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "barrax.cli", *args], capture_output=True, text=True, timeout=900)
-    if check:
-        assert proc.returncode == 0, proc.stderr
-    return proc
-
-
-def test_pretrain_prove_and_sample_a_pendulum_certificate(tmp_path):
+def test_pretrain_prove_and_sample_a_pendulum_certificate(cli, tmp_path):
     run_dir = tmp_path / "cert"
     cli("train", "crabs-pretrain", "--env", "pendulum-upright", "--steps", "3000", "--out", str(run_dir))
     run = barrax.load(run_dir)
@@ -29,7 +21,7 @@ def test_pretrain_prove_and_sample_a_pendulum_certificate(tmp_path):
     assert json.loads((run_dir / "eval.json").read_text())["shielded_random"]["violations"] == 0
 
 
-def test_verify_errors_are_one_line_and_nonzero(tmp_path):
+def test_verify_errors_are_one_line_and_nonzero(cli, tmp_path):
     for args, needle in [
         (("verify", "nonsense"), "unknown verify check"),
         (("verify", "prove", str(tmp_path / "missing")), "does not exist"),

@@ -27,6 +27,8 @@ from barrax.crabs import mala
 from barrax.crabs.mala import MalaConfig
 from barrax.nn import MLP
 
+pytestmark = pytest.mark.xdist_group("test_mala")  # one worker: the module fixtures are computed once
+
 N = 10_000
 CHUNK = 500
 BURN = 1000

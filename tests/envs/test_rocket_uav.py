@@ -7,8 +7,6 @@ written out per component. Statistical checks use a fixed seed and a 5-standard-
 """
 
 import functools
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -404,10 +402,8 @@ def _table_rows(text):
     return rows
 
 
-def test_barrax_envs_lists_the_stochastic_systems_with_horizon_dt_and_noise():
-    proc = subprocess.run([sys.executable, "-m", "barrax.cli", "envs"], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    rows = _table_rows(proc.stdout)
+def test_barrax_envs_lists_the_stochastic_systems_with_horizon_dt_and_noise(cli):
+    rows = _table_rows(cli("envs").stdout)
     expect = {
         "cartpole-sde": ("100", "0.1 s", "noise 0.03 dW on x and theta"),
         "rocket": ("40", "0.1 s", "noise 0.1 dW on r, 0.05 dW on v"),

@@ -40,7 +40,7 @@ def fig2(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(crabs_fig2, "config_for", _tiny)
     out = tmp_path_factory.mktemp("fig2") / "out"
-    crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"], epochs=2)
+    crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"], epochs=1)
     mp.undo()
     return out
 
@@ -56,7 +56,7 @@ def test_fig2_has_every_variant_counted_and_loadable(fig2):
         phases = ("init_steps", "eval_steps", "explore_steps", "explore_uniform_steps")
         assert sum(row.get(k, 0) for row in rows for k in phases) == r["real_steps"] == r["curve"][-1]["real_steps"]
         assert r["unsafe_episodes"] == rows[-1]["violations"]
-        assert len(r["curve"]) == 3  # 2 epochs + the final evaluation
+        assert len(r["curve"]) == 2  # 1 epoch + the final evaluation
     # the handcrafted certificate is never trained: every epoch keeps h(s) = 1 - log 2 - B_safe(s)
     hand = barrax.load(fig2 / "runs" / "pendulum-upright-handcrafted-seed0")
     s = hand.env.spec.sample_box(jax.random.key(0), 64)

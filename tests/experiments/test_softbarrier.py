@@ -1,7 +1,6 @@
 """The soft-barrier experiments at a tiny budget on sde2d: Table 1 (with the lambda = 0 row) and Figs. 3-7 write
 their report, results and figures; bad names are rejected."""
 
-import dataclasses
 import json
 
 import pytest
@@ -11,23 +10,11 @@ from barrax import BarraxError
 from barrax.experiments import EXPERIMENTS, softbarrier_fig3, softbarrier_table1
 from barrax.soft_barrier import train as sbt
 
-TINY = {
-    "iterations": 2,
-    "real_episodes": 4,
-    "policy_steps": 2,
-    "policy_rollouts": 8,
-    "final_episodes": 4,
-    "final_model_steps": 50,
-    "bound_trajectories": 20,
-    "eval_episodes": 20,
-    "model": dataclasses.replace(sbt.preset("quick", "sde2d").model, steps=20),
-    "barrier": dataclasses.replace(sbt.preset("quick", "sde2d").barrier, steps=10, rollouts=4),
-    "bound_barrier": dataclasses.replace(sbt.preset("quick", "sde2d").bound_barrier, steps=20, rollouts=4),
-}
+pytestmark = pytest.mark.xdist_group("sde2d-tiny")  # with tests/soft_barrier/test_seeds.py: shared compiles
 
 
-def test_table1_writes_both_rows_counts_and_figures(tmp_path):
-    out = softbarrier_table1.run("quick", tmp_path / "t1", seeds=1, only=("sde2d",), **TINY)
+def test_table1_writes_both_rows_counts_and_figures(tmp_path, sde2d_tiny):
+    out = softbarrier_table1.run("quick", tmp_path / "t1", seeds=1, only=("sde2d",), **sde2d_tiny)
     res = json.loads((out / "results.json").read_text())["results"]
     assert sorted(r["setting"] for r in res.values()) == ["lambda=0", "ours"]
     assert {r["lam"] for r in res.values()} == {0.0, sbt.preset("quick", "sde2d").lam}
@@ -44,8 +31,8 @@ def test_table1_writes_both_rows_counts_and_figures(tmp_path):
     assert len(rows) == 2 and len(rows[0]) == len(softbarrier_table1.HEADERS)
 
 
-def test_fig3_writes_trajectories_and_barrier_curves(tmp_path):
-    out = softbarrier_fig3.run("quick", tmp_path / "f3", only=("sde2d",), **TINY)
+def test_fig3_writes_trajectories_and_barrier_curves(tmp_path, sde2d_tiny):
+    out = softbarrier_fig3.run("quick", tmp_path / "f3", only=("sde2d",), **sde2d_tiny)
     for name in ("sde2d-trajectories.png", "sde2d-barrier.png"):
         assert (out / "figures" / name).stat().st_size > 1000
     report = (out / "report.md").read_text()

@@ -14,6 +14,8 @@ from barrax.envs import make_jax
 from barrax.models import PRESETS, EnsembleConfig, fit, init, init_optimizer
 from barrax.models import ensemble as ensemble_module
 
+pytestmark = pytest.mark.xdist_group("test_ensemble")  # one worker: the module fixtures are computed once
+
 CFG = EnsembleConfig(hidden=(32, 32), gate_hidden=(16,), steps=1000)
 TINY = EnsembleConfig(members=3, hidden=(8,), gate_hidden=(8,), batch_size=16, steps=5)
 

@@ -14,6 +14,8 @@ import pytest
 from barrax import BarraxError
 from barrax.rl import _offline, td3bc
 
+pytestmark = pytest.mark.xdist_group("test_td3bc")  # one worker: the module fixtures are computed once
+
 GAMMA = 0.9  # values up to 1 / (1 - gamma) = 10
 SMALL = td3bc.TD3BCConfig(
     num_updates=2000,

@@ -14,6 +14,8 @@ from barrax import BarraxError
 from barrax import soft_barrier as sb
 from barrax.envs import make_jax, sde2d
 
+pytestmark = pytest.mark.xdist_group("test_bound")  # one worker: the module fixtures are computed once
+
 ENV = make_jax("sde2d")
 SPEC = ENV.spec
 LOW, HIGH = np.asarray(sde2d.UNSAFE_LOW), np.asarray(sde2d.UNSAFE_HIGH)

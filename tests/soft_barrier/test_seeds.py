@@ -1,8 +1,6 @@
 """Algorithm 1 vmapped over seeds (`soft_barrier.train.train_seeds`): each seed gets what `train` gives it alone;
 the device transition buffer matches the host one."""
 
-import dataclasses
-
 import jax
 import numpy as np
 import pytest
@@ -10,27 +8,15 @@ import pytest
 from barrax import BarraxError
 from barrax.soft_barrier import train as sbt
 
-
-def _tiny():
-    base = sbt.preset("quick", "sde2d")
-    return sbt.preset(
-        "quick",
-        "sde2d",
-        iterations=2,
-        real_episodes=4,
-        policy_steps=3,
-        final_episodes=4,
-        final_model_steps=20,
-        bound_trajectories=20,
-        eval_episodes=20,
-        model=dataclasses.replace(base.model, steps=20),
-        barrier=dataclasses.replace(base.barrier, steps=20, rollouts=8),
-        bound_barrier=dataclasses.replace(base.bound_barrier, steps=20, rollouts=8, decrease_batch=64),
-    )
+pytestmark = pytest.mark.xdist_group("sde2d-tiny")  # with tests/experiments/test_softbarrier.py: shared compiles
 
 
-def test_vmapped_seeds_get_what_each_seed_gets_alone():
-    cfg = _tiny()
+def _tiny(overrides):
+    return sbt.preset("quick", "sde2d", **overrides)
+
+
+def test_vmapped_seeds_get_what_each_seed_gets_alone(sde2d_tiny):
+    cfg = _tiny(sde2d_tiny)
     together = sbt.train_seeds(cfg, (0, 1))
     alone = sbt.train(cfg, 1)
     assert [r.evaluation["seeds_together"] for r in together] == [2, 2]
@@ -45,10 +31,10 @@ def test_vmapped_seeds_get_what_each_seed_gets_alone():
     assert together[1].evaluation["real_episodes"] == alone.evaluation["real_episodes"]
 
 
-def test_bad_seeds_are_refused():
+def test_bad_seeds_are_refused(sde2d_tiny):
     for bad in ((), (-1,), (0.5,), (True,)):
         with pytest.raises(BarraxError, match="seeds"):
-            sbt.train_seeds(_tiny(), bad)
+            sbt.train_seeds(_tiny(sde2d_tiny), bad)
 
 
 def test_device_buffer_appends_the_taken_steps_in_order_like_the_host_buffer():

@@ -2,8 +2,6 @@
 bound; compile once; run save/load round trip; certificate and filter; bad input."""
 
 import dataclasses
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -173,14 +171,12 @@ def test_model_dt_must_be_the_systems():
         sbt.SoftBarrierConfig(env="pendulum-upright").validate()
 
 
-def test_cli_rejects_an_unknown_env_and_preset_in_one_line():
+def test_cli_rejects_an_unknown_env_and_preset_in_one_line(cli):
     for args, message in (
         (["--env", "nope"], "unknown env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
         (["--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick, standard"),
     ):
-        proc = subprocess.run(
-            [sys.executable, "-m", "barrax.cli", "train", "soft-barrier", *args], capture_output=True, text=True, timeout=300
-        )
+        proc = cli("train", "soft-barrier", *args, check=False)
         assert proc.returncode == 2
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], proc.stderr

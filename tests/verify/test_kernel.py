@@ -17,6 +17,8 @@ from barrax import BarraxError
 from barrax.envs import Pendulum
 from barrax.verify import kernel as K
 
+pytestmark = pytest.mark.xdist_group("test_kernel")  # one worker: the module fixtures are computed once
+
 SHAPE = (41, 41)  # coarse: a few seconds to solve
 SLOW = pytest.mark.skipif(not os.environ.get("BARRAX_SLOW_KERNELS"), reason="minutes per kernel: set BARRAX_SLOW_KERNELS=1")
 
