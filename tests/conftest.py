@@ -1,5 +1,6 @@
 import os
 import shutil
+import subprocess
 import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -34,14 +35,7 @@ def quick_svf_run(tmp_path_factory):
     return out, cfg, result, evaluation
 
 
-class CliResult:
-    """What a `barrax` command returned and printed."""
-
-    def __init__(self, returncode: int, stdout: str, stderr: str):
-        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
-
-
-def _run_cli(*args: str, check: bool = True) -> CliResult:
+def _run_cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     """`barrax ARGS` in this process (`barrax.cli.main`; what `python -m barrax.cli` runs, without a new interpreter
     and its jax import per call), with its exit status, stdout and stderr."""
     import contextlib
@@ -55,7 +49,7 @@ def _run_cli(*args: str, check: bool = True) -> CliResult:
             code = main(list(args))
         except SystemExit as e:  # argument parsing and --help exit
             code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    result = CliResult(code, out.getvalue(), err.getvalue())
+    result = subprocess.CompletedProcess(["barrax", *args], code, out.getvalue(), err.getvalue())
     if check:
         assert result.returncode == 0, result.stderr
     return result
@@ -63,7 +57,7 @@ def _run_cli(*args: str, check: bool = True) -> CliResult:
 
 @pytest.fixture
 def cli():
-    """Run a `barrax` command in-process: `cli("train", "svf", "--help", check=True)` -> CliResult."""
+    """Run a `barrax` command in-process: `cli("train", "svf", "--help", check=True)` -> a CompletedProcess."""
     return _run_cli
 
 
