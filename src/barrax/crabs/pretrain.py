@@ -123,7 +123,7 @@ def fit(
     nxt = jax.jit(closed_loop)(pool)  # eagerly, a learned model's vmap dispatched op by op: ~70 s on the quick pool
     eps = config.eps
 
-    def loss_fn(h, idx, fresh):
+    def loss_fn(h, idx, fresh, pool, labels, nxt):
         s, y = pool[idx], labels[idx]
         hs = jax.vmap(h)(s)
         pos = jnp.sum(jnp.where(y, jax.nn.relu(eps - hs), 0.0)) / jnp.maximum(jnp.sum(y), 1)
@@ -145,14 +145,18 @@ def fit(
     opt_state = opt.init(params)
     n = pool.shape[0]
 
+    # The pool, its labels and successors are arguments, not closed-over constants: XLA embeds constants in the
+    # program, and a 40k-element boolean constant alone took 32 s to lower.
     @jax.jit
-    def chunk(params, opt_state, key):
+    def chunk(params, opt_state, key, pool, labels, nxt):
         def step(carry, k):
             params, opt_state = carry
             k1, k2 = jax.random.split(k)
             idx = jax.random.randint(k1, (config.batch,), 0, n)
             fresh = env.spec.sample_box(k2, config.batch)
-            (loss, parts), grads = jax.value_and_grad(lambda p: loss_fn(eqx.combine(p, static), idx, fresh), has_aux=True)(params)
+            (loss, parts), grads = jax.value_and_grad(
+                lambda p: loss_fn(eqx.combine(p, static), idx, fresh, pool, labels, nxt), has_aux=True
+            )(params)
             updates, opt_state = opt.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), (loss, *parts)
 
@@ -162,7 +166,7 @@ def fit(
     chunk_len = min(500, config.steps)
     rows, t0 = [], time.perf_counter()
     for i, k in enumerate(jax.random.split(k_train, -(-config.steps // chunk_len))):
-        params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k)
+        params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k, pool, labels, nxt)
         rows.append(
             {
                 "step": (i + 1) * chunk_len,
