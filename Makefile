@@ -1,12 +1,13 @@
 # Two commands do everything on a fresh machine with Python 3.11 and make:
 #   make demo   set up .venv, install barrax, train the quick safe value function on CartPole and report
-#   make test   set up .venv, install barrax, lint and run the test suite
+#   make test   set up .venv, install barrax, lint and run the test suite (CI; the `slow` tests excluded)
+# and `make test-slow` runs the `slow` tests: each trains a preset end to end and checks its stated quality.
 PY ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install lint bench clean
+.PHONY: demo test test-slow install lint bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -23,8 +24,11 @@ test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	rm -f .pytest-report.xml
 	@# a test whose worker crashed (an intermittent native fault in XLA) is rerun once, only if nothing else failed
-	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 --junitxml=.pytest-report.xml tests \
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 --junitxml=.pytest-report.xml -m "not slow" tests \
 		|| $(BIN)/python tests/rerun_crashed.py .pytest-report.xml -p no:cacheprovider --durations=5
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 -m slow tests
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

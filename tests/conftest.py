@@ -19,20 +19,43 @@ def pytest_unconfigure(config):
         shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
-@pytest.fixture(scope="session")
-def quick_svf_run(tmp_path_factory):
-    """One quick-preset SVF training (seed 0) saved as a run, shared by the tests that need a trained certificate."""
+def _svf_run(tmp_path_factory, cfg, name):
     import jax
 
     from barrax import svf
     from barrax.svf.run import save
 
-    cfg = svf.preset("quick")
     result = svf.train(cfg, [0])
     q = result.seed_network(0)
     evaluation = svf.evaluate(cfg, q, jax.random.key(123))
-    out = save(tmp_path_factory.mktemp("runs") / "svf-quick", cfg, q, 0, result.metrics, evaluation, result.wall_time)
+    out = save(tmp_path_factory.mktemp("runs") / name, cfg, q, 0, result.metrics, evaluation, result.wall_time)
     return out, cfg, result, evaluation
+
+
+@pytest.fixture(scope="session")
+def quick_svf_run(tmp_path_factory):
+    """One quick-preset SVF training (seed 0) saved as a run: the preset's stated quality (a `slow` test)."""
+    from barrax import svf
+
+    return _svf_run(tmp_path_factory, svf.preset("quick"), "svf-quick")
+
+
+@pytest.fixture(scope="session")
+def tiny_svf_run(tmp_path_factory):
+    """A tiny SVF training (6k DQN steps, seed 0) saved as a run, for the tests of run mechanics (round trip, corrupt
+    files, filter decisions), which hold for any trained critic."""
+    from dataclasses import replace
+
+    from barrax import svf
+
+    base = svf.preset("quick")
+    cfg = replace(
+        base,
+        eval_episodes=4,
+        coverage_samples=500,
+        dqn=replace(base.dqn, total_steps=6_000, learning_starts=1_000, chunk_steps=3_000),
+    )
+    return _svf_run(tmp_path_factory, cfg, "svf-tiny")
 
 
 def _run_cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -84,3 +107,46 @@ def sde2d_tiny() -> dict:
         "barrier": dataclasses.replace(base.barrier, steps=10, rollouts=4),
         "bound_barrier": dataclasses.replace(base.bound_barrier, steps=20, rollouts=4),
     }
+
+
+@pytest.fixture(scope="session")
+def crabs_tiny(tmp_path_factory):
+    """`crabs-fig2` on pendulum-upright at a tiny CRABS budget (2 epochs), all three variants, seed 0, shared by the
+    CRABS loop tests and the experiment's test (group "crabs-tiny"): (output dir, {variant: CrabsResult})."""
+    import dataclasses
+
+    from barrax.crabs import cotrain
+    from barrax.experiments import crabs_fig2
+
+    def tiny(preset, task, variant, epochs=None):
+        cfg = cotrain.preset("quick")
+        return dataclasses.replace(
+            cfg,
+            env=task,
+            variant=variant,
+            epochs=epochs or 2,
+            init_episodes=8,
+            pretrain_iters=800,
+            barrier=dataclasses.replace(cfg.barrier, max_iters=300, burn_in=100),
+            sac_updates=200,
+            q_warmup=200,
+            eval_episodes=2,
+            explore_noisy=1,
+            explore_uniform=1,
+        )
+
+    results, train = {}, cotrain.train
+
+    def recording(cfg, seed=0, progress=None):
+        results[cfg.variant] = train(cfg, seed, progress)
+        return results[cfg.variant]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(crabs_fig2, "config_for", tiny)
+    mp.setattr(cotrain, "train", recording)
+    try:
+        out = tmp_path_factory.mktemp("fig2") / "out"
+        crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"])
+    finally:
+        mp.undo()
+    return out, results

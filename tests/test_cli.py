@@ -62,11 +62,11 @@ def test_bad_input_gives_one_error_line_and_exit_2(cli, args, message):
 
 def test_train_then_eval_a_tiny_run(tmp_path):
     out = tmp_path / "tiny"
-    args = ["train", "svf", "--out", str(out), "--dqn.total-steps", "20000", "--dqn.learning-starts", "2000"]
-    args += ["--dqn.chunk-steps", "10000", "--eval-episodes", "8", "--coverage-samples", "500"]
+    args = ["train", "svf", "--out", str(out), "--dqn.total-steps", "4000", "--dqn.learning-starts", "1000"]
+    args += ["--dqn.chunk-steps", "2000", "--eval-episodes", "8", "--coverage-samples", "500"]
     proc = cli_process(*args)
     assert "filtered episode length" in proc.stdout and (out / "report.md").is_file()
-    assert barrax.load(out).config.dqn.total_steps == 20000
+    assert barrax.load(out).config.dqn.total_steps == 4000
     again = cli_process(*args, check=False)
     assert again.returncode == 2 and "already exists" in again.stderr
     ev = cli_process("eval", str(out), "--episodes", "8", "--gym-episodes", "2")

@@ -12,19 +12,19 @@ import barrax
 from barrax import BarraxError
 from barrax.runs import RunWriter, read_metrics
 
-pytestmark = pytest.mark.xdist_group("quick_svf_run")
+pytestmark = pytest.mark.xdist_group("tiny_svf_run")
 
 
 @pytest.fixture
-def run_copy(quick_svf_run, tmp_path):
-    src = quick_svf_run[0]
+def run_copy(tiny_svf_run, tmp_path):
+    src = tiny_svf_run[0]
     dst = tmp_path / "run"
     shutil.copytree(src, dst)
     return dst
 
 
-def test_load_restores_certificate_policy_and_filter(quick_svf_run):
-    out, cfg, result, _ = quick_svf_run
+def test_load_restores_certificate_policy_and_filter(tiny_svf_run):
+    out, cfg, result, _ = tiny_svf_run
     run = barrax.load(out)
     assert run.env_id == "cartpole-balance" and run.method == "svf"
     obs = barrax.make("cartpole-balance").spec.sample_box(jax.random.key(0), 64)

@@ -1,4 +1,5 @@
-"""CRABS end to end on a tiny budget: zero violations, every real step counted, a run that loads and filters."""
+"""CRABS end to end on a tiny budget (the shared `crabs_tiny` run): zero violations, every real step counted, a
+run that loads and filters; the quick preset on pendulum-upright (`slow`)."""
 
 import dataclasses
 
@@ -9,33 +10,23 @@ import pytest
 
 import barrax
 from barrax.crabs import BarrierConfig, preset
-from barrax.crabs.trained import train_run
+from barrax.crabs.trained import CrabsRun
 
-pytestmark = pytest.mark.xdist_group("crabs-tiny-run")  # one worker trains the module's run once
+pytestmark = pytest.mark.xdist_group("crabs-tiny")  # one worker trains the shared tiny runs once
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    cfg = preset("quick")
-    cfg = dataclasses.replace(
-        cfg,
-        epochs=2,
-        init_episodes=8,
-        pretrain_iters=800,
-        barrier=dataclasses.replace(cfg.barrier, max_iters=300, burn_in=100),
-        sac_updates=200,
-        q_warmup=200,
-        eval_episodes=2,
-        explore_noisy=1,
-        explore_uniform=1,
-    )
-    out = tmp_path_factory.mktemp("crabs") / "run"
-    run, last = train_run(cfg, 0, out)
-    return cfg, run, last
+def tiny_run(crabs_tiny):
+    """The tiny CRABS run of the shared fixture: its config, the run as loaded, and its last metrics row; the
+    in-memory result as `saved`, the run that `save` returned."""
+    out, results = crabs_tiny
+    result = results["crabs"]
+    run = barrax.load(out / "runs" / "pendulum-upright-crabs-seed0")
+    return result.config, run, run.metrics[-1], result
 
 
 def test_tiny_crabs_is_safe_and_counts_every_real_step(tiny_run):
-    cfg, run, last = tiny_run
+    cfg, run, last, _ = tiny_run
     rows = run.metrics
     assert last["violations"] == 0
     # every phase's steps add up to the cumulative count: initial data, each epoch's evaluation and exploration,
@@ -48,8 +39,8 @@ def test_tiny_crabs_is_safe_and_counts_every_real_step(tiny_run):
 
 
 def test_crabs_run_loads_and_its_filter_shields_a_random_policy(tiny_run):
-    cfg, run, _ = tiny_run
-    again = barrax.load(run.run_dir)
+    cfg, again, _, result = tiny_run
+    run = CrabsRun(again.run_dir, cfg, result.h, result.actor, result.safeguard, result.model, 0, result.history)
     states = run.env.spec.sample_box(jax.random.key(0), 256)
     np.testing.assert_array_equal(np.asarray(again.certificate(states)), np.asarray(run.certificate(states)))
     np.testing.assert_array_equal(np.asarray(again.policy(states)), np.asarray(run.policy(states)))
@@ -73,3 +64,17 @@ def test_bad_crabs_config_is_named():
         BarrierConfig(max_iters=0).validate()
     with pytest.raises(barrax.BarraxError, match="fast"):
         preset("fast")
+
+
+@pytest.mark.slow
+def test_quick_preset_on_pendulum_upright_has_no_violation_and_improves_the_return():
+    from barrax.crabs import cotrain
+
+    result = cotrain.train(preset("quick"), 0)
+    rows = result.metrics
+    evals = [r["eval_return"] for r in rows if "eval_return" in r]
+    print(f"violations {rows[-1]['violations']} in {rows[-1]['real_steps']} real steps; eval returns {evals}")
+    assert rows[-1]["violations"] == 0  # every real step: initial data, exploration and evaluation
+    # the first evaluation is the cloned safe controller behind the shield (no policy update yet); the start state is
+    # fixed and the evaluated policy deterministic, so the difference is not noise
+    assert evals[-1] > evals[0]

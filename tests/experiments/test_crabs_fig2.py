@@ -12,37 +12,12 @@ from barrax._errors import BarraxError
 from barrax.crabs import cotrain
 from barrax.experiments import crabs_fig2, crabs_fig3
 
-
-def _tiny(preset, task, variant, epochs=None):
-    cfg = cotrain.preset("quick")
-    return dataclasses.replace(
-        cfg,
-        env=task,
-        variant=variant,
-        epochs=epochs or 1,
-        init_episodes=4,
-        pretrain_iters=300,
-        label_steps=300,
-        bc_steps=300,
-        model_init_steps=300,
-        barrier=dataclasses.replace(cfg.barrier, max_iters=150, burn_in=50),
-        sac_updates=100,
-        q_warmup=100,
-        eval_episodes=1,
-        explore_noisy=1,
-        explore_uniform=1,
-        mala=dataclasses.replace(cfg.mala, chains=200),
-    )
+pytestmark = pytest.mark.xdist_group("crabs-tiny")
 
 
 @pytest.fixture(scope="module")
-def fig2(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    mp.setattr(crabs_fig2, "config_for", _tiny)
-    out = tmp_path_factory.mktemp("fig2") / "out"
-    crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"], epochs=1)
-    mp.undo()
-    return out
+def fig2(crabs_tiny):
+    return crabs_tiny[0]
 
 
 def test_fig2_has_every_variant_counted_and_loadable(fig2):
@@ -56,7 +31,7 @@ def test_fig2_has_every_variant_counted_and_loadable(fig2):
         phases = ("init_steps", "eval_steps", "explore_steps", "explore_uniform_steps")
         assert sum(row.get(k, 0) for row in rows for k in phases) == r["real_steps"] == r["curve"][-1]["real_steps"]
         assert r["unsafe_episodes"] == rows[-1]["violations"]
-        assert len(r["curve"]) == 2  # 1 epoch + the final evaluation
+        assert len(r["curve"]) == 3  # 2 epochs + the final evaluation
     # the handcrafted certificate is never trained: every epoch keeps h(s) = 1 - log 2 - B_safe(s)
     hand = barrax.load(fig2 / "runs" / "pendulum-upright-handcrafted-seed0")
     s = hand.env.spec.sample_box(jax.random.key(0), 64)

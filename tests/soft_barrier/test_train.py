@@ -1,5 +1,6 @@
 """Algorithm 1 (soft_barrier.train) and soft-barrier runs: the quick preset on sde2d is safe with a valid, useful
-bound; compile once; run save/load round trip; certificate and filter; bad input."""
+bound, certifies S_0 and filters (`slow`); on a tiny run: counting, compile once, run save/load round trip; bad
+input."""
 
 import dataclasses
 
@@ -13,19 +14,27 @@ from barrax import BarraxError
 from barrax.soft_barrier import train as sbt
 from barrax.soft_barrier import trained
 
-# one xdist worker for the module: its quick sde2d fixture (~2 min) is then trained once, not once per worker
-pytestmark = pytest.mark.xdist_group("soft-barrier-train")
+
+def _train_counting_traces(cfg):
+    jax.clear_caches()  # another test in this process may have compiled the same bodies: count this run's traces
+    before = list(sbt._TRACES)
+    result = sbt.train(cfg, seed=0)
+    return result, sbt._TRACES[len(before) :]
 
 
 @pytest.fixture(scope="module")
 def quick():
-    jax.clear_caches()  # another test in this process may have compiled the same bodies: count this run's traces
-    before = list(sbt._TRACES)
-    result = sbt.train(sbt.preset("quick", "sde2d"), seed=0)
-    new = sbt._TRACES[len(before) :]
-    return result, new
+    """The quick preset on sde2d (minutes): its stated quality, checked by the `slow` tests."""
+    return _train_counting_traces(sbt.preset("quick", "sde2d"))
 
 
+@pytest.fixture(scope="module")
+def tiny(sde2d_tiny):
+    """A tiny run (the shared `sde2d_tiny` overrides): the loop's mechanics, which hold at any budget."""
+    return _train_counting_traces(sbt.preset("quick", "sde2d", **sde2d_tiny))
+
+
+@pytest.mark.slow
 def test_quick_preset_on_sde2d_is_safe_and_its_bound_is_valid_and_useful(quick):
     result, _ = quick
     e = result.evaluation
@@ -44,8 +53,9 @@ def test_quick_preset_on_sde2d_is_safe_and_its_bound_is_valid_and_useful(quick):
     assert -100 < e["return_mean"] < -40  # the paper: -67.3 (4.9)
 
 
-def test_every_real_step_and_unsafe_trajectory_is_counted(quick):
-    result, _ = quick
+@pytest.mark.xdist_group("sde2d-tiny")
+def test_every_real_step_and_unsafe_trajectory_is_counted(tiny):
+    result, _ = tiny
     c, e, rows = result.config, result.evaluation, result.metrics
     assert [r["iteration"] for r in rows] == list(range(1, c.iterations + 1))
     assert rows[-1]["real_episodes"] == c.iterations * c.real_episodes
@@ -58,43 +68,53 @@ def test_every_real_step_and_unsafe_trajectory_is_counted(quick):
     assert e["unsafe_trajectories"] >= rows[-1]["unsafe_trajectories"] + e["eval_unsafe"]
 
 
-def test_the_loop_compiles_once_across_iterations(quick):
-    _, traces = quick
+@pytest.mark.xdist_group("sde2d-tiny")
+def test_the_loop_compiles_once_across_iterations(tiny):
+    _, traces = tiny
     assert traces.count("iteration") == 1  # Algorithm 1's whole iteration, vmapped over seeds (here one)
     assert traces.count("policy_update") == 1
     assert traces.count("diagnostics") == 1
 
 
-def test_run_round_trip_certificate_and_filter(quick, tmp_path):
-    result, _ = quick
+@pytest.mark.xdist_group("sde2d-tiny")
+def test_run_round_trip(tiny, tmp_path):
+    result, _ = tiny
     run = trained.save(tmp_path / "run", result, seed=0)
     loaded = barrax.load(tmp_path / "run")
     assert loaded.method == "soft-barrier" and loaded.env_id == "sde2d"
     s = jax.vmap(loaded.env.spec.sample_initial)(jax.random.split(jax.random.key(1), 64))
     np.testing.assert_allclose(loaded.policy(s), run.policy(s), rtol=1e-6)
     np.testing.assert_allclose(loaded.policy(s), jax.vmap(result.policy)(s), rtol=1e-6)
-    bound = result.evaluation["bound"]
-    assert loaded.p == pytest.approx(bound)
-    h = 1.0 - jax.vmap(result.bound_barrier)(s) - bound
+    level = min(max(result.evaluation["bound"], 1e-6), 1 - 1e-6)  # the bound clipped into (0, 1)
+    assert loaded.p == pytest.approx(level)
+    h = 1.0 - jax.vmap(result.bound_barrier)(s) - level
     np.testing.assert_allclose(loaded.certificate(s), h, rtol=1e-5, atol=1e-6)
+    other = trained.load(tmp_path / "run", p=0.5)
+    np.testing.assert_allclose(other.certificate(s), h + level - 0.5, rtol=1e-5, atol=1e-6)
+    with pytest.raises(BarraxError, match=r"level p must be a number in \(0, 1\), got 1.5"):
+        loaded.with_level(1.5)
+    for name in ("config.json", "metrics.jsonl", "eval.json", "checkpoint.eqx", "report.md", "figures/trajectories.png"):
+        assert (tmp_path / "run" / name).is_file(), name
+    assert "Soft barrier (Algorithm 1) on sde2d" in (tmp_path / "run" / "report.md").read_text()
+    with pytest.raises(BarraxError, match="already exists"):
+        trained.save(tmp_path / "run", result, seed=0)
+
+
+@pytest.mark.slow
+def test_quick_run_certifies_s0_and_its_filter_replaces_an_unsafe_push(quick, tmp_path):
+    result, _ = quick
+    trained.save(tmp_path / "run", result, seed=0)
+    loaded = barrax.load(tmp_path / "run")
+    s = jax.vmap(loaded.env.spec.sample_initial)(jax.random.split(jax.random.key(1), 64))
     assert bool(jnp.all(loaded.certificate(s) >= 0))  # S_0 is certified at the run's own level
     deep = jnp.asarray([[-0.5, 1.45]])  # the middle of the unsafe box
     assert float(loaded.certificate(deep)[0]) < 0
-    other = trained.load(tmp_path / "run", p=0.5)
-    np.testing.assert_allclose(other.certificate(s), h + bound - 0.5, rtol=1e-5, atol=1e-6)
-    with pytest.raises(BarraxError, match=r"level p must be a number in \(0, 1\), got 1.5"):
-        loaded.with_level(1.5)
     # filter: keep a nominal action whose predicted next state is certified, replace one that is not
     a, info = loaded.filter(jax.random.key(0), s[0], loaded.policy(s[0]))
     assert not bool(info["intervened"]) and np.allclose(a, loaded.policy(s[0]))
     near = jnp.asarray([-0.5, 1.1])  # just below the box, heading up under a large push
     a, info = loaded.filter(jax.random.key(0), near, jnp.asarray([5.0]))
     assert bool(info["intervened"]) and np.allclose(a, loaded.policy(near))
-    for name in ("config.json", "metrics.jsonl", "eval.json", "checkpoint.eqx", "report.md", "figures/trajectories.png"):
-        assert (tmp_path / "run" / name).is_file(), name
-    assert "Soft barrier (Algorithm 1) on sde2d" in (tmp_path / "run" / "report.md").read_text()
-    with pytest.raises(BarraxError, match="already exists"):
-        trained.save(tmp_path / "run", result, seed=0)
 
 
 def test_lambda_zero_is_a_supported_setting():

@@ -8,9 +8,8 @@ import barrax
 from barrax.evaluate import rollout, summarize
 from barrax.policies import Uniform
 
-pytestmark = pytest.mark.xdist_group("quick_svf_run")
 
-
+@pytest.mark.slow
 def test_quick_preset_filter_keeps_a_random_policy_safe(quick_svf_run):
     out, cfg, result, ev = quick_svf_run
     fr = ev["filtered_random"]
@@ -29,10 +28,11 @@ def test_quick_preset_filter_keeps_a_random_policy_safe(quick_svf_run):
     assert np.isfinite([m["td_loss"] for m in result.metrics[1:]]).all()
 
 
-def test_higher_threshold_intervenes_at_least_as_often_on_the_same_states(quick_svf_run):
+@pytest.mark.xdist_group("tiny_svf_run")
+def test_higher_threshold_intervenes_at_least_as_often_on_the_same_states(tiny_svf_run):
     from barrax.svf import ValueCertificate
 
-    _, cfg, result, _ = quick_svf_run
+    _, cfg, result, _ = tiny_svf_run
     q = result.seed_network(0)
     obs = barrax.make(cfg.eval_env_id).spec.sample_box(jax.random.key(4), 4000)
     actions = jax.random.randint(jax.random.key(5), (4000,), 0, 2)
