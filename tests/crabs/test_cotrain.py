@@ -17,8 +17,8 @@ pytestmark = pytest.mark.xdist_group("crabs-tiny")  # one worker trains the shar
 
 @pytest.fixture(scope="module")
 def tiny_run(crabs_tiny):
-    """The tiny CRABS run of the shared fixture: its config, the run as loaded, and its last metrics row; the
-    in-memory result as `saved`, the run that `save` returned."""
+    """The tiny CRABS run of the shared fixture: its config, the run as loaded, its last metrics row, and the
+    in-memory `CrabsResult` it was saved from."""
     out, results = crabs_tiny
     result = results["crabs"]
     run = barrax.load(out / "runs" / "pendulum-upright-crabs-seed0")
@@ -53,6 +53,15 @@ def test_crabs_run_loads_and_its_filter_shields_a_random_policy(tiny_run):
     assert loop.alpha == 1.0 and loop.policy is again.safeguard
     assert (run.run_dir / "figures" / "certified_sets.png").stat().st_size > 10_000
     assert "violations" in (run.run_dir / "report.md").read_text()
+
+
+def test_train_run_refuses_an_existing_directory_before_training(tmp_path):
+    from barrax.crabs.trained import train_run
+
+    (tmp_path / "run").mkdir()
+    with pytest.raises(barrax.BarraxError, match="already exists"):
+        train_run(preset("quick"), 0, tmp_path / "run")
+    assert list((tmp_path / "run").iterdir()) == []
 
 
 def test_bad_crabs_config_is_named():
