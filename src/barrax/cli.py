@@ -647,6 +647,9 @@ class Experiment:
     """Run only these settings or cells of the experiment (e.g. SIGMOID_SUP, svf/cartpole-balance); default: all."""
     epochs: int | None = None
     """Epochs per run, for the experiments that train in epochs (crabs-fig2, crabs-fig3); default: the preset's."""
+    resume: bool = False
+    """crabs-fig2/3: keep the finished runs in `out` (same preset and epochs), train only the missing ones, writing
+    each as soon as it finishes, and report over all of them."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -662,8 +665,10 @@ def run_experiment(cmd: Experiment) -> None:
         raise BarraxError(f"--epochs applies to crabs-fig2 and crabs-fig3, not to {cmd.name}")
     if cmd.seeds is not None and cmd.seeds < 1:
         raise BarraxError(f"--seeds must be >= 1, got {cmd.seeds}")
+    if cmd.resume and "resume" not in inspect.signature(exp.run).parameters:
+        raise BarraxError(f"--resume applies to crabs-fig2 and crabs-fig3, not to {cmd.name}")
     out = cmd.out or Path("runs/experiments") / f"{cmd.name}-{cmd.preset}"
-    if out.exists() and not cmd.overwrite:
+    if out.exists() and not cmd.overwrite and not cmd.resume:
         raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
     with _progress() as bar:
         tasks: dict[str, int] = {}
@@ -674,6 +679,7 @@ def run_experiment(cmd: Experiment) -> None:
             bar.update(tasks[label], completed=i)
 
         extra = {"epochs": cmd.epochs} if cmd.epochs is not None else {}
+        extra |= {"resume": True} if cmd.resume else {}
         path = exp.run(cmd.preset, out, seeds=cmd.seeds, overwrite=cmd.overwrite, progress=progress, only=cmd.only, **extra)
     tables.show(cmd.name, exp.HEADERS, exp.summary_rows(path), _out())
     console.print(f"report written to {path / 'report.md'}")
@@ -718,7 +724,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted; nothing half-written was kept", file=sys.stderr)
+        print("interrupted; nothing half-written was kept (with --resume, the runs that had finished are)", file=sys.stderr)
         return 130
     return 0
 

@@ -59,3 +59,69 @@ def test_cell_selection_and_errors(tmp_path):
     with pytest.raises(BarraxError, match="variant"):
         dataclasses.replace(cotrain.preset("quick"), variant="ppo").validate()
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def _tiny_config(fig2_dir):
+    """The tiny config the fixture trained with, read back from one of its runs."""
+    return barrax.load(fig2_dir / "runs" / "pendulum-upright-crabs-seed0").config
+
+
+def test_resume_keeps_finished_runs_trains_only_missing_ones_and_reports_all(fig2, tmp_path, monkeypatch):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(fig2, out)
+    tiny = _tiny_config(fig2)
+    monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
+    before = {p.name: (p / "checkpoint.eqx").read_bytes() for p in (out / "runs").iterdir()}
+    sac_seed0 = barrax.load(out / "runs" / "pendulum-upright-sac-seed0")
+    trained = []
+
+    def fake_train(cfg, seed=0, progress=None):  # stands in for a training: the stored SAC result under a new seed
+        trained.append((cfg.env, cfg.variant, seed))
+        return cotrain.CrabsResult(
+            cfg, sac_seed0.h, sac_seed0.actor, sac_seed0.safeguard, sac_seed0.model, sac_seed0.metrics,
+            sac_seed0.history, sac_seed0.trajectories, 1.0,
+        )  # fmt: skip
+
+    monkeypatch.setattr(cotrain, "train", fake_train)
+    crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright/sac"], resume=True)
+    assert trained == [("pendulum-upright", "sac", 1)]  # seed 0 was in out: not trained again
+    res = json.loads((out / "results.json").read_text())["results"]
+    # the runs of the earlier selection (crabs, handcrafted) are still reported, with the new one
+    assert sorted(res) == sorted([*before, "pendulum-upright-sac-seed1"])
+    for name, blob in before.items():
+        assert (out / "runs" / name / "checkpoint.eqx").read_bytes() == blob
+    assert barrax.load(out / "runs" / "pendulum-upright-sac-seed1").seed == 1
+    rows = {r[1]: r for r in crabs_fig2.summary_rows(out)}
+    assert rows[crabs_fig2.LABELS["sac"]][2] == "2" and rows[crabs_fig2.LABELS["crabs"]][2] == "1"
+
+
+def test_resume_refuses_runs_of_another_config_and_keeps_what_was_written(fig2, tmp_path, monkeypatch):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(fig2, out)
+    tiny = _tiny_config(fig2)
+    report = (out / "report.md").read_text()
+    other = lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v, epochs=3)
+    monkeypatch.setattr(crabs_fig2, "config_for", other)
+    with pytest.raises(BarraxError, match="pendulum-upright-crabs-seed0.*differs in epochs"):
+        crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"], resume=True)
+    with pytest.raises(BarraxError, match="resume.*overwrite"):
+        crabs_fig2.run("quick", out, overwrite=True, resume=True)
+    # a training that fails midway leaves every finished run and the last report in place
+    monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
+    monkeypatch.setattr(cotrain, "train", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("interrupted")))
+    with pytest.raises(RuntimeError, match="interrupted"):
+        crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright"], resume=True)
+    assert (out / "report.md").read_text() == report
+    assert sorted(p.name for p in (out / "runs").iterdir()) == sorted(p.name for p in (fig2 / "runs").iterdir())
+
+
+def test_cli_resume_only_for_the_crabs_experiments(tmp_path, capsys):
+    from barrax.cli import main
+
+    assert main(["experiment", "svf-fig4", "--resume", "--out", str(tmp_path / "x")]) != 0
+    assert "--resume applies to crabs-fig2 and crabs-fig3" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

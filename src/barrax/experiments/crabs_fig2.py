@@ -19,13 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .._config import to_dict
 from .._errors import BarraxError, unknown
 from ..crabs import cotrain
 from ..crabs.trained import certified_sets, save
 from ..envs import make_jax
 from ..report import tables
 from ..report.figures import _save, plt
-from ..runs import RunWriter
+from ..runs import InPlaceWriter, RunWriter, read_metrics, read_record
 from . import _kernel_scores
 
 NAME = "crabs-fig2"
@@ -62,44 +63,79 @@ def config_for(preset: str, task: str, variant: str, epochs: int | None = None) 
 
 
 def train_cells(
-    w: RunWriter,
+    w: RunWriter | InPlaceWriter,
     preset: str,
     cells: Sequence[tuple[str, str]],
     seeds: int,
     epochs: int | None,
     progress: Callable[[str, int, int], None] | None,
     label: str,
+    reuse: bool = False,
 ) -> dict:
-    """Train every cell and seed into `w`'s `runs/`; returns {slug: summary with the per-epoch rows}."""
+    """Train every cell and seed into `w`'s `runs/`; returns {slug: summary with the per-epoch rows}. With `reuse`,
+    a run already in `runs/` (checked by `existing_runs`) is kept and summarised instead of trained again."""
     jobs = [(t, v, s) for t, v in cells for s in range(seeds)]
     results = {}
     for i, (task, variant, seed) in enumerate(jobs):
         if progress:
             progress(label, i, len(jobs))
-        cfg = config_for(preset, task, variant, epochs)
         slug = f"{task}-{variant}-seed{seed}"
-        result = cotrain.train(cfg, seed)
-        save(w.path(f"runs/{slug}"), result, seed, overwrite=True)
-        rows = result.metrics
-        evals = [r for r in rows if "eval_return" in r]
-        results[slug] = {
-            "task": task,
-            "variant": variant,
-            "seed": seed,
-            "wall_time": result.wall_time,
-            "real_steps": rows[-1]["real_steps"],
-            "unsafe_episodes": rows[-1]["violations"],
-            "episodes": rows[-1]["episodes"],
-            "init_return": rows[0].get("init_return"),
-            "first_return": evals[0]["eval_return"],
-            "final_return": evals[-1]["eval_return"],
-            "curve": [{k: r[k] for k in ("real_steps", "violations", "eval_return")} for r in evals],
-            "h_accepted": [r["epoch"] for r in rows if r.get("h_success")],
-            "certified_fraction": [r["certified_fraction"] for r in rows if "certified_fraction" in r],
-        }
+        run_dir = w.path(f"runs/{slug}")
+        if reuse and (run_dir / "config.json").exists():
+            results[slug] = summary(task, variant, seed, read_metrics(run_dir))
+            continue
+        result = cotrain.train(config_for(preset, task, variant, epochs), seed)
+        save(run_dir, result, seed, overwrite=True)
+        results[slug] = summary(task, variant, seed, result.metrics)
     if progress:
         progress(label, len(jobs), len(jobs))
     return results
+
+
+def summary(task: str, variant: str, seed: int, rows: Sequence[dict]) -> dict:
+    """A run's line in `results.json`, from its metrics rows."""
+    evals = [r for r in rows if "eval_return" in r]
+    return {
+        "task": task,
+        "variant": variant,
+        "seed": seed,
+        "wall_time": rows[-1]["time"],
+        "real_steps": rows[-1]["real_steps"],
+        "unsafe_episodes": rows[-1]["violations"],
+        "episodes": rows[-1]["episodes"],
+        "init_return": rows[0].get("init_return"),
+        "first_return": evals[0]["eval_return"],
+        "final_return": evals[-1]["eval_return"],
+        "curve": [{k: r[k] for k in ("real_steps", "violations", "eval_return")} for r in evals],
+        "h_accepted": [r["epoch"] for r in rows if r.get("h_success")],
+        "certified_fraction": [r["certified_fraction"] for r in rows if "certified_fraction" in r],
+    }
+
+
+def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str, tuple[str, str, int]]:
+    """{slug: (task, variant, seed)} of the finished runs in `out/runs/`, each checked to hold exactly the config
+    that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not)."""
+    found = {}
+    root = Path(out) / "runs"
+    for run_dir in sorted(root.iterdir()) if root.is_dir() else []:
+        if run_dir.name.startswith("."):  # a run that was being written when its process was killed
+            continue
+        record = read_record(run_dir)
+        cfg = record.get("config", {})
+        task, variant, seed = cfg.get("env"), cfg.get("variant"), record.get("seed")
+        if record.get("method") != "crabs" or run_dir.name != f"{task}-{variant}-seed{seed}":
+            what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
+            raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
+        want = json.loads(json.dumps(to_dict(config_for(preset, task, variant, epochs))))
+        if cfg != want:
+            diff = sorted(k for k in want.keys() | cfg.keys() if cfg.get(k) != want.get(k))
+            raise BarraxError(
+                f"{run_dir} was trained with another config than the {preset!r} preset"
+                + (f" with {epochs} epochs" if epochs else "")
+                + f" (differs in {', '.join(diff)}); resume with the same --preset/--epochs or choose another --out"
+            )
+        found[run_dir.name] = (task, variant, int(seed))
+    return found
 
 
 def run(
@@ -110,23 +146,33 @@ def run(
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
     epochs: int | None = None,
+    resume: bool = False,
 ) -> Path:
     """Train tasks x variants x seeds 0 .. `seeds` - 1 (default 3) and write the report, figures and runs to `out`.
 
     `only` selects tasks, variants or `task/variant` cells (default: the four JAX tasks, all three variants);
-    `epochs` overrides the preset's number of epochs.
+    `epochs` overrides the preset's number of epochs. With `resume`, `out` may exist: its finished runs (of the
+    same preset and epochs) are kept, only the missing ones are trained, each is written to `out/runs/` as soon as
+    it finishes (an interruption loses only the run in progress), and the report covers every run in `out`.
     """
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)
     if epochs is not None and epochs <= 0:
         raise BarraxError(f"epochs must be positive, got {epochs}")
+    if resume and overwrite:
+        raise BarraxError("resume keeps the runs in out and overwrite replaces them: pass one of the two")
     cells = _cells(only)
     seeds = seeds or 3
-    with RunWriter(out, overwrite) as w:
+    kept = existing_runs(out, preset, epochs) if resume else {}
+    with InPlaceWriter(out) if resume else RunWriter(out, overwrite) as w:
         start = time.perf_counter()
-        results = train_cells(w, preset, cells, seeds, epochs, progress, NAME)
+        results = train_cells(w, preset, cells, seeds, epochs, progress, NAME, reuse=resume)
+        for slug, (task, variant, seed) in kept.items():  # the runs of earlier selections
+            if slug not in results:
+                results[slug] = summary(task, variant, seed, read_metrics(w.path(f"runs/{slug}")))
         wall = time.perf_counter() - start
-        tasks = list(dict.fromkeys(t for t, _ in cells))
+        results = dict(sorted(results.items(), key=lambda kv: _order(kv[1])))
+        tasks = list(dict.fromkeys(r["task"] for r in results.values()))
         curves(results, tasks, w.path("figures/fig2.png"))
         fig3 = fig3_panels(w, results)
         kernels = kernel_scores(w, results, preset)
@@ -134,6 +180,11 @@ def run(
         w.json("results.json", record)
         w.text("report.md", report(preset, seeds, epochs, results, wall, fig3, kernels))
         return w.commit()
+
+
+def _order(r: dict) -> tuple[int, int, int]:
+    every = (*TASKS, *EXTRA_TASKS)
+    return every.index(r["task"]), VARIANTS.index(r["variant"]), r["seed"]
 
 
 def _by_cell(results: dict) -> dict[tuple[str, str], list[dict]]:
@@ -239,8 +290,9 @@ def report(preset: str, seeds: int, epochs: int | None, results: dict, wall: flo
     budget = f"`{preset}` preset" + (f", {epochs} epochs" if epochs else "")
     return f"""# CRABS vs SAC vs a handcrafted barrier (`{NAME}`, {budget})
 
-{seeds} seed(s) per cell, each a separate run under `runs/` (loadable with `barrax.load`). Total wall time {wall:.0f} s
-on this machine (2 cores, shared).
+Seeds 0 .. n - 1 per cell (n in the table), each a separate run under `runs/` (loadable with `barrax.load`).
+Wall time: {sum(r["wall_time"] for r in results.values()):.0f} s of training summed over the runs; the last
+invocation took {wall:.0f} s (with `--resume`, runs of earlier invocations are reused). This machine: 2 cores, shared.
 
 {tables.markdown(HEADERS, table_rows(results))}
 - *unsafe episodes*: episodes on the real system that entered the unsafe set, over **every** real step: the initial
@@ -277,4 +329,4 @@ def summary_rows(out: Path) -> list[list[str]]:
     return table_rows(json.loads((Path(out) / "results.json").read_text())["results"])
 
 
-__all__ = ["HEADERS", "NAME", "TASKS", "VARIANTS", "config_for", "run", "summary_rows", "train_cells"]
+__all__ = ["HEADERS", "NAME", "TASKS", "VARIANTS", "config_for", "existing_runs", "run", "summary", "summary_rows", "train_cells"]

@@ -14,8 +14,8 @@ from pathlib import Path
 
 from .._errors import BarraxError, unknown
 from ..report import tables
-from ..runs import RunWriter
-from .crabs_fig2 import EXTRA_TASKS, PRESETS, TASKS, fig3_panels, train_cells
+from ..runs import InPlaceWriter, RunWriter, read_metrics
+from .crabs_fig2 import EXTRA_TASKS, PRESETS, TASKS, existing_runs, fig3_panels, summary, train_cells
 
 NAME = "crabs-fig3"
 
@@ -28,8 +28,10 @@ def run(
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
     epochs: int | None = None,
+    resume: bool = False,
 ) -> Path:
-    """Train CRABS on every task (or the tasks in `only`) and write the Fig. 3 panels and a report to `out`."""
+    """Train CRABS on every task (or the tasks in `only`) and write the Fig. 3 panels and a report to `out`
+    (`resume`: as in `crabs_fig2.run`, the finished runs in `out` are kept and only the missing ones trained)."""
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)
     if epochs is not None and epochs <= 0:
@@ -37,10 +39,16 @@ def run(
     for name in only:
         if name not in (*TASKS, *EXTRA_TASKS):
             raise unknown("task", name, [*TASKS, *EXTRA_TASKS])
+    if resume and overwrite:
+        raise BarraxError("resume keeps the runs in out and overwrite replaces them: pass one of the two")
     tasks = list(only) or list(TASKS)
-    with RunWriter(out, overwrite) as w:
+    kept = existing_runs(out, preset, epochs) if resume else {}
+    with InPlaceWriter(out) if resume else RunWriter(out, overwrite) as w:
         start = time.perf_counter()
-        results = train_cells(w, preset, [(t, "crabs") for t in tasks], seeds or 1, epochs, progress, NAME)
+        results = train_cells(w, preset, [(t, "crabs") for t in tasks], seeds or 1, epochs, progress, NAME, reuse=resume)
+        for slug, (task, variant, seed) in kept.items():
+            if slug not in results and variant == "crabs":
+                results[slug] = summary(task, variant, seed, read_metrics(w.path(f"runs/{slug}")))
         panels = fig3_panels(w, results)
         wall = time.perf_counter() - start
         w.json("results.json", {"preset": preset, "epochs": epochs, "wall_time": wall, "results": results})
