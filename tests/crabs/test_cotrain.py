@@ -11,6 +11,7 @@ import pytest
 import barrax
 from barrax.crabs import BarrierConfig, preset
 from barrax.crabs.trained import CrabsRun
+from barrax.envs import make_jax
 
 pytestmark = pytest.mark.xdist_group("crabs-tiny")  # one worker trains the shared tiny runs once
 
@@ -62,6 +63,43 @@ def test_train_run_refuses_an_existing_directory_before_training(tmp_path):
     with pytest.raises(barrax.BarraxError, match="already exists"):
         train_run(preset("quick"), 0, tmp_path / "run")
     assert list((tmp_path / "run").iterdir()) == []
+
+
+def test_without_an_accepted_certificate_only_the_shipped_controller_acts(monkeypatch):
+    """Pretraining fails (Algorithm 1 is stubbed to fail once, then to accept): the epoch before acceptance
+    evaluates the controller itself, explores with its noisy version, never shields; after acceptance the shielded
+    policy acts."""
+    from barrax.crabs import cotrain
+    from barrax.crabs.certify import BarrierResult
+    from barrax.crabs.controllers import safe_controller
+
+    calls = []
+
+    def stub(h, h_ref, model, policy, chains, key, cfg, mcfg, low, high):
+        calls.append(cfg.eps)
+        return BarrierResult(h_ref if len(calls) == 1 else h, chains, len(calls) > 1, 1, np.zeros(1, int))
+
+    monkeypatch.setattr(cotrain, "train_barrier", stub)
+    base = preset("quick")
+    cfg = dataclasses.replace(
+        base, epochs=1, init_episodes=2, bc_steps=50, model_init_steps=50, label_steps=50, sac_updates=10,
+        q_warmup=10, eval_episodes=1, explore_noisy=1, explore_uniform=1, mala=dataclasses.replace(base.mala, chains=32),
+        model=dataclasses.replace(base.model, steps=20),
+    )  # fmt: skip
+    res = cotrain.train(cfg, 0)
+    rows = res.metrics
+    assert len(calls) == 2 and not rows[0]["h_success"] and rows[1]["h_success"]
+    assert rows[1]["fallback"] and not rows[-1]["fallback"]
+    assert rows[1]["eval_shield_rate"] == 0.0 and rows[1]["safeguard_rate"] == 0.0
+    # the epoch-1 evaluation is the controller's own closed loop on the true dynamics from s0
+    env = make_jax("pendulum-upright")
+    controller, s = safe_controller("pendulum-upright"), env.reset(jax.random.key(0)).s
+    traj = [s]
+    for _ in range(len(res.trajectories[0]) - 1):
+        s = env.dynamics(s, controller(s))
+        traj.append(s)
+    np.testing.assert_allclose(res.trajectories[0], np.stack(traj), atol=1e-4)
+    assert rows[1]["violations"] == 0  # (the stub's acceptance is not a certificate: the final evaluation may fail)
 
 
 def test_bad_crabs_config_is_named():

@@ -16,6 +16,9 @@ Each epoch (the original's `_task_train_policy`), on the real system only throug
    `adv_every` updates by a MALA step and an adversarial policy step that keeps the actor certified;
 5. Algorithm 1 for the new actor; on success it becomes the safeguard, on failure h and the safeguard stay.
 
+Until Algorithm 1 has accepted a certificate (if pretraining fails), no learned action reaches the real system:
+evaluation runs the shipped controller and exploration its noisy version (`fallback` in the epoch's metrics).
+
 Every real step and every violation is counted, evaluation included (the original counted exploration only).
 """
 
@@ -440,6 +443,9 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     else:  # never trained: the handcrafted h shields the `handcrafted` variant; `sac` only stores it
         h, h_success, h_iterations = handcrafted(spec, s0, config.barrier.hidden, key=next(keys)), False, 0
     safeguard = actor
+    # Until Algorithm 1 has accepted a certificate, Algorithm 3 has nothing sound to shield with: CRABS then acts on
+    # the real system with the shipped controller only (noisy for exploration, as for the initial data).
+    certified = variant != "crabs" or h_success
     history, trajectories = [h], []
     rows.append(
         {
@@ -469,18 +475,22 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         rules = [(False, config.explore_noisy), (True, config.explore_uniform)]
         rules = [(u, n, _guarded(config.candidates, config.noise_scale, u)) for u, n in rules]
     rules = [r for r in rules if r[1]]
+    fallback_rules = [(False, config.explore_noisy + config.explore_uniform, noisy)]
+    fallback_rules = [r for r in fallback_rules if r[1]]
+    fallback_eval = _noisy_controller(controller, low_a, high_a, 0.0)
 
     def evaluate(params):
-        ev = run_episodes(_mean if plain else _shielded_mean, params, config.eval_episodes)
+        policy = (_mean if plain else _shielded_mean) if certified else fallback_eval
+        ev = run_episodes(policy, params, config.eval_episodes)
         trajectories.append(np.asarray(ev.obs[0][np.asarray(ev.alive[0])]))
         shield = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
         return {**real(ev, "eval"), "eval_shield_rate": shield}
 
     for epoch in range(1, config.epochs + 1):
         params = (sac_state.actor, safeguard, h, model)
-        row = {"epoch": epoch, **evaluate(params)}
+        row = {"epoch": epoch, "fallback": not certified, **evaluate(params)}
         guard = np.zeros(0, bool)
-        for uniform, num, act in rules:
+        for uniform, num, act in rules if certified else fallback_rules:
             tr = run_episodes(act, params, num)
             row.update(real(tr, "explore_uniform" if uniform else "explore"))
             guard = np.concatenate([guard, np.asarray(tr.flag)[np.asarray(tr.alive)]])
@@ -499,7 +509,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             res = train_barrier(h, h, model, sac_state.actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
             chains, h_success, h_iterations = res.chains, bool(res.success), res.iterations
             if res.success:
-                h, safeguard = res.h, sac_state.actor
+                h, safeguard, certified = res.h, sac_state.actor, True
         else:  # Algorithm 2 without line 5: the new policy is the safeguard, uncertified
             safeguard, h_success, h_iterations = sac_state.actor, False, 0
         history.append(h)
@@ -524,7 +534,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         if progress:
             progress(epoch, config.epochs, row)
     # A last evaluation of the final policy (counted like the others), so that every certificate has its trajectory.
-    final = {"epoch": config.epochs + 1, **evaluate((sac_state.actor, safeguard, h, model))}
+    final = {"epoch": config.epochs + 1, "fallback": not certified, **evaluate((sac_state.actor, safeguard, h, model))}
     rows.append({**final, **counts, "time": time.perf_counter() - t_start})
     return CrabsResult(config, h, sac_state.actor, safeguard, model, rows, history, trajectories, time.perf_counter() - t_start)
 

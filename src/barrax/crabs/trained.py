@@ -150,13 +150,15 @@ def report(result: CrabsResult, seed: int) -> str:
             str(r["real_steps"]),
             str(r["violations"]),
             f"{r.get('safeguard_rate', 0):.3f}",
+            "noisy controller" if r["epoch"] == 0 or r.get("fallback") else "policy + shield",
             "yes" if r["h_success"] else "no (h kept)",
             f"{r['certified_fraction']:.4f}",
         ]
         for r in rows
         if "h_success" in r
     ]
-    headers = ["epoch", "eval return", "real steps (all)", "violations (all)", "safeguard rate", "h certified", "C_h share"]
+    headers = ["epoch", "eval return", "real steps (all)", "violations (all)", "safeguard rate", "acting", "h certified"]
+    headers.append("C_h share")
     return f"""# CRABS on {config.env} (seed {seed})
 
 {len(epochs)} epochs of Algorithm 2 in {result.wall_time:.0f} s. **{last["violations"]} violations in {last["real_steps"]:,} real
@@ -167,7 +169,9 @@ the one-step shield): {last.get("eval_return", float("nan")):.2f}; the initial d
 
 {tables.markdown(headers, table)}
 Epoch 0 is the initial certificate (pretrained for the cloned controller); "h certified" says whether Algorithm 1
-accepted a certificate for the epoch's policy (if not, h and the safeguard stay as they were).
+accepted a certificate for the epoch's policy (if not, h and the safeguard stay as they were). "acting" is what
+explored the real system: until a certificate is accepted, the shipped controller (noisy; evaluation without noise),
+never an uncertified shield.
 
 ![certified sets](figures/certified_sets.png)
 
