@@ -1,9 +1,13 @@
-"""The audit before a certificate is accepted finds the counterexamples on the states the policy will visit."""
+"""Algorithm 1's search aids: the audit before acceptance (it finds the counterexamples on the states the policy will
+visit), its counterexample pool, the chains' search box and their draws from the certified set."""
+
+import dataclasses
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from barrax.crabs.certificate import handcrafted
 from barrax.crabs.certify import audit
@@ -47,3 +51,87 @@ def test_audit_passes_a_model_that_stays_certified():
     back = _Model(lambda s, a: s0)  # every successor is the start state, which h certifies
     states, mask = audit(h, back, lambda s: jnp.zeros(1), jax.random.key(3), low, high, s0, 0.01, 5000, 8, 20)
     assert states.shape == (5000 + 8 * 20, 2) and not np.asarray(mask).any()
+
+
+def test_inactive_states_leave_the_barrier_loss_unchanged():
+    from barrax.crabs import adversarial
+
+    env, h, s0, low, high = _setup()
+    push = lambda s: jnp.full((1,), 2.0)  # noqa: E731
+    model = _Model(lambda s, a: env.dynamics(s, a))
+    states = env.spec.sample_box(jax.random.key(4), 512)
+    mask, _ = adversarial.counterexamples(h, model, push, states, 0.01)
+    assert 10 < int(mask.sum()) < 500
+    h_ref = handcrafted(env.spec, s0, (8,), key=jax.random.key(9))
+    args = (h, h_ref, model, push)
+    base, base_stats = adversarial.barrier_loss(*args, states, 0.01, 0.5)
+    # padding with counterexamples that are switched off changes neither the loss nor the count
+    bad = states[np.asarray(mask)][:7]
+    padded = jnp.concatenate([states, bad])
+    active = jnp.concatenate([jnp.ones(512, bool), jnp.zeros(7, bool)])
+    loss, stats = adversarial.barrier_loss(*args, padded, 0.01, 0.5, active=active)
+    np.testing.assert_allclose(float(loss), float(base), rtol=1e-5)
+    assert int(stats["counterexamples"]) == int(base_stats["counterexamples"])
+    _, on = adversarial.barrier_loss(*args, padded, 0.01, 0.5, active=jnp.ones(519, bool))
+    assert int(on["counterexamples"]) == int(base_stats["counterexamples"]) + 7
+
+
+def test_the_audit_pool_keeps_the_latest_states_in_fixed_shapes():
+    from barrax.crabs.certify import _Pool
+
+    pool = _Pool(4, jnp.zeros(2))
+    s, on = pool.arrays()
+    assert s.shape == (4, 2) and not np.asarray(on).any()
+    pool.add(np.array([[1.0, 1.0], [2.0, 2.0], [3.0, 3.0]], np.float32))
+    pool.add(np.array([[4.0, 4.0], [5.0, 5.0]], np.float32))
+    s, on = pool.arrays()
+    assert s.shape == (4, 2) and np.asarray(on).all()
+    assert sorted(np.asarray(s)[:, 0].tolist()) == [2.0, 3.0, 4.0, 5.0]  # the oldest went first
+    pool.add(np.arange(20, dtype=np.float32).reshape(10, 2))  # more than fits: the last 4
+    assert sorted(np.asarray(pool.arrays()[0])[:, 0].tolist()) == [12.0, 14.0, 16.0, 18.0]
+
+
+def test_state_box_bounds_the_certified_set_enlarged_and_clipped():
+    from barrax.crabs.certify import state_box
+
+    env, h, s0, low, high = _setup()
+    # the handcrafted C_h is {B_safe(theta) <= 1 - log 2}: a theta interval, every theta_dot
+    theta = jnp.linspace(-1.5, 1.5, 30_001)
+    grid = jnp.stack([theta, jnp.zeros_like(theta)], axis=1)
+    edge = float(jnp.max(jnp.abs(theta[jax.vmap(h)(grid) >= 0])))
+    assert 0.3 < edge < 1.4
+    b_low, b_high = (np.asarray(x) for x in state_box(h, jax.random.key(5), low, high, s0[None], 100_000, 1.1))
+    assert 1.1 * edge < float(high[0])
+    np.testing.assert_allclose(b_high[0], 1.1 * edge, rtol=0.01)
+    np.testing.assert_allclose(b_low[0], -1.1 * edge, rtol=0.01)
+    # theta_dot is unconstrained in C_h: the enlarged box is clipped to the state box
+    np.testing.assert_array_equal([b_low[1], b_high[1]], [float(low[1]), float(high[1])])
+    # a set holding only s0 still gets a small box around it
+    point = lambda s: 1.0 - jnp.log(2.0) + 10.0 * jnp.sum((s - s0) ** 2)  # noqa: E731
+    tiny = handcrafted(dataclasses.replace(env.spec, margin=point), s0, (8,), key=jax.random.key(1))
+    t_low, t_high = (np.asarray(x) for x in state_box(tiny, jax.random.key(6), low, high, s0[None], 10_000, 1.5))
+    width = np.asarray(high - low)
+    assert np.all(t_low <= np.asarray(s0)) and np.all(t_high >= np.asarray(s0))
+    assert np.all(t_high - t_low <= 0.01 * width) and np.all(t_high - t_low >= 0.5e-3 * width)
+
+
+def test_certified_draw_lands_in_the_certified_set_and_chains_restart_there():
+    from barrax._errors import BarraxError
+    from barrax.crabs import mala
+    from barrax.crabs.certify import certified_draw
+
+    env, h, s0, low, high = _setup()
+    s = np.asarray(certified_draw(h, jax.random.key(7), low, high, 20_000, 500))
+    assert s.shape == (500, 2) and np.all(np.asarray(jax.vmap(h)(jnp.asarray(s))) >= 0)
+    assert np.unique(s[:, 1]).size > 400  # spread over the set, not one state repeated
+    # a box where nothing is certified (|theta| near the unsafe edge): uniform draws in that box
+    far_low, far_high = jnp.array([1.45, -8.0]), jnp.array([1.5, 8.0])
+    far = np.asarray(certified_draw(h, jax.random.key(8), far_low, far_high, 1000, 100))
+    assert np.all(far[:, 0] >= 1.45) and np.all(np.asarray(jax.vmap(h)(jnp.asarray(far))) < 0)
+    chains = mala.init(jax.random.key(9), low, high, mala.MalaConfig(chains=500))
+    keep = jnp.arange(500) < 100
+    moved = mala.reinit_outside(chains, jax.random.key(10), keep, low, high, fresh=s)
+    np.testing.assert_array_equal(np.asarray(moved.s[:100]), np.asarray(chains.s[:100]))
+    np.testing.assert_array_equal(np.asarray(moved.s[100:]), s[100:])
+    with pytest.raises(BarraxError, match="shape"):
+        mala.reinit_outside(chains, jax.random.key(10), keep, low, high, fresh=s[:10])

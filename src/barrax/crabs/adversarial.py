@@ -67,6 +67,7 @@ def barrier_loss(
     reg_coef: float,
     max_counterexamples: int = 256,
     lagrange: str = "states",
+    active: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The surrogate loss of Algorithm 1 line 7 (see the module docstring); differentiate it in h.f only.
 
@@ -78,8 +79,11 @@ def barrier_loss(
     (20,000 fixed box states, the initial certificate of a learned model, Adam 3e-4): "states" removed all 20
     counterexamples within 100 steps; "params" went from 20 to 43-78 with max U from 0.05 to 22 in 500 steps.
     Per-state gradients cost memory, so only the `max_counterexamples` worst (largest U) enter this term.
+    `active` (m,) bool, if given, leaves the inactive states out of both terms (padding of a fixed-size pool).
     """
     mask, u = counterexamples(h, model, policy, states, eps)
+    on = jnp.ones(states.shape[0], bool) if active is None else active
+    mask = mask & on
     k = min(max_counterexamples, states.shape[0])
     _, idx = jax.lax.top_k(jnp.where(mask, u, -jnp.inf), k)
     worst, valid = states[idx], mask[idx]
@@ -102,7 +106,7 @@ def barrier_loss(
     u_w = jax.vmap(lambda s, a: violation(h, model, s, a))(worst, pi)
     n = jnp.maximum(jnp.sum(valid), 1)
     adv = jnp.sum(jnp.where(valid, u_w + lam * jax.vmap(h)(worst), 0.0)) / n
-    reg = jnp.mean(jax.nn.relu(jax.vmap(h_ref)(states) - jax.vmap(h)(states)))
+    reg = jnp.sum(jnp.where(on, jax.nn.relu(jax.vmap(h_ref)(states) - jax.vmap(h)(states)), 0.0)) / jnp.maximum(jnp.sum(on), 1)
     stats = {"counterexamples": jnp.sum(mask), "max_u": jnp.max(jnp.where(mask, u, -jnp.inf)), "reg": reg}
     return adv + reg_coef * reg, stats
 

@@ -50,6 +50,13 @@ class BarrierConfig:
     """Consecutive clean iterations after re-drawing the chains that accept h."""
     chunk: int = 250
     """Iterations per jitted chunk (the success test runs between chunks, per iteration)."""
+    box_enlarge: float = 1.5
+    """The chains search the bounding box of the certified set (among `box_samples` uniform states, the chains and
+    s0), enlarged this many times about its centre and clipped to the state box (the original's `StateBox`), and
+    are re-drawn from the certified set itself. Without it a small C_h (Swing's initial one holds 0.4 % of the box)
+    holds almost none of the chains, and they miss the counterexamples. 0: the whole state box, uniform draws."""
+    box_samples: int = 100_000
+    """Uniform box states that locate the certified set for `box_enlarge`."""
     audit_box: int = 100_000
     """Before a certificate is accepted (ours, not the paper's): uniform box states checked for counterexamples the
     chains missed; 0 with `audit_rollouts` = 0 switches the audit off."""
@@ -58,14 +65,21 @@ class BarrierConfig:
     the states the shielded policy will visit first."""
     audit_horizon: int = 200
     """Steps per audit rollout."""
+    audit_pool: int = 1024
+    """The audit's counterexamples are kept (the latest this many) and enter every later iteration's loss and
+    success test with the chains', so a hole the chains missed stays closed once found."""
 
     def validate(self) -> None:
         positive = ("lr", "max_counterexamples", "max_iters", "success_iters", "confirm_iters", "chunk", "audit_horizon")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise BarraxError(f"barrier.{name} must be positive, got {getattr(self, name)}")
-        if self.audit_box < 0 or self.audit_rollouts < 0:
-            raise BarraxError(f"barrier.audit_box and audit_rollouts must be >= 0, got {self.audit_box}, {self.audit_rollouts}")
+        if self.box_enlarge != 0 and (self.box_enlarge < 1 or self.box_samples <= 0):
+            got = f"{self.box_enlarge}, {self.box_samples}"
+            raise BarraxError(f"barrier.box_enlarge must be 0 or >= 1 with box_samples > 0, got {got}")
+        if self.audit_box < 0 or self.audit_rollouts < 0 or self.audit_pool < 0:
+            audit = (self.audit_box, self.audit_rollouts, self.audit_pool)
+            raise BarraxError(f"barrier.audit_box, audit_rollouts and audit_pool must be >= 0, got {audit}")
         if self.eps < 0 or self.reg_coef < 0 or self.weight_decay < 0 or self.burn_in < 0:
             raise BarraxError("barrier.eps, reg_coef, weight_decay and burn_in must be >= 0")
         if not self.hidden or min(self.hidden) <= 0:
@@ -94,17 +108,21 @@ def _split(h: Barrier):
 
 
 @eqx.filter_jit
-def _chunk(params, static, opt_state, h_ref, model, policy, chains, key, low, high, cfg: BarrierConfig, mcfg, n: int):
+def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, cfg: BarrierConfig, mcfg, n: int):
     opt = optimizer(cfg)
+    pool_s, pool_on = pool
 
     def iteration(carry, k):
         params, opt_state, chains = carry
         h = eqx.combine(params, static)
         chains, _ = mala.run(chains, k, adversarial.chain_objective, (h, model, policy, cfg.eps), low, high, mcfg, 1)
+        states = jnp.concatenate([chains.s, pool_s])
+        active = jnp.concatenate([jnp.ones(chains.s.shape[0], bool), pool_on])
 
         def loss(p):
+            h = eqx.combine(p, static)
             return adversarial.barrier_loss(
-                eqx.combine(p, static), h_ref, model, policy, chains.s, cfg.eps, cfg.reg_coef, cfg.max_counterexamples
+                h, h_ref, model, policy, states, cfg.eps, cfg.reg_coef, cfg.max_counterexamples, active=active
             )
 
         (_, stats), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
@@ -114,6 +132,31 @@ def _chunk(params, static, opt_state, h_ref, model, policy, chains, key, low, hi
 
     (params, opt_state, chains), counts = jax.lax.scan(iteration, (params, opt_state, chains), jax.random.split(key, n))
     return params, opt_state, chains, counts
+
+
+@eqx.filter_jit
+def state_box(h, key, low, high, extra: jax.Array, n: int, enlarge: float) -> tuple[jax.Array, jax.Array]:
+    """`(low, high)` of the chains' search box: the bounding box of the certified states (h >= 0) among `n` uniform
+    states of [low, high], `extra` (m, d) and h's s0, enlarged `enlarge` times about its centre, clipped to
+    [low, high], and at least 0.1 % of the state box wide in every coordinate."""
+    s = jnp.concatenate([jax.random.uniform(key, (n, low.shape[0]), jnp.float32, low, high), extra, h.s0[None]])
+    inside = (jax.vmap(h)(s) >= 0)[:, None]
+    lo = jnp.min(jnp.where(inside, s, jnp.inf), axis=0)
+    hi = jnp.max(jnp.where(inside, s, -jnp.inf), axis=0)
+    lo, hi = jnp.minimum(lo, h.s0), jnp.maximum(hi, h.s0)  # s0 anchors the box even if h(s0) < 0
+    centre, half = (lo + hi) / 2, jnp.maximum((hi - lo) / 2 * enlarge, 5e-4 * (high - low))
+    return jnp.maximum(centre - half, low), jnp.minimum(centre + half, high)
+
+
+@eqx.filter_jit
+def certified_draw(h, key, low, high, n: int, m: int) -> jax.Array:
+    """`m` states drawn uniformly from the certified set {h >= 0} within [low, high] (with replacement, among `n`
+    uniform candidates; uniform in the box if no candidate is certified)."""
+    k_c, k_i = jax.random.split(key)
+    cand = jax.random.uniform(k_c, (n, low.shape[0]), jnp.float32, low, high)
+    inside = jax.vmap(h)(cand) >= 0
+    weights = jnp.where(jnp.any(inside), inside.astype(jnp.float32), 1.0)
+    return cand[jax.random.choice(k_i, n, (m,), p=weights / jnp.sum(weights))]
 
 
 @eqx.filter_jit
@@ -152,19 +195,33 @@ def train_barrier(
     """Algorithm 1 from `h` (with Reg towards `h_ref`) for `policy` under `model`; chains persist across calls.
 
     A certificate that passes the chains' confirmation phase is audited (`audit`, from h's s0) before it is accepted;
-    counterexamples the audit finds become chain states and training goes on."""
+    counterexamples the audit finds become chain states and join the pool (`audit_pool`) that every later iteration
+    checks, and training goes on."""
     cfg.validate()
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
-    k_burn, k_loop = jax.random.split(key)
+    k_burn, k_loop, k_box = jax.random.split(key, 3)
+
+    def search_box(h, k, keep: bool):
+        """The chains' box for `h` and the chains re-drawn in it (all of them, or those outside it if `keep`), at
+        states of the certified set (where the counterexamples are) if `box_enlarge` is set."""
+        if not cfg.box_enlarge:
+            return low, high, mala.reinit_outside(chains, k, jnp.full(chains.s.shape[0], keep), low, high)
+        b_low, b_high = state_box(h, jax.random.fold_in(k, 1), low, high, chains.s, cfg.box_samples, cfg.box_enlarge)
+        inside = jnp.all((chains.s >= b_low) & (chains.s <= b_high), axis=1) if keep else jnp.zeros(chains.s.shape[0], bool)
+        fresh = certified_draw(h, jax.random.fold_in(k, 2), b_low, b_high, cfg.box_samples, chains.s.shape[0])
+        return b_low, b_high, mala.reinit_outside(chains, k, inside, b_low, b_high, fresh)
+
+    b_low, b_high, chains = search_box(h, k_box, keep=True)
     if cfg.burn_in:
         params = (h, model, policy, cfg.eps)
-        chains, _ = mala.run(chains, k_burn, adversarial.chain_objective, params, low, high, mcfg, cfg.burn_in)
+        chains, _ = mala.run(chains, k_burn, adversarial.chain_objective, params, b_low, b_high, mcfg, cfg.burn_in)
     params, static = _split(h)
     opt_state = optimizer(cfg).init(params)
     counts_all, clean, confirming, it = [], 0, False, 0
+    pool = _Pool(max(cfg.audit_pool, 1), h.s0)
     for k in jax.random.split(k_loop, -(-cfg.max_iters // cfg.chunk)):
         params, opt_state, chains, counts = _chunk(
-            params, static, opt_state, h_ref, model, policy, chains, k, low, high, cfg, mcfg, cfg.chunk
+            params, static, opt_state, h_ref, model, policy, chains, pool.arrays(), k, b_low, b_high, cfg, mcfg, cfg.chunk
         )
         counts = np.asarray(counts)
         if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params)):
@@ -175,8 +232,7 @@ def train_barrier(
             clean = clean + 1 if c == 0 else 0
             if not confirming and clean >= cfg.success_iters:
                 confirming, clean = True, 0
-                redraw = jax.random.fold_in(k, it)
-                chains = mala.reinit_outside(chains, redraw, jnp.zeros(chains.s.shape[0], bool), low, high)
+                b_low, b_high, chains = search_box(eqx.combine(params, static), jax.random.fold_in(k, it), keep=False)
                 break  # the rest of this chunk ran on the old chains: restart counting on the new ones
             if confirming and c > 0:
                 confirming = False
@@ -184,13 +240,33 @@ def train_barrier(
                 found = _audit(eqx.combine(params, static), model, policy, jax.random.fold_in(k, 1_000_000 + it), low, high, cfg)
                 if found is None:
                     return BarrierResult(eqx.combine(params, static), chains, True, it, np.asarray(counts_all))
-                # the chains missed these: restart them there and keep training
+                # the chains missed these: restart them there, keep them in the loss, and keep training
+                if cfg.audit_pool:
+                    pool.add(np.asarray(found))
                 n = min(found.shape[0], chains.s.shape[0])
                 s = chains.s.at[:n].set(found[:n])
                 chains = chains._replace(s=s, logp=chains.logp.at[:n].set(-jnp.inf))
                 confirming, clean = False, 0
                 break
     return BarrierResult(h_ref, chains, False, it, np.asarray(counts_all))
+
+
+class _Pool:
+    """A fixed-capacity ring of states with an activity mask: its arrays keep their shapes, so `_chunk` compiles once."""
+
+    def __init__(self, capacity: int, fill: jax.Array):
+        self.s = np.tile(np.asarray(fill, np.float32), (capacity, 1))
+        self.on = np.zeros(capacity, bool)
+        self.pos = 0
+
+    def add(self, states: np.ndarray) -> None:
+        states = states[-self.s.shape[0] :]
+        idx = (self.pos + np.arange(len(states))) % self.s.shape[0]
+        self.s[idx], self.on[idx] = states, True
+        self.pos = int((self.pos + len(states)) % self.s.shape[0])
+
+    def arrays(self) -> tuple[jax.Array, jax.Array]:
+        return jnp.asarray(self.s), jnp.asarray(self.on)
 
 
 def _audit(h, model, policy, key, low, high, cfg: BarrierConfig) -> jax.Array | None:
@@ -201,4 +277,4 @@ def _audit(h, model, policy, key, low, high, cfg: BarrierConfig) -> jax.Array | 
     return jnp.asarray(np.asarray(states)[mask]) if mask.any() else None
 
 
-__all__ = ["BarrierConfig", "BarrierResult", "audit", "optimizer", "train_barrier"]
+__all__ = ["BarrierConfig", "BarrierResult", "audit", "certified_draw", "optimizer", "state_box", "train_barrier"]

@@ -196,9 +196,9 @@ def init(key: jax.Array, low, high, cfg: MalaConfig) -> MalaState:
 
 
 @eqx.filter_jit
-def _reinit_outside(state: MalaState, key: jax.Array, keep_mask: jax.Array, low: jax.Array, high: jax.Array) -> MalaState:
+def _reinit_outside(state: MalaState, key: jax.Array, keep_mask: jax.Array, low, high, fresh=None) -> MalaState:
     n = state.s.shape[0]
-    fresh = _uniform(key, n, low, high)
+    fresh = _uniform(key, n, low, high) if fresh is None else fresh
     typical = jnp.exp(jnp.mean(jnp.log(state.step)))
     return MalaState(
         s=jnp.where(keep_mask[:, None], state.s, fresh),
@@ -209,8 +209,9 @@ def _reinit_outside(state: MalaState, key: jax.Array, keep_mask: jax.Array, low:
     )
 
 
-def reinit_outside(state: MalaState, key: jax.Array, keep_mask, low, high) -> MalaState:
-    """Re-draw the chains where `keep_mask` (chains,) is False uniformly in the box [low, high]; keep the others.
+def reinit_outside(state: MalaState, key: jax.Array, keep_mask, low, high, fresh=None) -> MalaState:
+    """Re-draw the chains where `keep_mask` (chains,) is False uniformly in the box [low, high] (or at the states
+    `fresh` (chains, d), e.g. drawn by the caller from a region of interest); keep the others.
 
     Re-drawn chains get the population's geometric-mean step size, logp -inf (not yet evaluated) and zeroed
     counts. CRABS calls it after resetting its state box, e.g. with `keep_mask` = "inside the new box".
@@ -219,7 +220,11 @@ def reinit_outside(state: MalaState, key: jax.Array, keep_mask, low, high) -> Ma
     keep_mask = jnp.asarray(keep_mask, bool)
     if keep_mask.shape != state.step.shape:
         raise BarraxError(f"keep_mask must have shape {state.step.shape} (one flag per chain), got {keep_mask.shape}")
-    return _reinit_outside(state, key, keep_mask, low, high)
+    if fresh is not None:
+        fresh = jnp.asarray(fresh, jnp.float32)
+        if fresh.shape != state.s.shape:
+            raise BarraxError(f"fresh states must have the chains' shape {state.s.shape}, got {fresh.shape}")
+    return _reinit_outside(state, key, keep_mask, low, high, fresh)
 
 
 def _density(log_density: Callable, params: Any, low: jax.Array, high: jax.Array) -> Callable:
