@@ -10,7 +10,7 @@ import pytest
 
 import barrax
 from barrax import BarraxError
-from barrax.runs import RunWriter, read_metrics
+from barrax.runs import InPlaceWriter, RunWriter, read_metrics
 
 pytestmark = pytest.mark.xdist_group("tiny_svf_run")
 
@@ -88,3 +88,17 @@ def test_writer_is_all_or_nothing(tmp_path):
         w.text("report.md", "second")
         w.commit()
     assert (out / "report.md").read_text() == "second" and sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_in_place_writer_adds_to_a_directory_and_keeps_it_on_a_crash(tmp_path):
+    out = tmp_path / "exp"
+    with InPlaceWriter(out) as w:
+        w.text("runs/a/report.md", "a")
+        assert w.commit() == out
+    with pytest.raises(RuntimeError):
+        with InPlaceWriter(out) as w:  # an existing directory is written into, not refused
+            w.json("results.json", {"n": 2})
+            raise RuntimeError("crash while writing")
+    assert (out / "runs" / "a" / "report.md").read_text() == "a"
+    assert json.loads((out / "results.json").read_text()) == {"n": 2}
+    assert sorted(p.name for p in out.iterdir()) == ["results.json", "runs"]  # no temporary files left

@@ -90,34 +90,21 @@ class RunWriter:
             self.abort()
 
 
-class InPlaceWriter:
+class InPlaceWriter(RunWriter):
     """`RunWriter`'s interface for a directory that grows: every file goes straight into `out` (created if needed),
     each written atomically, and nothing is removed on an error (for experiments that resume, whose finished runs
     must survive an interruption)."""
 
     def __init__(self, out: Path | str):
-        self.out = Path(out)
+        self.out = self.tmp = Path(out)  # the files' directory is `out` itself
         self.out.mkdir(parents=True, exist_ok=True)
-
-    def path(self, name: str) -> Path:
-        p = self.out / name
-        p.parent.mkdir(parents=True, exist_ok=True)
-        return p
-
-    def json(self, name: str, obj: Any) -> None:
-        write_atomic(self.path(name), json.dumps(obj, indent=2, sort_keys=True) + "\n")
-
-    def text(self, name: str, text: str) -> None:
-        write_atomic(self.path(name), text)
+        self.overwrite = False
 
     def commit(self) -> Path:
         return self.out
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *_):
-        pass
+    def abort(self) -> None:
+        """Nothing is removed: what was written is kept."""
 
 
 def read_record(run_dir: Path | str) -> dict:
