@@ -178,7 +178,7 @@ def run(
         kernels = kernel_scores(w, results, preset)
         record = {"preset": preset, "seeds": seeds, "epochs": epochs, "wall_time": wall, "results": results, "kernels": kernels}
         w.json("results.json", record)
-        w.text("report.md", report(preset, seeds, epochs, results, wall, fig3, kernels))
+        w.text("report.md", report(preset, epochs, results, wall, fig3, kernels))
         return w.commit()
 
 
@@ -284,7 +284,7 @@ def table_rows(results: dict) -> list[list[str]]:
     return rows
 
 
-def report(preset: str, seeds: int, epochs: int | None, results: dict, wall: float, fig3: Sequence[str], kernels: dict) -> str:
+def report(preset: str, epochs: int | None, results: dict, wall: float, fig3: Sequence[str], kernels: dict) -> str:
     figs = "\n\n".join(f"![{n}](figures/{n})" for n in fig3)
     sections = "\n".join(_kernel_scores.section(k) for k in kernels.values())
     budget = f"`{preset}` preset" + (f", {epochs} epochs" if epochs else "")
