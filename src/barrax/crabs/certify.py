@@ -55,8 +55,8 @@ class BarrierConfig:
     `box_samples` uniform states, the chains and s0), enlarged this many times about its centre and clipped to the
     state box, and are re-drawn from the certified set itself. 0 (default): the whole state box, uniform re-draws.
     Measured at the quick preset: on Swing's pretraining it finds 17x more counterexamples (a small C_h, 0.4 % of the
-    box, holds almost none of the whole-box chains), but on cartpole-move no certificate was then accepted in 10
-    epochs, so it is not the default."""
+    box, holds almost none of the whole-box chains), but accepts Swing's certificate no more than the default does;
+    on cartpole-move neither setting accepted one in 10 epochs. Off until a run shows it helps acceptance."""
     box_samples: int = 100_000
     """Uniform box states that locate the certified set for `box_enlarge`."""
     audit_box: int = 100_000
