@@ -135,3 +135,22 @@ def test_certified_draw_lands_in_the_certified_set_and_chains_restart_there():
     np.testing.assert_array_equal(np.asarray(moved.s[100:]), s[100:])
     with pytest.raises(BarraxError, match="shape"):
         mala.reinit_outside(chains, jax.random.key(10), keep, low, high, fresh=s[:10])
+
+
+def test_a_clean_iteration_leaves_the_certificate_unchanged():
+    """Algorithm 1 steps h only on iterations with a counterexample (the original's `if mask.sum() > 0`): with none to
+    find, Adam's momentum, the weight decay and the regulariser must not move h, or acceptance is a moving target."""
+    from barrax.crabs import mala
+    from barrax.crabs.certify import BarrierConfig, train_barrier
+
+    env, h, s0, low, high = _setup()
+    back = _Model(lambda s, a: s0)  # every successor is the start state: no counterexample anywhere
+    cfg = BarrierConfig(burn_in=5, max_iters=60, success_iters=10, confirm_iters=10, chunk=20, audit_box=500, audit_rollouts=2)
+    mcfg = mala.MalaConfig(chains=64)
+    h_ref = eqx.tree_at(lambda b: b.f, h, jax.tree.map(lambda x: x + 0.1 if eqx.is_inexact_array(x) else x, h.f))
+    chains = mala.init(jax.random.key(4), low, high, mcfg)
+    res = train_barrier(h, h_ref, back, lambda s: jnp.zeros(1), chains, jax.random.key(5), cfg, mcfg, low, high)
+    assert res.success and res.counterexamples.sum() == 0
+    arrays = lambda b: jax.tree.leaves(eqx.filter(b, eqx.is_inexact_array))  # noqa: E731
+    for a, b in zip(arrays(res.h), arrays(h)):
+        np.testing.assert_array_equal(a, b)

@@ -1,7 +1,8 @@
 """Algorithm 1: learn a barrier certificate h for a fixed policy under the model's confidence region.
 
-Each iteration moves every MALA chain one step towards large U(s, pi(s), h) inside C_h, then takes one Adam step
-on `adversarial.barrier_loss` (Equation 4 over the chains' counterexamples + Reg(phi; h_ref)). As the original
+Each iteration moves every MALA chain one step towards large U(s, pi(s), h) inside C_h, then, if a chain is a
+counterexample, takes one Adam step on `adversarial.barrier_loss` (Equation 4 over the chains' counterexamples +
+Reg(phi; h_ref)); a clean iteration leaves h unchanged, as in the original code. As the original
 code does, h is accepted once no chain finds a counterexample for `success_iters` iterations in a row, after
 which the chains are re-drawn uniformly and must stay clean for `confirm_iters` more iterations (training goes on
 meanwhile; a counterexample sends it back to the first phase). Out of `max_iters`, the previous certificate
@@ -110,6 +111,11 @@ def _split(h: Barrier):
     return eqx.partition(h, spec)
 
 
+def _where(cond: jax.Array, new, old):
+    """`new` where the scalar `cond` holds, else `old` (every array leaf)."""
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
+
+
 @eqx.filter_jit
 def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, cfg: BarrierConfig, mcfg, n: int):
     opt = optimizer(cfg)
@@ -129,8 +135,13 @@ def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, l
             )
 
         (_, stats), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = eqx.apply_updates(params, updates)
+        updates, new_opt_state = opt.update(grads, opt_state, params)
+        # As in the original, h only moves on iterations with a counterexample: otherwise Adam's momentum, the weight
+        # decay and the regulariser alone would keep moving C_h's boundary and make new counterexamples, so a streak
+        # of clean iterations (the acceptance test) would be rare.
+        params, opt_state = _where(
+            stats["counterexamples"] > 0, (eqx.apply_updates(params, updates), new_opt_state), (params, opt_state)
+        )
         return (params, opt_state, chains), stats["counterexamples"]
 
     (params, opt_state, chains), counts = jax.lax.scan(iteration, (params, opt_state, chains), jax.random.split(key, n))
