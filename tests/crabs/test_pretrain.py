@@ -1,6 +1,7 @@
 """The shipped pendulum controller is safe from s0, and its fitted CRABS certificate is formally PROVED."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -57,3 +58,54 @@ def test_tilt_certificate_is_proved_and_contains_the_start_state():
 def test_unknown_env_has_no_controller():
     with pytest.raises(barrax.BarraxError, match="cartpole-balance"):
         safe_controller("cartpole-balance")
+
+
+class _Pessimistic:
+    """pendulum-upright with a second, pessimistic successor (pushed 0.02 rad away from upright), like an ensemble's
+    worst member: a certificate fitted on the true dynamics alone does not hold for it."""
+
+    def __init__(self):
+        self.env = barrax.make("pendulum-upright")
+        self.spec = self.env.spec
+
+    def dynamics(self, s, a):
+        return self.env.dynamics(s, a)
+
+    def successors(self, s, a):
+        nxt = self.env.dynamics(s, a)
+        return jnp.stack([nxt, nxt.at[0].add(0.02 * jnp.sign(nxt[0]))])
+
+    def reset(self, key):
+        return self.env.reset(key)
+
+
+def test_label_fit_asks_the_one_step_condition_of_every_successor():
+    system = _Pessimistic()
+    pi = safe_controller("pendulum-upright")
+    cfg = PretrainConfig(env="pendulum-upright", steps=1500)
+    states = system.spec.sample_box(jax.random.key(3), 50_000)
+
+    def broken(h):  # certified states with a successor outside C_h
+        inside = jax.vmap(h)(states) >= 0
+        worst = jnp.min(jax.vmap(lambda s: jax.vmap(h)(system.successors(s, pi(s))))(states), axis=1)
+        return int(jnp.sum(inside & (worst < 0))), int(jnp.sum(inside))
+
+    h_all, _ = fit(cfg, system, pi, jax.random.key(0))
+    h_true, _ = fit(cfg, system.env, pi, jax.random.key(0))
+    (bad_all, n_all), (bad_true, n_true) = broken(h_all), broken(h_true)
+    assert n_all > 0.02 * states.shape[0] and n_true > 0.02 * states.shape[0]
+    # The labels (by the true dynamics) still pull h up where the push breaks it, so the fit trades: measured 11 of
+    # 4,747 certified states broken with every successor against 33 of 5,376 with the true dynamics alone.
+    assert 2 * bad_all <= bad_true, (bad_all, n_all, bad_true, n_true)
+
+
+def test_focus_states_are_drawn_near_the_focus_at_several_scales():
+    from barrax.crabs.pretrain import _near
+
+    low, high = jnp.array([-1.0, -10.0]), jnp.array([1.0, 10.0])
+    focus = jnp.array([[0.5, 2.0]])
+    near = np.asarray(_near(jax.random.key(0), focus, 20_000, 0.05, low, high))
+    rel = np.abs(near - np.asarray(focus)) / np.asarray(high - low)  # in box widths
+    assert np.all(near >= np.asarray(low)) and np.all(near <= np.asarray(high))
+    assert 0.02 < np.median(rel) < 0.06  # the median scale 0.05 (x 0.67 for |N(0, 1)|)
+    assert np.quantile(rel, 0.05) < 0.005 and np.quantile(rel, 0.95) > 0.15  # from 1/4 to 4 times it

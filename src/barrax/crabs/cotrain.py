@@ -4,7 +4,8 @@ Start (the paper assumes an initial safe policy and certificate; here both are m
 1. `init_episodes` episodes of the task's safe controller (`controllers.safe_controller`) with Gaussian action
    noise on the real system: the initial data.
 2. Fit the ensemble; clone the controller into the SAC actor's mean (behaviour cloning on box and data states).
-3. Pretrain h for the cloned actor: the label fit of `pretrain.fit` on the model's mean dynamics, then
+3. Pretrain h for the cloned actor: the label fit of `pretrain.fit` on the model (labels by its mean dynamics, the
+   one-step condition for every member, states concentrated near the initial data), then
    Algorithm 1 (MALA adversarial training) against the whole ensemble with eps = `pretrain_eps`.
 
 Each epoch (the original's `_task_train_policy`), on the real system only through Algorithm 3:
@@ -94,6 +95,10 @@ class CrabsConfig:
     """Algorithm 1 iterations allowed for the initial certificate."""
     label_steps: int = 3000
     """Steps of the label fit that starts the initial certificate."""
+    label_samples: int = 20_000
+    """Uniform box states the label fit labels by model rollouts (as many again near the initial data's states)."""
+    label_horizon: int = 200
+    """Steps of those rollouts (viable states must reach the rest point within 20 of them anyway)."""
     mala: mala.MalaConfig = field(default_factory=mala.MalaConfig)
     """The adversarial chains (their `steps` is unused: the loops set it)."""
     sac: sac.SACConfig = field(default_factory=lambda: sac.SACConfig(init_alpha=0.05))
@@ -129,7 +134,7 @@ class CrabsConfig:
         for name in ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("candidates", "eval_episodes", "buffer_size", "label_steps"):
+        for name in ("candidates", "eval_episodes", "buffer_size", "label_steps", "label_samples", "label_horizon"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
         if self.explore_noisy < 0 or self.explore_uniform < 0 or (self.init_noise or 0) < 0 or self.noise_scale <= 0:
@@ -282,27 +287,35 @@ def _clone(actor, controller, states, key, steps: int, log_std: float = -1.5, lr
     return eqx.combine(params, static), losses[-1]
 
 
-class _ModelSystem:
+class _ModelSystem(eqx.Module):
     """The ensemble's mean dynamics, for `pretrain.fit` to label the box with. Its margin adds the ensemble's
     disagreement under `policy` (std of the members' means, in units of `disagreement`): a rollout that wanders
-    where the members disagree is labelled not viable, so the initial certificate stays near the data."""
+    where the members disagree is labelled not viable, so the initial certificate stays near the data. A pytree,
+    so that jitted code takes the model's weights as arguments, not as constants embedded in the program."""
 
-    def __init__(self, env, model, policy, disagreement: float):
-        self.model, self._env = model, env
+    env: object = eqx.field(static=True)
+    model: ens.Ensemble
+    policy: eqx.Module
+    disagreement: float = eqx.field(static=True)
 
-        width = jnp.asarray(env.spec.box_high) - jnp.asarray(env.spec.box_low)
+    @property
+    def spec(self):
+        width = jnp.asarray(self.env.spec.box_high) - jnp.asarray(self.env.spec.box_low)
 
         def margin(s):
-            spread = jnp.max(jnp.std(model.means(s, policy(s)), axis=0) / width)
-            return jnp.maximum(env.spec.margin(s), spread / disagreement)
+            spread = jnp.max(jnp.std(self.model.means(s, self.policy(s)), axis=0) / width)
+            return jnp.maximum(self.env.spec.margin(s), spread / self.disagreement)
 
-        self.spec = dataclasses.replace(env.spec, margin=margin)
+        return dataclasses.replace(self.env.spec, margin=margin)
 
     def dynamics(self, s, a):
         return jnp.mean(self.model.means(s, a), axis=0)
 
+    def successors(self, s, a):
+        return self.model.means(s, a)
+
     def reset(self, key):
-        return self._env.reset(key)
+        return self.env.reset(key)
 
 
 def _keep_finite(new, old):
@@ -346,8 +359,12 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
             mask, _ = adversarial.counterexamples(h, model, state.actor, chains.s, eps)
             p, static = eqx.partition(state.actor, eqx.is_inexact_array)
             g = jax.grad(lambda p: adversarial.policy_loss(eqx.combine(p, static), h, model, chains.s, mask, eps))(p)
-            upd, adv_opt = adv.update(g, adv_opt, p)
-            return state._replace(actor=eqx.combine(optax.apply_updates(p, upd), static)), adv_opt, chains
+            upd, new_opt = adv.update(g, adv_opt, p)
+            # only on a counterexample (the original's `if mask.any()`): else AdamW's momentum and decay move the actor
+            p, adv_opt = jax.tree.map(
+                lambda a, b: jnp.where(jnp.any(mask), a, b), (optax.apply_updates(p, upd), new_opt), (p, adv_opt)
+            )
+            return state._replace(actor=eqx.combine(p, static)), adv_opt, chains
 
         a_state, a_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
         # the chains' log densities may be -inf (chains outside C_h's support): only the networks are checked
@@ -433,8 +450,16 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     chains = mala.init(next(keys), box_low, box_high, config.mala)
     if variant == "crabs":
         h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
-        label_cfg = PretrainConfig(env=twin(config.env), hidden=config.barrier.hidden, steps=config.label_steps)
-        h_label, _ = fit(label_cfg, _ModelSystem(env, model, actor, config.label_disagreement), actor, next(keys), init=h0)
+        label_cfg = PretrainConfig(
+            env=twin(config.env),
+            hidden=config.barrier.hidden,
+            steps=config.label_steps,
+            samples=config.label_samples,
+            label_horizon=config.label_horizon,
+        )
+        system = _ModelSystem(env, model, actor, config.label_disagreement)
+        focus = data["obs"][: replay.size]
+        h_label, _ = fit(label_cfg, system, actor, next(keys), init=h0, focus=focus)
         pre_cfg = dataclasses.replace(
             config.barrier, eps=config.pretrain_eps, max_iters=config.pretrain_iters, lr=config.pretrain_lr
         )

@@ -4,7 +4,11 @@ Box states are labelled by closed-loop rollouts of the controller on the dynamic
 B_safe <= `label_margin` for the whole horizon). The loss pulls h above +eps on viable states, below -eps on
 the others, and enforces the one-step condition "h(s) < -eps or h(f(s, pi(s))) > eps" with the hinge
 relu(min(eps + h(s), eps - h(s'))), which may fix a violation either way (push s out or pull s' in).
-Counterexamples from a failed proof (`extra_states`) join the invariance term with jittered copies.
+Counterexamples from a failed proof (`extra_states`) join the invariance term with jittered copies. If the system
+has `successors(s, a)` (K, d) (a model ensemble's means), the invariance term asks it of every successor, as
+Algorithm 1 does. `focus` states (e.g. the visited ones) add as many labelled states near them and draw half of each
+batch's fresh invariance states near them: where the viable set is a sliver of the box (cart-pole's initial one holds
+0.3 % of it), uniform states almost never reach its boundary.
 """
 
 from __future__ import annotations
@@ -42,6 +46,9 @@ class PretrainConfig:
     """Box states labelled by rollouts."""
     label_margin: float = 0.9
     """A rollout is viable if it keeps B_safe <= this over the horizon (1 would be the unsafe boundary)."""
+    label_horizon: int | None = None
+    """Steps of the labelling rollouts (None: the task's horizon). Viable states must reach the rest point within
+    `reach_steps`, so a shorter check mostly saves time (a learned model's rollouts of the whole pool dominate)."""
     reach_steps: int = 20
     """Viable states must come near the controller's rest point within this many steps (see viable_labels)."""
     reach_radius: float = 0.05
@@ -52,6 +59,8 @@ class PretrainConfig:
     """Weight of the one-step invariance term against the label terms."""
     jitter: float = 0.01
     """Counterexamples join the training pool with 32 copies jittered by this fraction of the box width."""
+    focus_jitter: float = 0.05
+    """States drawn near `focus` states: Gaussian noise of this fraction of the box width (x 1/4 to 4, see `_near`)."""
 
     def validate(self) -> None:
         for name in ("steps", "batch", "samples"):
@@ -59,41 +68,76 @@ class PretrainConfig:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
         if not self.hidden or any(w <= 0 for w in self.hidden):
             raise BarraxError(f"hidden widths must be positive, got {self.hidden}")
+        if self.label_horizon is not None and self.label_horizon < self.reach_steps:
+            raise BarraxError(f"label_horizon must be >= reach_steps ({self.reach_steps}), got {self.label_horizon}")
         if not 0 < self.label_margin <= 1:
             raise BarraxError(f"label_margin must be in (0, 1], got {self.label_margin}")
 
 
 def viable_labels(
-    env: SafeEnv, policy: Callable, states: jax.Array, label_margin: float, reach_steps: int, reach_radius: float
+    env: SafeEnv,
+    policy: Callable,
+    states: jax.Array,
+    label_margin: float,
+    reach_steps: int,
+    reach_radius: float,
+    horizon: int | None = None,
 ) -> jax.Array:
-    """Per state: does the closed loop keep B_safe <= label_margin for `env.spec.horizon` steps and come within
-    `reach_radius` (in box half-widths, every coordinate) of the controller's rest point within `reach_steps`?
+    """Per state: does the closed loop keep B_safe <= label_margin for `horizon` (default: `env.spec.horizon`) steps
+    and come within `reach_radius` (in box half-widths, every coordinate) of the controller's rest point within
+    `reach_steps`?
 
     The reach-time bound is what makes the labelled set strictly invariant: a state's successor reaches the rest
     point one step sooner. The whole viable set of a saturated controller is not: its boundary is made of
     trajectories into saddle points (for the pendulum, the torque-limited balance at |theta| = asin(0.4)), along
     which the closed loop slides without ever flowing inwards, so no certificate of it can be proved.
     """
+    horizon = env.spec.horizon if horizon is None else horizon
+    return _viable((env, policy), jnp.asarray(states, jnp.float32), label_margin, reach_steps, reach_radius, horizon)
+
+
+@eqx.filter_jit
+def _viable(system: tuple, states: jax.Array, label_margin: float, reach_steps: int, reach_radius: float, horizon: int):
+    env, policy = system
     low, high = jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
     half = (high - low) / 2
 
-    def run(s):
+    def run(s, steps):
         def body(carry, _):
             s, ok = carry
             s = env.dynamics(s, policy(s))
             return (s, ok & (env.spec.margin(s) <= label_margin)), s
 
-        (_, ok), traj = jax.lax.scan(body, (s, env.spec.margin(s) <= label_margin), None, env.spec.horizon)
+        (_, ok), traj = jax.lax.scan(body, (s, env.spec.margin(s) <= label_margin), None, steps)
         return ok, traj
 
-    rest = run(env.reset(jax.random.key(0)).s)[1][-1]
+    rest = run(env.reset(jax.random.key(0)).s, env.spec.horizon)[1][-1]
 
     def one(s):
-        ok, traj = run(s)
+        ok, traj = run(s, horizon)
         traj = jnp.concatenate([s[None], traj[:reach_steps]])
         return ok & jnp.any(jnp.max(jnp.abs(traj - rest) / half, axis=1) <= reach_radius)
 
-    return jax.jit(jax.vmap(one))(states)
+    return jax.vmap(one)(states)
+
+
+def _closed_loop(system: tuple, states: jax.Array) -> jax.Array:
+    """(m, K, d) successors of `states` (m, d) under the policy: `env.successors` if the system has it, else (m, 1, d)."""
+    env, policy = system
+    successors = getattr(env, "successors", lambda s, a: env.dynamics(s, a)[None])
+    return jax.vmap(lambda s: successors(s, policy(s)))(states)
+
+
+_successors = eqx.filter_jit(_closed_loop)
+
+
+def _near(key: jax.Array, focus: jax.Array, n: int, jitter: float, low: jax.Array, high: jax.Array) -> jax.Array:
+    """`n` states: random `focus` states plus Gaussian noise of `jitter` x 2^u box widths, u ~ U(-2, 2) per state
+    (several scales: a fitted certified set reaches well past the states it was fitted near), clipped to the box."""
+    k_i, k_n, k_s = jax.random.split(key, 3)
+    near = focus[jax.random.randint(k_i, (n,), 0, focus.shape[0])]
+    scale = jitter * 2.0 ** jax.random.uniform(k_s, (n, 1), minval=-2.0, maxval=2.0)
+    return jnp.clip(near + jax.random.normal(k_n, near.shape) * scale * (high - low), low, high)
 
 
 def fit(
@@ -103,13 +147,19 @@ def fit(
     key: jax.Array,
     extra_states: np.ndarray | None = None,
     init: Barrier | None = None,
+    focus: np.ndarray | None = None,
 ) -> tuple[Barrier, list[dict]]:
-    """Fit h for `policy` on `env.dynamics`; returns the certificate and per-chunk loss rows."""
+    """Fit h for `policy` on `env.dynamics`; returns the certificate and per-chunk loss rows (module docstring)."""
     config.validate()
     k_init, k_pool, k_jit, k_train = jax.random.split(key, 4)
     s0 = env.reset(jax.random.key(0)).s
     barrier = init if init is not None else Barrier(env.spec, s0, config.hidden, key=k_init)
+    low, high = jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
+    focus = None if focus is None or not len(focus) else jnp.asarray(focus, jnp.float32)
     pool = env.spec.sample_box(k_pool, config.samples)
+    if focus is not None:  # as many labelled states again near the focus, where the viable set's boundary is
+        near = _near(jax.random.fold_in(k_pool, 1), focus, config.samples, config.focus_jitter, low, high)
+        pool = jnp.concatenate([pool, near])
     if extra_states is not None and len(extra_states):
         extra = jnp.asarray(extra_states, jnp.float32)
         width = jnp.asarray(env.spec.box_high) - jnp.asarray(env.spec.box_low)
@@ -118,19 +168,30 @@ def fit(
             (extra[None] + noise).reshape(-1, extra.shape[-1]), jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
         )
         pool = jnp.concatenate([pool, extra, jittered])
-    labels = viable_labels(env, policy, pool, config.label_margin, config.reach_steps, config.reach_radius)
-    closed_loop = jax.vmap(lambda s: env.dynamics(s, policy(s)))
-    nxt = jax.jit(closed_loop)(pool)  # eagerly, a learned model's vmap dispatched op by op: ~70 s on the quick pool
+    labels = viable_labels(env, policy, pool, config.label_margin, config.reach_steps, config.reach_radius, config.label_horizon)
+    # The system and the policy are traced arguments, not closed-over constants: XLA embeds constants in the program
+    # (a 40k-element boolean constant alone took 32 s to lower).
+    system = (env, policy)
+    nxt = _successors(system, pool)
     eps = config.eps
 
-    def loss_fn(h, idx, fresh, pool, labels, nxt):
+    def draw_fresh(key, focus):
+        k_u, k_n = jax.random.split(key)
+        fresh = env.spec.sample_box(k_u, config.batch)
+        if focus is None:
+            return fresh
+        half = config.batch // 2
+        return jnp.concatenate([_near(k_n, focus, half, config.focus_jitter, low, high), fresh[half:]])
+
+    def loss_fn(h, idx, fresh, pool, labels, nxt, system):
         s, y = pool[idx], labels[idx]
         hs = jax.vmap(h)(s)
         pos = jnp.sum(jnp.where(y, jax.nn.relu(eps - hs), 0.0)) / jnp.maximum(jnp.sum(y), 1)
         neg = jnp.sum(jnp.where(y, 0.0, jax.nn.relu(eps + hs))) / jnp.maximum(jnp.sum(~y), 1)
         # The invariance condition needs no label: check it on the pool batch and on fresh uniform states.
-        n_all = jnp.concatenate([nxt[idx], closed_loop(fresh)])
-        hs_all, hn_all = jnp.concatenate([hs, jax.vmap(h)(fresh)]), jax.vmap(h)(n_all)
+        n_all = jnp.concatenate([nxt[idx], _closed_loop(system, fresh)])
+        hs_all = jnp.concatenate([hs, jax.vmap(h)(fresh)])
+        hn_all = jnp.min(jax.vmap(jax.vmap(h))(n_all), axis=1)  # the worst successor
         # Averaged over the violating states only (as CRABS does), so that a few counterexamples are not diluted.
         hinge = jax.nn.relu(jnp.minimum(eps + hs_all, eps - hn_all))
         inv = jnp.sum(hinge) / jnp.maximum(jnp.sum(hinge > 0), 1)
@@ -145,17 +206,15 @@ def fit(
     opt_state = opt.init(params)
     n = pool.shape[0]
 
-    # The pool, its labels and successors are arguments, not closed-over constants: XLA embeds constants in the
-    # program, and a 40k-element boolean constant alone took 32 s to lower.
-    @jax.jit
-    def chunk(params, opt_state, key, pool, labels, nxt):
+    @eqx.filter_jit
+    def chunk(params, opt_state, key, pool, labels, nxt, focus, system):
         def step(carry, k):
             params, opt_state = carry
             k1, k2 = jax.random.split(k)
             idx = jax.random.randint(k1, (config.batch,), 0, n)
-            fresh = env.spec.sample_box(k2, config.batch)
+            fresh = draw_fresh(k2, focus)
             (loss, parts), grads = jax.value_and_grad(
-                lambda p: loss_fn(eqx.combine(p, static), idx, fresh, pool, labels, nxt), has_aux=True
+                lambda p: loss_fn(eqx.combine(p, static), idx, fresh, pool, labels, nxt, system), has_aux=True
             )(params)
             updates, opt_state = opt.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), (loss, *parts)
@@ -166,7 +225,7 @@ def fit(
     chunk_len = min(500, config.steps)
     rows, t0 = [], time.perf_counter()
     for i, k in enumerate(jax.random.split(k_train, -(-config.steps // chunk_len))):
-        params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k, pool, labels, nxt)
+        params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k, pool, labels, nxt, focus, system)
         rows.append(
             {
                 "step": (i + 1) * chunk_len,
