@@ -127,6 +127,8 @@ def crabs_tiny(tmp_path_factory):
             epochs=epochs or 2,
             init_episodes=8,
             pretrain_iters=800,
+            label_steps=500,
+            label_samples=5000,
             barrier=dataclasses.replace(cfg.barrier, max_iters=300, burn_in=100),
             sac_updates=200,
             q_warmup=200,
