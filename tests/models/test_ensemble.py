@@ -196,3 +196,20 @@ def test_presets_are_valid():
     for cfg in PRESETS.values():
         cfg.validate()
     assert PRESETS["paper"] == EnsembleConfig()
+
+
+def test_beta_nll_scales_the_gradients_by_the_detached_std():
+    z = jnp.array([[0.3, -2.0], [1.5, 0.1]])
+    logstd = jnp.array([[-1.0, 0.5], [0.2, -3.0]])
+    for beta in (0.0, 0.5, 1.0):
+        nll, _ = ensemble_module._gaussian_nll(z, logstd, beta)
+        objective = lambda z, ls, b=beta: ensemble_module._gaussian_nll(z, ls, b)[1]  # noqa: E731
+        g_z, g_l = jax.grad(objective, argnums=(0, 1))(z, logstd)
+        w = jnp.exp(2 * beta * logstd) / z.shape[0]
+        # the mean's gradient: z / std^2 weighted by std^(2 beta); the log-std's: the NLL's, weighted (no d weight)
+        np.testing.assert_allclose(g_z, w * z * jnp.exp(-2 * logstd), rtol=1e-5)
+        np.testing.assert_allclose(g_l, w * (1 - z**2 * jnp.exp(-2 * logstd)), rtol=1e-5)
+        plain = jnp.mean(jnp.sum(0.5 * (z / jnp.exp(logstd)) ** 2 + logstd + 0.5 * np.log(2 * np.pi), axis=-1))
+        np.testing.assert_allclose(nll, plain, rtol=1e-6)  # the reported NLL does not depend on beta
+    with pytest.raises(BarraxError, match="nll_beta"):
+        EnsembleConfig(nll_beta=1.5).validate()

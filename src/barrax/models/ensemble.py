@@ -59,6 +59,12 @@ class EnsembleConfig:
     """Transitions per member per step, drawn with replacement (each member its own; the original shares one)."""
     steps: int = 1000
     """Gradient steps per `fit` call (the original's iterations per epoch)."""
+    nll_beta: float = 0.0
+    """beta-NLL (Seitzer et al., 2022): each dimension's NLL term is weighted by stop_gradient(std^(2 beta)), so the
+    mean's gradient scales as 1/std^(2 - 2 beta). 0 is the plain NLL (the original). With it a member can settle on a
+    large std for a dimension it fits badly, which then slows its mean's learning by 1/std^2: on cartpole-move's
+    initial data one of five members kept 20-30 % errors in theta's step (std 2.3e-3 against the others' 4e-5-1.2e-4),
+    and every certificate check takes the worst member."""
 
     def validate(self) -> None:
         checks = {
@@ -72,6 +78,7 @@ class EnsembleConfig:
             "max_grad_norm": self.max_grad_norm > 0,
             "batch_size": self.batch_size >= 1,
             "steps": self.steps >= 1,
+            "nll_beta": 0 <= self.nll_beta <= 1,
         }
         for name, ok in checks.items():
             if not ok:
@@ -262,14 +269,22 @@ def _loss(params, static, norm, s, a, s_next, cfg):
     mean, logstd = jax.vmap(member, in_axes=(0, 0, None))(s, a, norm)
     # NLL of the target standardised by out_std: the state-unit NLL minus the constant sum(log out_std)
     z = (s_next - mean) / norm.out_std
-    nll = jnp.mean(jnp.sum(0.5 * (z * jnp.exp(-logstd)) ** 2 + logstd + 0.5 * math.log(2 * math.pi), axis=-1))
-    loss = nll + cfg.logstd_bound_coef * jnp.sum(member.max_logstd - member.min_logstd)
+    nll, objective = _gaussian_nll(z, logstd, cfg.nll_beta)
+    loss = objective + cfg.logstd_bound_coef * jnp.sum(member.max_logstd - member.min_logstd)
     metrics = {
         "loss": loss,
         "nll": nll + jnp.sum(jnp.log(norm.out_std)),
         "mse": jnp.mean((s_next - mean) ** 2),
     }
     return loss, metrics
+
+
+def _gaussian_nll(z: jax.Array, logstd: jax.Array, beta: float) -> tuple[jax.Array, jax.Array]:
+    """(NLL, the beta-NLL objective) of standardised errors `z` (batch, d) under log-stds `logstd`: both are batch
+    means of per-dimension sums, the objective's terms weighted by stop_gradient(std^(2 beta))."""
+    terms = 0.5 * (z * jnp.exp(-logstd)) ** 2 + logstd + 0.5 * math.log(2 * math.pi)
+    weight = jax.lax.stop_gradient(jnp.exp(2 * beta * logstd)) if beta else 1.0
+    return jnp.mean(jnp.sum(terms, axis=-1)), jnp.mean(jnp.sum(weight * terms, axis=-1))
 
 
 def _fit_normalizer(s, a, s_next, size) -> Normalizer:
