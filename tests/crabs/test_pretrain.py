@@ -25,9 +25,12 @@ def test_cartpole_controller_is_the_documented_lqr_and_robust_near_the_start(env
 
     env = barrax.make(env_id)
     pi = safe_controller(env_id)
-    lqr = lqr_policy(env, q=[1.0, 1.0, 1.0, 1.0], r=1.0)
+    lqr = lqr_policy(env, q=[100.0, 30.0, 1.0, 1.0], r=0.3)
     states = np.asarray(env.spec.sample_box(jax.random.key(0), 100)) * 0.02  # small: inside the action's linear range
     np.testing.assert_allclose(jax.vmap(pi)(states), jax.vmap(lqr)(states), atol=2e-3)
+    # it contracts fast: the slowest closed-loop mode shrinks by < 0.87 per step (Q = I, R = 1 gave 0.96)
+    a = jax.jacfwd(lambda s: env.dynamics(s, pi(s)))(jnp.zeros(4))
+    assert np.max(np.abs(np.linalg.eigvals(np.asarray(a)))) < 0.87
     # From 200 perturbed starts (x, theta within 0.05, velocities within 0.1), the controller stays safe for the horizon.
     starts = jax.random.uniform(jax.random.key(1), (200, 4), minval=-1, maxval=1) * np.array([0.05, 0.05, 0.1, 0.1])
 

@@ -30,12 +30,15 @@ class PendulumPD(eqx.Module):
 class CartPoleLQR(eqx.Module):
     """u = clip(k . (x, theta, x_dot, theta_dot), -3, 3): balances the cart-pole at the origin (Move and Swing).
 
-    The gains are the discrete-time LQR of cartpole-move's dynamics linearised at the origin with Q = I and R = 1
-    (`barrax.verify.kernel.lqr_policy(env, q=[1, 1, 1, 1], r=1.0)`, rounded to 3 decimals; a test recomputes them).
-    The model pushes the cart with positive u towards +x, so the gains are positive: the cart moves under the pole.
+    The gains are the discrete-time LQR of cartpole-move's dynamics linearised at the origin with
+    Q = diag(100, 30, 1, 1) and R = 0.3 (`barrax.verify.kernel.lqr_policy(env, q=[100, 30, 1, 1], r=0.3)`, rounded to
+    3 decimals; a test recomputes them). The model pushes the cart with positive u towards +x, so the gains are
+    positive: the cart moves under the pole. The closed loop's slowest mode contracts by 0.866 per 0.04 s step; with
+    Q = I and R = 1 it was 0.960 (the cart's slow return), and a certificate must gain its margin eps within one step
+    on its boundary, which that slow mode allowed only with a near-vertical cliff in h.
     """
 
-    gains: tuple[float, ...] = (0.595, 7.214, 1.032, 1.34)
+    gains: tuple[float, ...] = (7.204, 20.428, 5.328, 3.546)
 
     def __call__(self, s):
         return jnp.clip(jnp.dot(jnp.asarray(self.gains, jnp.float32), s), -3.0, 3.0)[None]
@@ -53,8 +56,8 @@ _CONTROLLERS = {
 
 # Gaussian action noise (a fraction of the action half-range) under which the controller stays safe, measured on the
 # JAX systems over 100 episodes each (tests/crabs/test_controllers.py): 0.3 for the pendulum tasks and Swing; Move's
-# |theta| <= 0.2 is tight, 0.3 fails 88 and 0.2 fails 2 of 100 episodes, 0.1 none.
-SAFE_NOISE = {"cartpole-move": 0.1, "cartpole-move-mujoco": 0.1}
+# |theta| <= 0.2 is tight, 0.3 fails 1 of 100 episodes, 0.2 none.
+SAFE_NOISE = {"cartpole-move": 0.2, "cartpole-move-mujoco": 0.2}
 DEFAULT_SAFE_NOISE = 0.3
 
 
