@@ -50,7 +50,30 @@ def test_audit_passes_a_model_that_stays_certified():
     env, h, s0, low, high = _setup()
     back = _Model(lambda s, a: s0)  # every successor is the start state, which h certifies
     states, mask = audit(h, back, lambda s: jnp.zeros(1), jax.random.key(3), low, high, s0, 0.01, 5000, 8, 20)
-    assert states.shape == (5000 + 8 * 20, 2) and not np.asarray(mask).any()
+    assert states.shape == (2 * 5000 + 8 * 20, 2) and not np.asarray(mask).any()
+
+
+class _Ball(eqx.Module):
+    """h(s) = r^2 - |s - s0|^2: a certified ball of radius r about s0."""
+
+    s0: jax.Array
+    r: float = 0.02
+
+    def __call__(self, s):
+        return self.r**2 - jnp.sum((s - self.s0) ** 2)
+
+
+def test_audit_searches_a_small_certified_set_near_its_boundary():
+    env, _, s0, low, high = _setup()
+    h = _Ball(s0)
+    expand = _Model(lambda s, a: s0 + 1.1 * (s - s0))  # every certified state but s0 drifts out of the ball
+    states, mask = audit(h, expand, lambda s: jnp.zeros(1), jax.random.key(5), low, high, s0, 0.0, 5000, 4, 10)
+    mask = np.asarray(mask)
+    # the ball is ~1e-4 of the box: its uniform states and the rollouts (which stay at s0) find nothing...
+    assert not mask[: 5000 + 40].any()
+    # ... the draws in the certified set's bounding box find its boundary
+    assert mask[5000 + 40 :].sum() > 100
+    assert np.all(np.asarray(jax.vmap(h)(states[mask])) >= 0)
 
 
 def test_inactive_states_leave_the_barrier_loss_unchanged():

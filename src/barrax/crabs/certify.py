@@ -148,18 +148,24 @@ def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, l
     return params, opt_state, chains, counts
 
 
-@eqx.filter_jit
-def state_box(h, key, low, high, extra: jax.Array, n: int, enlarge: float) -> tuple[jax.Array, jax.Array]:
-    """`(low, high)` of the chains' search box: the bounding box of the certified states (h >= 0) among `n` uniform
-    states of [low, high], `extra` (m, d) and h's s0, enlarged `enlarge` times about its centre, clipped to
-    [low, high], and at least 0.1 % of the state box wide in every coordinate."""
-    s = jnp.concatenate([jax.random.uniform(key, (n, low.shape[0]), jnp.float32, low, high), extra, h.s0[None]])
+def _certified_bounds(h, s: jax.Array, low, high, enlarge: float) -> tuple[jax.Array, jax.Array]:
+    """The bounding box of the certified states among `s` and h's s0, enlarged `enlarge` times about its centre,
+    clipped to [low, high] and at least 0.1 % of it wide in every coordinate."""
     inside = (jax.vmap(h)(s) >= 0)[:, None]
     lo = jnp.min(jnp.where(inside, s, jnp.inf), axis=0)
     hi = jnp.max(jnp.where(inside, s, -jnp.inf), axis=0)
     lo, hi = jnp.minimum(lo, h.s0), jnp.maximum(hi, h.s0)  # s0 anchors the box even if h(s0) < 0
     centre, half = (lo + hi) / 2, jnp.maximum((hi - lo) / 2 * enlarge, 5e-4 * (high - low))
     return jnp.maximum(centre - half, low), jnp.minimum(centre + half, high)
+
+
+@eqx.filter_jit
+def state_box(h, key, low, high, extra: jax.Array, n: int, enlarge: float) -> tuple[jax.Array, jax.Array]:
+    """`(low, high)` of the chains' search box: the bounding box of the certified states (h >= 0) among `n` uniform
+    states of [low, high], `extra` (m, d) and h's s0, enlarged `enlarge` times about its centre, clipped to
+    [low, high], and at least 0.1 % of the state box wide in every coordinate."""
+    s = jnp.concatenate([jax.random.uniform(key, (n, low.shape[0]), jnp.float32, low, high), extra, h.s0[None]])
+    return _certified_bounds(h, s, low, high, enlarge)
 
 
 @eqx.filter_jit
@@ -173,12 +179,21 @@ def certified_draw(h, key, low, high, n: int, m: int) -> jax.Array:
     return cand[jax.random.choice(k_i, n, (m,), p=weights / jnp.sum(weights))]
 
 
+AUDIT_REFINE = 8
+"""Rounds that locate the certified set's bounding box for the audit (each may grow it 1.5 times)."""
+
+
 @eqx.filter_jit
 def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, horizon: int) -> tuple[jax.Array, jax.Array]:
-    """`(states, mask)`: counterexamples (h(s) >= 0 and U(s, pi(s)) + eps > 0) among `n_box` uniform box states and
-    the states of `n_roll` model rollouts of `policy` from `s0` (a random ensemble member's mean per step)."""
-    k_box, k_roll = jax.random.split(key)
-    box = jax.random.uniform(k_box, (n_box, low.shape[0]), jnp.float32, low, high)
+    """`(states, mask)`: counterexamples (h(s) >= 0 and U(s, pi(s)) + eps > 0) among `n_box` uniform box states, the
+    states of `n_roll` model rollouts of `policy` from `s0` (a random ensemble member's mean per step), and `n_box`
+    uniform states of the certified set's bounding box (enlarged 1.5 times, located from the other states and then
+    refined `AUDIT_REFINE` times from its own draws). Without the last, a certified set that is a small part of the
+    box (an initial cart-pole certificate holds 0.005 % of it, 5 of 100,000 uniform states) has its boundary all but
+    unaudited."""
+    k_box, k_roll, k_near, k_refine = jax.random.split(key, 4)
+    d = low.shape[0]
+    box = jax.random.uniform(k_box, (n_box, d), jnp.float32, low, high)
 
     def rollout(k):
         def step(s, k):
@@ -188,8 +203,20 @@ def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, ho
 
         return jax.lax.scan(step, s0, jax.random.split(k, horizon))[1]
 
-    visited = jax.vmap(rollout)(jax.random.split(k_roll, n_roll)).reshape(-1, low.shape[0])
+    visited = jax.vmap(rollout)(jax.random.split(k_roll, n_roll)).reshape(-1, d)
     states = jnp.concatenate([box, visited])
+    near = states[:0]
+    if n_box:
+        bounds = _certified_bounds(h, states, low, high, 1.5)
+
+        def refine(k, bounds):  # the known certified states may span a fraction of the set: grow up to 1.5x a round
+            near = jax.random.uniform(k, (n_box, d), jnp.float32, *bounds)
+            return _certified_bounds(h, jnp.concatenate([states, near]), low, high, 1.5)
+
+        for k in jax.random.split(k_refine, AUDIT_REFINE):
+            bounds = refine(k, bounds)
+        near = jax.random.uniform(k_near, (n_box, d), jnp.float32, *bounds)
+    states = jnp.concatenate([states, near])
     mask, _ = adversarial.counterexamples(h, model, policy, states, eps)
     return states, mask
 
