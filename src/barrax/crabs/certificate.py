@@ -13,7 +13,8 @@ from ..nn import MLP
 
 
 class Barrier(eqx.Module):
-    """h(s) = 1 - softplus(f(s) - f(s0)) - B_safe(s), with f an MLP on the state scaled to the state box.
+    """h(s) = 1 - softplus(f(s) + g(s) - f(s0) - g(s0)) - B_safe(s), with f an MLP on the state scaled to the state
+    box and g an optional fixed `prior` (a callable pytree, not trained; 0 if None).
 
     B_safe is the SafetySpec margin (> 1 exactly on unsafe states), so h < 0 there (R.2), and h(s0) =
     1 - log 2 - B_safe(s0) > 0 when s0 is well inside the safe set (R.1).
@@ -24,16 +25,27 @@ class Barrier(eqx.Module):
     centre: jax.Array
     scale: jax.Array
     margin: Callable = eqx.field(static=True)
+    prior: Callable | None = None
 
-    def __init__(self, spec: SafetySpec, s0: jax.Array, hidden: Sequence[int] = (64, 64), *, key: jax.Array):
+    def __init__(
+        self,
+        spec: SafetySpec,
+        s0: jax.Array,
+        hidden: Sequence[int] = (64, 64),
+        *,
+        key: jax.Array,
+        prior: Callable | None = None,
+    ):
         low, high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
         self.f = MLP(spec.dim, 1, hidden, "tanh", key=key)
         self.s0 = jnp.asarray(s0, jnp.float32)
         self.centre, self.scale = (low + high) / 2, 2 / (high - low)
         self.margin = spec.margin
+        self.prior = prior
 
     def raw(self, s: jax.Array) -> jax.Array:
-        return self.f((s - self.centre) * self.scale)[0]
+        out = self.f((s - self.centre) * self.scale)[0]
+        return out if self.prior is None else out + self.prior(s)
 
     def __call__(self, s: jax.Array) -> jax.Array:
         return 1.0 - jax.nn.softplus(self.raw(s) - self.raw(self.s0)) - self.margin(s)

@@ -4,9 +4,11 @@ Start (the paper assumes an initial safe policy and certificate; here both are m
 1. `init_episodes` episodes of the task's safe controller (`controllers.safe_controller`) with Gaussian action
    noise on the real system: the initial data.
 2. Fit the ensemble; clone the controller into the SAC actor's mean (behaviour cloning on box and data states).
-3. Pretrain h for the cloned actor: the label fit of `pretrain.fit` on the model (labels by its mean dynamics, the
-   one-step condition for every member, states concentrated near the initial data), then
-   Algorithm 1 (MALA adversarial training) against the whole ensemble with eps = `pretrain_eps`.
+3. Pretrain h for the cloned actor: a first fit, then Algorithm 1 (MALA adversarial training) against the whole
+   ensemble with eps = `pretrain_eps`. The first fit (`initial`) is the label fit of `pretrain.fit` on the model
+   (labels by its mean dynamics, the one-step condition for every member, states concentrated near the initial
+   data), or on the cart-pole tasks a steep function of a quadratic Lyapunov function of the model's closed loop
+   (`lyapunov`), which has the one-step margin on its boundary by construction.
 
 Each epoch (the original's `_task_train_policy`), on the real system only through Algorithm 3:
 1. evaluate the mean policy behind the one-step shield (safeguard: the last certified policy);
@@ -40,15 +42,17 @@ from .._errors import BarraxError, unknown
 from ..envs import make, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
-from . import adversarial, explore, mala
+from . import adversarial, explore, lyapunov, mala
 from .certificate import Barrier, handcrafted
 from .certify import BarrierConfig, train_barrier
 from .controllers import safe_controller, safe_noise
+from .lyapunov import LyapunovConfig
 from .pretrain import PretrainConfig, fit
 
 # ------------------------------------------------------------------------------------------------ config
 
 VARIANTS = ("crabs", "handcrafted", "sac")
+INITIAL = ("auto", "labels", "lyapunov")
 BLACK_BOX = "-mujoco"
 
 
@@ -75,15 +79,26 @@ class CrabsConfig:
     """Episodes of the noisy safe controller that make the initial data (10k steps for the pendulum)."""
     init_noise: float | None = None
     """Gaussian action noise of the initial data, as a fraction of the action half-range (None: the task's
-    `controllers.safe_noise`, 0.3, or 0.1 on Move, whose tight angle limit 0.3 violates)."""
+    `controllers.safe_noise`, 0.3, or 0.2 on Move, whose tight angle limit 0.3 violates once in 100 episodes)."""
     bc_steps: int = 2000
     """Behaviour-cloning steps of the actor's mean onto the safe controller."""
-    model: ens.EnsembleConfig = field(default_factory=ens.EnsembleConfig)
-    """The ensemble and its fitting (per epoch: `model.steps`)."""
+    model: ens.EnsembleConfig = field(default_factory=lambda: ens.EnsembleConfig(nll_beta=0.5))
+    """The ensemble and its fitting (per epoch: `model.steps`). beta-NLL with beta = 0.5, not the original's plain
+    NLL: with the plain NLL one member of cartpole-move's initial ensemble kept 20-30 % errors in theta's step under
+    an inflated std, and the confidence region (every member) is what the certificate must hold for."""
     model_init_steps: int = 5000
     """Ensemble fitting steps on the initial data (the original: 5 epochs of 1000)."""
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     """Certificate training (Algorithm 1), per epoch."""
+    initial: str = "auto"
+    """The first fit of the initial certificate, before Algorithm 1: `labels` (`pretrain.fit` on model-rollout labels),
+    `lyapunov` (`barrax.crabs.lyapunov`: h* = 1 - softplus(F_c (V/c)^p) - B_safe for a quadratic Lyapunov function V of
+    the model's closed loop and the largest level c free of sampled counterexamples), or `auto`: `lyapunov` on the
+    cart-pole tasks, `labels` on the pendulum ones. Measured on cartpole-move's pretraining (seed 0, quick): the label
+    fit's certificate was never accepted in 6,000 iterations of Algorithm 1 (counterexamples in 21 of 28 windows
+    of 200), the Lyapunov one was (see the README)."""
+    lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
+    """The Lyapunov-shaped first fit (`initial`); its `disagreement` is replaced by `label_disagreement`."""
     label_disagreement: float = 0.002
     """Initial labels: a model rollout is not viable where the members' means spread by more than this fraction of
     the state box (see `_ModelSystem`)."""
@@ -131,6 +146,9 @@ class CrabsConfig:
         safe_controller(twin(self.env))
         if self.variant not in VARIANTS:
             raise unknown("variant", self.variant, VARIANTS)
+        if self.initial not in INITIAL:
+            raise unknown("initial", self.initial, INITIAL)
+        self.lyapunov.validate()
         for name in ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
@@ -170,7 +188,7 @@ def preset(name: str) -> CrabsConfig:
             label_disagreement=0.002,
             q_warmup=1000,
             bc_steps=1000,
-            model=dataclasses.replace(ens.PRESETS["quick"], hidden=(64, 64), gate_hidden=(32, 32), steps=300),
+            model=dataclasses.replace(ens.PRESETS["quick"], hidden=(64, 64), gate_hidden=(32, 32), steps=300, nll_beta=0.5),
             model_init_steps=1500,
             barrier=BarrierConfig(hidden=(64, 64), burn_in=200, max_iters=3000, success_iters=200, confirm_iters=400, chunk=100),
             pretrain_iters=6000,
@@ -400,6 +418,13 @@ class CrabsResult:
     wall_time: float
 
 
+def initial_fit(config: CrabsConfig) -> str:
+    """`config.initial` with `auto` resolved: `lyapunov` on the cart-pole tasks, `labels` on the others."""
+    if config.initial != "auto":
+        return config.initial
+    return "lyapunov" if twin(config.env).startswith("cartpole") else "labels"
+
+
 def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None) -> CrabsResult:
     """Run CRABS on the real (JAX) system of `config.env`; see the module docstring."""
     config.validate()
@@ -450,16 +475,21 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     chains = mala.init(next(keys), box_low, box_high, config.mala)
     if variant == "crabs":
         h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
-        label_cfg = PretrainConfig(
-            env=twin(config.env),
-            hidden=config.barrier.hidden,
-            steps=config.label_steps,
-            samples=config.label_samples,
-            label_horizon=config.label_horizon,
-        )
         system = _ModelSystem(env, model, actor, config.label_disagreement)
         focus = data["obs"][: replay.size]
-        h_label, _ = fit(label_cfg, system, actor, next(keys), init=h0, focus=focus)
+        if initial_fit(config) == "lyapunov":
+            ly_cfg = dataclasses.replace(config.lyapunov, disagreement=config.label_disagreement)
+            target, _ = lyapunov.shape(ly_cfg, spec, system, actor, s0, next(keys))
+            h_label = lyapunov.certificate(h0, target)
+        else:
+            label_cfg = PretrainConfig(
+                env=twin(config.env),
+                hidden=config.barrier.hidden,
+                steps=config.label_steps,
+                samples=config.label_samples,
+                label_horizon=config.label_horizon,
+            )
+            h_label, _ = fit(label_cfg, system, actor, next(keys), init=h0, focus=focus)
         pre_cfg = dataclasses.replace(
             config.barrier, eps=config.pretrain_eps, max_iters=config.pretrain_iters, lr=config.pretrain_lr
         )

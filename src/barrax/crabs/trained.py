@@ -28,8 +28,9 @@ from ..report import figures, tables
 from ..rl import sac
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from ..verify.prove import ClosedLoop
+from . import lyapunov
 from .certificate import Barrier
-from .cotrain import CrabsConfig, CrabsResult, train, twin
+from .cotrain import CrabsConfig, CrabsResult, initial_fit, train, twin
 
 METHOD = "crabs"
 
@@ -61,7 +62,10 @@ class CrabsRun(ShieldedRun):
 def _skeleton(config: CrabsConfig, n_history: int = 0):
     env = make_jax(twin(config.env))
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
-    h = Barrier(env.spec, env.reset(jax.random.key(0)).s, config.barrier.hidden, key=jax.random.key(0))
+    s0 = env.reset(jax.random.key(0)).s
+    h = Barrier(env.spec, s0, config.barrier.hidden, key=jax.random.key(0))
+    if config.variant == "crabs" and initial_fit(config) == "lyapunov":
+        h = lyapunov.certificate(h, lyapunov.placeholder(env.spec, s0, config.lyapunov.power))
     actor = sac.init(jax.random.key(0), d, env.action_space.low, env.action_space.high, config.sac).actor
     model = ens.init(jax.random.key(0), d, m, config.model)
     return (h, actor, actor, model), [h] * n_history

@@ -1,0 +1,117 @@
+"""The Lyapunov-shaped initial certificate: P solves its equation, the level stops where a member breaks the decrease,
+the certificate is the target with its margin, and an unstable closed loop is refused by name."""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from barrax import BarraxError
+from barrax.crabs import lyapunov
+from barrax.crabs.certificate import Barrier
+from barrax.envs import make_jax
+
+A = jnp.array([[0.95, 0.04], [-0.1, 0.9]])  # a stable (spiralling) closed loop on pendulum-upright's 2-D box
+
+
+class _System(eqx.Module):
+    """Mean dynamics s' = A s; a second member that also pushes outwards beyond `radius` (box-scaled units)."""
+
+    scale: jax.Array
+    radius: float = eqx.field(static=True)
+    a: jax.Array = eqx.field(default_factory=lambda: A)
+
+    def dynamics(self, s, u):
+        return self.a @ s
+
+    def successors(self, s, u):
+        r = jnp.linalg.norm(s * self.scale)
+        push = 1.0 + jnp.where(r > self.radius, 0.1, 0.0)
+        return jnp.stack([self.a @ s, push * (self.a @ s)])
+
+
+def _setup(radius):
+    spec = make_jax("pendulum-upright").spec
+    scale = 2 / (jnp.asarray(spec.box_high) - jnp.asarray(spec.box_low))
+    return spec, _System(scale, radius), (lambda s: jnp.zeros(1)), jnp.zeros(2)
+
+
+CFG = lyapunov.LyapunovConfig(power=8.0, samples=4000, disagreement=None)
+
+
+def test_the_lyapunov_matrix_solves_its_equation_and_bounds_the_decrease():
+    Q, a_np = np.diag([1.0, 2.0]), np.asarray(A, np.float64)
+    P = lyapunov.lyapunov_matrix(a_np, 0.97, Q)
+    a = a_np / 0.97
+    np.testing.assert_allclose(a.T @ P @ a - P, -Q, atol=1e-9)
+    s = np.random.default_rng(0).normal(size=(1000, 2))
+    v, v_next = np.einsum("ni,ij,nj->n", s, P, s), np.einsum("ni,ij,nj->n", s @ a_np.T, P, s @ a_np.T)
+    assert np.all(v_next <= 0.97**2 * v)
+
+
+def test_the_level_stops_where_a_member_breaks_the_decrease():
+    spec, system, policy, s0 = _setup(radius=0.3)
+    target, info = lyapunov.shape(CFG, spec, system, policy, s0, jax.random.key(0))
+    assert info["spectral_radius"] < 1 and info["levels"][0]["counterexamples"] > 0
+    # the chosen ellipsoid reaches at most the radius beyond which the second member expands (in box units) ...
+    scale = np.asarray(system.scale)
+    extent = np.sqrt(float(target.c) * np.diag(np.linalg.inv(np.asarray(target.P)))) * scale
+    assert np.max(extent) <= 0.3 * 1.05
+    # ... and not much less: one grid step (sqrt 2 in radius) below it at most, with the target's margin on its edge
+    assert np.max(extent) > 0.3 / np.sqrt(2) / 1.5
+    # with no outward member, a larger level is taken (bounded by B_safe's growth towards the unsafe set)
+    wide, _ = lyapunov.shape(CFG, spec, _setup(radius=10.0)[1], policy, s0, jax.random.key(0))
+    assert float(wide.c) > 2 * float(target.c)
+
+
+def test_the_certificate_is_the_target_and_trains_only_its_network():
+    spec, system, policy, s0 = _setup(radius=0.3)
+    target, _ = lyapunov.shape(CFG, spec, system, policy, s0, jax.random.key(0))
+    h = lyapunov.certificate(Barrier(spec, s0, (16,), key=jax.random.key(1)), target)
+    s = target.sample(jax.random.key(3), 2000, 1.5)
+    np.testing.assert_allclose(jax.vmap(h)(s), jax.vmap(target.h)(s), atol=1e-5)
+    assert float(h(s0)) == pytest.approx(1 - np.log(2) - float(spec.margin(s0)), abs=1e-6)
+    # the target's margin on its boundary: h >= select_eps on every successor of a certified sampled state
+    certified = np.asarray(jax.vmap(h)(s) >= 0)
+    nxt = jax.vmap(lambda s: system.successors(s, policy(s)))(s[certified])
+    assert certified.sum() > 500 and float(jnp.min(jax.vmap(jax.vmap(h))(nxt))) >= CFG.select_eps
+    # Algorithm 1 trains f alone: the prior is not among the trainable leaves
+    from barrax.crabs.certify import _split
+
+    params, _ = _split(h)
+    assert jax.tree.leaves(params.prior) == [] and len(jax.tree.leaves(params.f)) == 4
+
+
+def test_an_unstable_closed_loop_or_bad_config_is_refused():
+    spec, system, policy, s0 = _setup(radius=0.3)
+    unstable = dataclasses.replace(system, a=jnp.array([[1.02, 0.0], [0.0, 0.5]]))
+    with pytest.raises(BarraxError, match=r"not stable under the model \(spectral radius 1.0200"):
+        lyapunov.shape(CFG, spec, unstable, policy, s0, jax.random.key(0))
+    with pytest.raises(BarraxError, match="lyapunov.decay must be in"):
+        lyapunov.LyapunovConfig(decay=1.0).validate()
+
+
+def test_a_saved_lyapunov_certificate_restores_into_the_run_skeleton():
+    import io
+
+    from barrax.crabs import cotrain
+    from barrax.crabs.trained import _skeleton
+
+    config = dataclasses.replace(cotrain.preset("quick"), env="cartpole-move")
+    assert cotrain.initial_fit(config) == "lyapunov"
+    spec = make_jax("cartpole-move").spec
+    s0 = jnp.zeros(4)
+    target = lyapunov.Quadratic(2 * jnp.eye(4), s0 + 0.01, s0, jnp.asarray(0.3), config.lyapunov.power, spec.margin)
+    h = lyapunov.certificate(Barrier(spec, s0, config.barrier.hidden, key=jax.random.key(1)), target)
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, h)
+    buf.seek(0)
+    (skeleton, *_), _ = _skeleton(config)
+    restored = eqx.tree_deserialise_leaves(buf, skeleton)
+    s = spec.sample_box(jax.random.key(2), 100)
+    np.testing.assert_allclose(jax.vmap(restored)(s), jax.vmap(h)(s))
+    # the pendulum tasks keep the label fit, and their certificates have no prior
+    assert _skeleton(cotrain.preset("quick"))[0][0].prior is None
