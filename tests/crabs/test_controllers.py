@@ -25,4 +25,3 @@ def test_initial_data_noise_is_safe(env_id):
 def test_move_needs_the_smaller_noise():
     assert safe_noise("cartpole-move") == safe_noise("cartpole-move-mujoco") == 0.2
     assert _violations("cartpole-move", 0.3) >= 1  # 1 of 100 episodes with this key
-
