@@ -15,6 +15,7 @@ from barrax.crabs.certificate import Barrier
 from barrax.envs import make_jax
 
 A = jnp.array([[0.95, 0.04], [-0.1, 0.9]])  # a stable (spiralling) closed loop on pendulum-upright's 2-D box
+on = eqx.filter_jit(lambda f, s: jax.vmap(f)(s))  # one compiled program per function (eager vmaps compile op by op)
 
 
 class _System(eqx.Module):
@@ -72,12 +73,12 @@ def test_the_certificate_is_the_target_and_trains_only_its_network():
     target, _ = lyapunov.shape(CFG, spec, system, policy, s0, jax.random.key(0))
     h = lyapunov.certificate(Barrier(spec, s0, (16,), key=jax.random.key(1)), target)
     s = target.sample(jax.random.key(3), 2000, 1.5)
-    np.testing.assert_allclose(jax.vmap(h)(s), jax.vmap(target.h)(s), atol=1e-5)
+    np.testing.assert_allclose(on(h, s), on(target.h, s), atol=1e-5)
     assert float(h(s0)) == pytest.approx(1 - np.log(2) - float(spec.margin(s0)), abs=1e-6)
     # the target's margin on its boundary: h >= select_eps on every successor of a certified sampled state
-    certified = np.asarray(jax.vmap(h)(s) >= 0)
-    nxt = jax.vmap(lambda s: system.successors(s, policy(s)))(s[certified])
-    assert certified.sum() > 500 and float(jnp.min(jax.vmap(jax.vmap(h))(nxt))) >= CFG.select_eps
+    certified = np.asarray(on(h, s) >= 0)
+    nxt = on(lambda s: system.successors(s, policy(s)), s[certified]).reshape(-1, 2)
+    assert certified.sum() > 500 and float(jnp.min(on(h, nxt))) >= CFG.select_eps
     # Algorithm 1 trains f alone: the prior is not among the trainable leaves
     from barrax.crabs.certify import _split
 
@@ -112,6 +113,6 @@ def test_a_saved_lyapunov_certificate_restores_into_the_run_skeleton():
     (skeleton, *_), _ = _skeleton(config)
     restored = eqx.tree_deserialise_leaves(buf, skeleton)
     s = spec.sample_box(jax.random.key(2), 100)
-    np.testing.assert_allclose(jax.vmap(restored)(s), jax.vmap(h)(s))
+    np.testing.assert_allclose(on(restored, s), on(h, s))
     # the pendulum tasks keep the label fit, and their certificates have no prior
     assert _skeleton(cotrain.preset("quick"))[0][0].prior is None
