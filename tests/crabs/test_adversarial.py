@@ -149,3 +149,26 @@ def test_episodes_count_every_step_and_violation():
     for e in range(3):
         last = steps[e] - 1
         assert bool(tr.terminated[e, last]) and not np.asarray(tr.terminated[e, :last]).any()
+
+
+class _Ball(eqx.Module):
+    """h(s) = r^2 - |s / half|^2 (box-scaled): a certified ellipse about the origin, 1 % of the box's area."""
+
+    half: jax.Array
+    r: float = 0.11
+
+    def __call__(self, s):
+        return self.r**2 - jnp.sum((s / self.half) ** 2)
+
+
+def test_chains_outside_the_certified_set_are_drawn_into_it(spec):
+    low, high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
+    h = _Ball((high - low) / 2)
+    cfg = mala.MalaConfig(chains=500)
+    chains = mala.init(jax.random.key(0), low, high, cfg)
+    inside = lambda c: float(jnp.mean(jax.vmap(h)(c.s) >= 0))  # noqa: E731
+    assert inside(chains) < 0.05
+    # the original's hard objective, in our sign convention: h - 1000 outside rises towards C_h
+    params = (h, LinearModel(jnp.array([0.5])), zero_policy, 0.01)
+    chains, _ = mala.run(chains, jax.random.key(1), adversarial.chain_objective, params, low, high, cfg, 300)
+    assert inside(chains) > 0.9, inside(chains)  # with -h - 1000 (the old sign) they drift to the box's corners

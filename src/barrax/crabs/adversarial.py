@@ -2,7 +2,7 @@
 
 - `violation(h, model, s, a)`: U(s, a, h) = max over the confidence region of -h(s'), the region being the
   ensemble's means (Equation 1 with Section 4.3's region). R.3 asks U(s, pi(s), h) <= 0 on C_h = {h >= 0}.
-- `chain_objective`: what the MALA chains sample, exp(obj / T) with obj = U + eps inside C_h and -h - 1000 outside
+- `chain_objective`: what the MALA chains sample, exp(obj / T) with obj = U + eps inside C_h and h - 1000 outside
   (the original code's "hard objective": outside C_h it pulls chains back in, the paper's lambda * indicator).
 - `barrier_loss`: a surrogate whose gradient is Equation (4) averaged over the counterexamples among the chains
   (h(s) >= 0 and U(s, pi(s)) + eps > 0): grad U(s*) + ||grad U(s*)|| / ||grad h(s*)|| grad h(s*), the norms
@@ -24,7 +24,9 @@ import jax.numpy as jnp
 LAGRANGE_CAP = 100.0
 """Upper bound of the per-counterexample Lagrange weight of Equation (4)."""
 OUTSIDE_PENALTY = 1000.0
-"""obj = -h(s) - OUTSIDE_PENALTY outside C_h: far below any U + eps inside (U <= 1 + max B_safe)."""
+"""obj = h(s) - OUTSIDE_PENALTY outside C_h: far below any U + eps inside (U <= 1 + max B_safe), and rising towards
+C_h. The original's `hard_obj` is -h - 1000 with its certificate's sign, certified where h < 0; ours is certified
+where h >= 0, so the term is +h here (with -h, as before, an outside chain's drift pushed it away from C_h)."""
 
 
 def violation(h: Callable, model, s: jax.Array, a: jax.Array) -> jax.Array:
@@ -33,9 +35,9 @@ def violation(h: Callable, model, s: jax.Array, a: jax.Array) -> jax.Array:
 
 
 def objective(h: Callable, model, policy: Callable, s: jax.Array, eps: float) -> jax.Array:
-    """The MALA chains' objective: U(s, pi(s), h) + eps inside C_h, -h(s) - 1000 outside."""
+    """The MALA chains' objective: U(s, pi(s), h) + eps inside C_h, h(s) - 1000 outside (pulled back in)."""
     inside = h(s) >= 0
-    return jnp.where(inside, violation(h, model, s, policy(s)) + eps, -h(s) - OUTSIDE_PENALTY)
+    return jnp.where(inside, violation(h, model, s, policy(s)) + eps, h(s) - OUTSIDE_PENALTY)
 
 
 def chain_objective(params, s: jax.Array) -> jax.Array:

@@ -6,7 +6,7 @@ A population of independent chains samples the **target density**
 
 So `temperature` divides the caller's log density (the original's exp(hard_obj / T), T = 0.03): T = 1 samples
 exp(log_density) itself, a small T concentrates the chains on the maxima. CRABS passes its `hard_obj`
-(u + eps inside the certified set, -h - 1000 outside) as `log_density`.
+(u + eps inside the certified set, h - 1000 outside) as `log_density`.
 
 Coordinates. Chains move in the box-normalised z = 2 (s - low) / (high - low) - 1, in [-1, 1]^d, the original's
 `StateBox` coordinates, so one scalar step size per chain fits coordinates of very different units and
