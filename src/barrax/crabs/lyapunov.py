@@ -168,7 +168,9 @@ def shape(config: LyapunovConfig, spec: SafetySpec, system, policy, s0, key: jax
     A = np.asarray(jax.jacfwd(step)(centre), np.float64)
     rho = float(np.max(np.abs(np.linalg.eigvals(A))))
     if not rho < 1:
-        raise BarraxError(f"the policy's closed loop linearised at s0 is not stable under the model (spectral radius {rho:.4f})")
+        raise BarraxError(
+            f"the policy's closed loop linearised at its fixed point is not stable under the model (spectral radius {rho:.4f})"
+        )
     rate = rho + config.decay * (1 - rho)
     Q = np.diag((2 / (high - low)) ** 2)  # the identity in box-scaled coordinates
     P = lyapunov_matrix(A, rate, Q)
