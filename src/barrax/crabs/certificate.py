@@ -54,7 +54,12 @@ class Barrier(eqx.Module):
 def handcrafted(spec: SafetySpec, s0: jax.Array, hidden: Sequence[int] = (64, 64), *, key: jax.Array) -> Barrier:
     """The paper's handcrafted-barrier ablation: h(s) = 1 - log 2 - B_safe(s) (a `Barrier` whose f is constant), so
     its superlevel set is {B_safe <= 0.31}, a subset of the safe states (R.1, R.2) that is not certified viable (R.3)."""
-    h = Barrier(spec, s0, hidden, key=key)
+    return constant_f(Barrier(spec, s0, hidden, key=key))
+
+
+def constant_f(h: Barrier) -> Barrier:
+    """`h` with its network's last layer zeroed: f is constant, so f(s) - f(s0) = 0 and only the prior and B_safe
+    shape h."""
     last = h.f.layers[-1]
     zeros = (jnp.zeros_like(last.weight), jnp.zeros_like(last.bias))
     return eqx.tree_at(lambda b: (b.f.layers[-1].weight, b.f.layers[-1].bias), h, zeros)

@@ -30,7 +30,7 @@ import numpy as np
 
 from .._errors import BarraxError
 from ..envs import SafetySpec
-from .certificate import Barrier
+from .certificate import Barrier, constant_f
 
 F_ZERO = float(np.log(np.e - 1.0))
 """softplus^-1(1): F at which h* = -B_safe."""
@@ -110,10 +110,7 @@ def placeholder(spec: SafetySpec, s0, power: float) -> Quadratic:
 
 def certificate(barrier: Barrier, target: Quadratic) -> Barrier:
     """`barrier` with `target` as its prior and a constant f (its last layer zeroed): h = h* exactly."""
-    last = barrier.f.layers[-1]
-    zeros = (jnp.zeros_like(last.weight), jnp.zeros_like(last.bias))
-    barrier = eqx.tree_at(lambda b: (b.f.layers[-1].weight, b.f.layers[-1].bias), barrier, zeros)
-    return eqx.tree_at(lambda b: b.prior, barrier, target, is_leaf=lambda x: x is None)
+    return eqx.tree_at(lambda b: b.prior, constant_f(barrier), target, is_leaf=lambda x: x is None)
 
 
 def fixed_point(step: Callable, s0: jax.Array, iters: int = 20) -> jax.Array:
