@@ -2,16 +2,16 @@
 fixed point.
 
 On a certified boundary state every successor must reach h >= eps in one step. Where the closed loop is slow
-(with Q = I, R = 1 the cart-pole LQR's slowest mode contracted by only 4 % per 0.04 s step) a certificate fitted to rollout labels has no such cliff,
-and Algorithm 1 builds it slowly (`pretrain.fit` plus 40,000 iterations did not certify cartpole-move). A steep
-function of a Lyapunov function has the cliff by construction:
+(with Q = I, R = 1 the cart-pole LQR's slowest mode contracted by only 4 % per 0.04 s step) a certificate fitted to
+rollout labels has no such cliff, and Algorithm 1 builds it slowly (`pretrain.fit` plus 40,000 iterations did not
+certify cartpole-move). A steep function of a Lyapunov function has the cliff by construction:
 
     h*(s) = 1 - softplus(F_c (V(s) / c)^p) - B_safe(s),   V(s) = (s - s*)' P (s - s*),   F_c = softplus^-1(1),
 
 so h* = 0 - B_safe on the level set V = c and, if V(s') <= r V(s) with r < 1, h* on a boundary state's successor is
 1 - softplus(F_c r^p) - B_safe > 0: the power p turns a slow decrease into a margin. P solves the discrete Lyapunov
-equation of the closed loop A (the ensemble mean's Jacobian under the policy at its fixed point s*) with the decay rate
-rho_t = rho + decay (1 - rho) (rho: A's spectral radius), so that V(A s) <= rho_t^2 V(s) for every direction. The level
+equation of the closed loop A (the ensemble mean's Jacobian under the policy at its fixed point s*) with the decay
+rate rho_t = rho + decay (1 - rho) (rho: A's spectral radius), so that V(A s) <= rho_t^2 V(s) for every direction. The level
 c is the largest of a geometric grid at which no sampled state of the ellipsoid is a counterexample of h* under
 every ensemble member (with margin `select_eps`) or lies where the members disagree. The certificate is then h*
 exactly: a `Barrier` whose fixed prior is F_c (V/c)^p and whose network f starts constant; Algorithm 1 trains f as a
