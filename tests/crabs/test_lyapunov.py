@@ -61,11 +61,17 @@ def test_the_level_stops_where_a_member_breaks_the_decrease():
     scale = np.asarray(system.scale)
     extent = np.sqrt(float(target.c) * np.diag(np.linalg.inv(np.asarray(target.P)))) * scale
     assert np.max(extent) <= 0.3 * 1.05
-    # ... and not much less: one grid step (sqrt 2 in radius) below it at most, with the target's margin on its edge
+    # ... and not much less: a few grid steps below it at most, with the target's margin on its edge
     assert np.max(extent) > 0.3 / np.sqrt(2) / 1.5
     # with no outward member, a larger level is taken (bounded by B_safe's growth towards the unsafe set)
     wide, _ = lyapunov.shape(CFG, spec, _setup(radius=10.0)[1], policy, s0, jax.random.key(0))
     assert float(wide.c) > 2 * float(target.c)
+    # the level search alone, on a given P and centre, finds the same levels for either system
+    again, _ = lyapunov.largest_level(CFG, spec, system, policy, target, jax.random.key(0))
+    grown, info = lyapunov.largest_level(CFG, spec, _setup(radius=10.0)[1], policy, target, jax.random.key(0))
+    assert float(again.c) == pytest.approx(float(target.c), rel=1e-5)
+    assert float(grown.c) == pytest.approx(float(wide.c), rel=CFG.ratio - 1) and info["c"] == pytest.approx(float(grown.c))
+    np.testing.assert_array_equal(grown.P, target.P)
 
 
 def test_the_certificate_is_the_target_and_trains_only_its_network():

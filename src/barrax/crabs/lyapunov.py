@@ -21,6 +21,7 @@ among 25,345 certified states of cartpole-move's ellipsoid, which 6,000 iteratio
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -49,11 +50,15 @@ class LyapunovConfig:
     """P's decay rate rho_t = rho + decay (1 - rho), rho the closed loop's spectral radius (in (0, 1))."""
     select_eps: float = 0.1
     """Margin a level must keep on every sampled state (above the pretraining eps: sampling can miss the worst state)."""
-    disagreement: float | None = 0.002
+    disagreement: float | None = 0.004
     """A level is refused if a state of it has members' means spread (std) beyond this fraction of the box width
-    (None: no such check)."""
-    levels: int = 32
-    """Candidate levels c: c_box x 2^(-k/2), k < levels, c_box the largest ellipsoid inside the state box."""
+    (None: no such check). Measured on cartpole-move's initial certificate (seed 0, quick): 0.002 gives half-extents
+    0.085 m and 0.109 rad, 0.004 gives 0.110 m and 0.142 rad, and both certificates are sound on the true dynamics
+    with the margin: no certified state among 33k sampled has a true successor with h < 0.01."""
+    levels: int = 64
+    """Candidate levels c: c_box x ratio^(-k), k < levels, c_box the largest ellipsoid inside the state box."""
+    ratio: float = 2**0.25
+    """Ratio of consecutive candidate levels (> 1)."""
     samples: int = 20_000
     """States per candidate level (uniform in its ellipsoid)."""
 
@@ -62,6 +67,8 @@ class LyapunovConfig:
             raise BarraxError(f"lyapunov.power must be >= 1, got {self.power}")
         if not 0 < self.decay < 1:
             raise BarraxError(f"lyapunov.decay must be in (0, 1), got {self.decay}")
+        if not self.ratio > 1:
+            raise BarraxError(f"lyapunov.ratio must be > 1, got {self.ratio}")
         for name in ("levels", "samples"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"lyapunov.{name} must be positive, got {getattr(self, name)}")
@@ -100,6 +107,11 @@ class Quadratic(eqx.Module):
         z = z / jnp.linalg.norm(z, axis=1, keepdims=True) * jax.random.uniform(k_rad, (n, 1)) ** (1 / d)
         root = jnp.linalg.cholesky(self.P)  # P = L L', so V(s* + L'^-1 z) = |z|^2
         return self.centre + jax.scipy.linalg.solve_triangular(root.T, z.T, lower=False).T * jnp.sqrt(self.c) * scale
+
+    def log_volume(self) -> float:
+        """log of the ellipsoid {V <= c}'s volume, up to the dimension's constant: (d/2) log c - (1/2) log det P."""
+        d = self.centre.shape[0]
+        return float(d / 2 * jnp.log(self.c) - jnp.linalg.slogdet(self.P)[1] / 2)
 
 
 def placeholder(spec: SafetySpec, s0, power: float) -> Quadratic:
@@ -171,17 +183,28 @@ def shape(config: LyapunovConfig, spec: SafetySpec, system, policy, s0, key: jax
         )
     rate = rho + config.decay * (1 - rho)
     Q = np.diag((2 / (high - low)) ** 2)  # the identity in box-scaled coordinates
-    P = lyapunov_matrix(A, rate, Q)
+    P = jnp.asarray(lyapunov_matrix(A, rate, Q), jnp.float32)
+    base = Quadratic(P, centre, s0, jnp.ones((), jnp.float32), config.power, spec.margin)
+    chosen, info = largest_level(config, spec, system, policy, base, key)
+    return chosen, {"spectral_radius": rho, "rate": rate, **info}
+
+
+def largest_level(config: LyapunovConfig, spec: SafetySpec, system, policy, quadratic: Quadratic, key: jax.Array):
+    """`quadratic` (its P and centre) at the largest level c of the grid free of sampled counterexamples of `policy`
+    under `system` and of disagreeing members, with s0 inside; `(target, {"c", "levels"})`."""
+    config.validate()
+    low, high = np.asarray(spec.box_low, np.float64), np.asarray(spec.box_high, np.float64)
+    centre, P, s0 = np.asarray(quadratic.centre, np.float64), np.asarray(quadratic.P, np.float64), quadratic.s0
     # The largest ellipsoid inside the box: its half-extent along coordinate i is sqrt(c (P^-1)_ii).
-    room = np.minimum(np.asarray(centre) - low, high - np.asarray(centre))
+    room = np.minimum(centre - low, high - centre)
     c_box = float(np.min(room**2 / np.diag(np.linalg.inv(P))))
     width = jnp.asarray(high - low, jnp.float32)
     spread_limit = jnp.inf if config.disagreement is None else config.disagreement
-    info = {"spectral_radius": rho, "rate": rate, "levels": []}
+    info = {"levels": []}
     chosen = None
     for k in range(config.levels):
-        c = c_box * 2.0 ** (-k / 2)
-        target = Quadratic(jnp.asarray(P, jnp.float32), centre, s0, jnp.asarray(c, jnp.float32), config.power, spec.margin)
+        c = c_box * config.ratio ** (-k)
+        target = dataclasses.replace(quadratic, c=jnp.asarray(c, jnp.float32), power=config.power)
         bad, far = (
             int(x)
             for x in _level_stats(
@@ -201,4 +224,4 @@ def shape(config: LyapunovConfig, spec: SafetySpec, system, policy, s0, key: jax
     return chosen, info
 
 
-__all__ = ["LyapunovConfig", "Quadratic", "certificate", "lyapunov_matrix", "placeholder", "shape"]
+__all__ = ["LyapunovConfig", "Quadratic", "certificate", "largest_level", "lyapunov_matrix", "placeholder", "shape"]
