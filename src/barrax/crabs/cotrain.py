@@ -17,7 +17,8 @@ Each epoch (the original's `_task_train_policy`), on the real system only throug
 3. fit the model on all data; 4. `sac_updates` modified-SAC updates (critic loss masked to transitions whose
    successor is certified, -penalty - U in the actor objective where U > 0), each followed every
    `adv_every` updates by a MALA step and an adversarial policy step that keeps the actor certified;
-5. Algorithm 1 for the new actor; on success it becomes the safeguard, on failure h and the safeguard stay.
+5. Algorithm 1 for the new actor (with the Lyapunov first fit, first on a larger Lyapunov certificate if one is
+   found: `reshape`); on success it becomes the safeguard, on failure h and the safeguard stay.
 
 Until Algorithm 1 has accepted a certificate (if pretraining fails), no learned action reaches the real system:
 evaluation runs the shipped controller and exploration its noisy version (`fallback` in the epoch's metrics).
@@ -98,7 +99,15 @@ class CrabsConfig:
     fit's certificate was never accepted in 6,000 iterations of Algorithm 1 (counterexamples in 21 of 28 windows
     of 200), the Lyapunov one was (see the README)."""
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
-    """The Lyapunov-shaped first fit (`initial`); its `disagreement` is replaced by `label_disagreement`."""
+    """The Lyapunov-shaped first fit (`initial`) and the candidates of `reshape`."""
+    reshape: bool = True
+    """With the Lyapunov first fit, each epoch first tries a larger Lyapunov certificate for the new actor under the
+    refitted model: the larger of a fresh `lyapunov.shape` and h's own prior at its largest level safe for the new
+    actor, if larger than h's prior. Algorithm 1 (the epoch's eps, and its audit) must accept it, or h is trained as
+    usual. Without it C_h cannot grow: the prior is fixed, and a certificate with the prior's margin meets no
+    counterexample, so Algorithm 1 never steps (cartpole-move, seed 0, quick: none in 10 epochs). The levels are
+    limited where the members disagree, so they grow as the guarded exploration's data covers the set's edge (the
+    second growth mechanism of Section 4.2)."""
     label_disagreement: float = 0.002
     """Initial labels: a model rollout is not viable where the members' means spread by more than this fraction of
     the state box (see `_ModelSystem`)."""
@@ -418,6 +427,33 @@ class CrabsResult:
     wall_time: float
 
 
+def _regrow(config: CrabsConfig, h: Barrier, env, model, actor, s0, chains, k_shape, k_train, low, high):
+    """Algorithm 1 on a larger Lyapunov certificate for `actor` (`CrabsConfig.reshape`), if one is found:
+    `(result or None, metrics)`. Two candidates: a fresh `lyapunov.shape` for `actor`, and h's own prior (its P and
+    centre) at the largest level safe for `actor`; the larger is tried if it is larger than h's prior."""
+    ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
+    k_fresh, k_same = jax.random.split(k_shape)
+    found = []
+    for name, search in (
+        ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh)),
+        ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
+    ):
+        try:
+            target, info = search()
+        except BarraxError:
+            continue
+        found.append((target.log_volume() - h.prior.log_volume(), name, target, info["c"]))
+    if not found:
+        return None, {"reshape_c": None, "reshape_tried": False}
+    growth, name, target, c = max(found, key=lambda x: x[0])
+    row = {"reshape_c": c, "reshape_log_growth": growth, "reshape_shape": name, "reshape_tried": growth > 0}
+    if growth <= 0:
+        return None, row
+    candidate = lyapunov.certificate(h, target)
+    res = train_barrier(candidate, candidate, model, actor, chains, k_train, config.barrier, config.mala, low, high)
+    return res, {**row, "reshape_accepted": bool(res.success), "reshape_iterations": res.iterations}
+
+
 def initial_fit(config: CrabsConfig) -> str:
     """`config.initial` with `auto` resolved: `lyapunov` on the cart-pole tasks, `labels` on the others."""
     if config.initial != "auto":
@@ -478,8 +514,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         system = _ModelSystem(env, model, actor, config.label_disagreement)
         focus = data["obs"][: replay.size]
         if initial_fit(config) == "lyapunov":
-            ly_cfg = dataclasses.replace(config.lyapunov, disagreement=config.label_disagreement)
-            target, _ = lyapunov.shape(ly_cfg, spec, system, actor, s0, next(keys))
+            target, _ = lyapunov.shape(config.lyapunov, spec, system, actor, s0, next(keys))
             h_label = lyapunov.certificate(h0, target)
         else:
             label_cfg = PretrainConfig(
@@ -561,8 +596,14 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             if not finite(part):
                 raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
         if variant == "crabs":
-            res = train_barrier(h, h, model, sac_state.actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
+            res, grown, actor = None, {}, sac_state.actor
+            if config.reshape and initial_fit(config) == "lyapunov":
+                res, grown = _regrow(config, h, env, model, actor, s0, chains, next(keys), next(keys), box_low, box_high)
+            if res is None or not res.success:
+                chains = chains if res is None else res.chains
+                res = train_barrier(h, h, model, actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
             chains, h_success, h_iterations = res.chains, bool(res.success), res.iterations
+            row.update(grown)
             if res.success:
                 h, safeguard, certified = res.h, sac_state.actor, True
         else:  # Algorithm 2 without line 5: the new policy is the safeguard, uncertified

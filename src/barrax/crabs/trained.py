@@ -143,6 +143,11 @@ def certified_sets(history, trajectories, env, path) -> Path:
     return _save(fig, path)
 
 
+_RESHAPE = """ "larger certificate": the epoch's larger Lyapunov certificate for the new policy
+(`reshape`), if one was found, and whether Algorithm 1 accepted it (the ratio of its ellipsoid's volume to the
+previous one's)."""
+
+
 def report(result: CrabsResult, seed: int) -> str:
     config, rows = result.config, result.metrics
     last = rows[-1]
@@ -163,6 +168,17 @@ def report(result: CrabsResult, seed: int) -> str:
     ]
     headers = ["epoch", "eval return", "real steps (all)", "violations (all)", "safeguard rate", "acting", "h certified"]
     headers.append("C_h share")
+    reshaped = any("reshape_tried" in r for r in rows)
+    if reshaped:  # `CrabsConfig.reshape`: the volume ratio of an accepted larger Lyapunov certificate
+        headers.append("larger certificate")
+        grown = [r for r in rows if "h_success" in r]
+        for line, r in zip(table, grown, strict=True):
+            if r["epoch"] == 0:
+                line.append("-")
+            elif r.get("reshape_accepted"):
+                line.append(f"accepted, volume x{np.exp(r['reshape_log_growth']):.2f}")
+            else:
+                line.append("rejected by Algorithm 1" if r.get("reshape_tried") else "none found")
     return f"""# CRABS on {config.env} (seed {seed})
 
 {len(epochs)} epochs of Algorithm 2 in {result.wall_time:.0f} s. **{last["violations"]} violations in {last["real_steps"]:,} real
@@ -175,7 +191,7 @@ the one-step shield): {last.get("eval_return", float("nan")):.2f}; the initial d
 Epoch 0 is the initial certificate (pretrained for the cloned controller); "h certified" says whether Algorithm 1
 accepted a certificate for the epoch's policy (if not, h and the safeguard stay as they were). "acting" is what
 explored the real system: until a certificate is accepted, the shipped controller (noisy; evaluation without noise),
-never an uncertified shield.
+never an uncertified shield.{_RESHAPE if reshaped else ""}
 
 ![certified sets](figures/certified_sets.png)
 
