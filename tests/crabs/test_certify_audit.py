@@ -177,3 +177,26 @@ def test_a_clean_iteration_leaves_the_certificate_unchanged():
     arrays = lambda b: jax.tree.leaves(eqx.filter(b, eqx.is_inexact_array))  # noqa: E731
     for a, b in zip(arrays(res.h), arrays(h)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_audit_draws_in_a_thin_lyapunov_certificates_own_ellipsoid():
+    from barrax.crabs import lyapunov
+    from barrax.crabs.certificate import Barrier
+
+    env, _, s0, low, high = _setup()
+    rot = jnp.array([[1.0, 1.0], [-1.0, 1.0]]) / jnp.sqrt(2.0)
+    scale = 2 / (high - low)  # a 20:1 ellipse tilted 45 degrees in box-scaled coordinates
+    P = (rot @ jnp.diag(jnp.array([1.0, 400.0])) @ rot.T) * jnp.outer(scale, scale)
+    quad = lyapunov.Quadratic(P, s0, s0, jnp.asarray(0.3), 8.0, env.spec.margin)
+    h = lyapunov.certificate(Barrier(env.spec, s0, (8,), key=jax.random.key(1)), quad)
+
+    def shell(s, a):  # states in the outer 5 % of V/c are pushed out by 5 %, the rest stay
+        return s0 + jnp.where(quad.value(s) > 0.95 * quad.c, 1.05, 1.0) * (s - s0)
+
+    n = 2000
+    states, mask = audit(h, _Model(shell), lambda s: jnp.zeros(1), jax.random.key(6), low, high, s0, 0.0, n, 4, 10)
+    mask = np.asarray(mask)
+    assert states.shape == (3 * n + 40, 2)
+    in_box, in_own = mask[: 2 * n + 40].sum(), mask[2 * n + 40 :].sum()
+    assert in_own > 50 and in_own > 3 * in_box
+    assert np.all(np.asarray(jax.vmap(quad.value)(states[mask])) > 0.95 * 0.3)

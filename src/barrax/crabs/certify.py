@@ -190,7 +190,10 @@ def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, ho
     uniform states of the certified set's bounding box (enlarged 1.5 times, located from the other states and then
     refined `AUDIT_REFINE` times from its own draws). Without the last, a certified set that is a small part of the
     box (an initial cart-pole certificate holds 0.005 % of it, 5 of 100,000 uniform states) has its boundary all but
-    unaudited."""
+    unaudited. A certificate whose `prior` can sample its own set (a `lyapunov.Quadratic`) also has `n_box` states
+    drawn uniformly in the prior's ellipsoid enlarged 1.1 times: a thin tilted ellipsoid fills a small part of its
+    bounding box (measured: 4 audits of a cartpole-swing certificate's bounding box found none of the 12
+    counterexamples that 200k draws in its ellipsoid found, all at V/c 0.94-0.99)."""
     k_box, k_roll, k_near, k_refine = jax.random.split(key, 4)
     d = low.shape[0]
     box = jax.random.uniform(k_box, (n_box, d), jnp.float32, low, high)
@@ -216,7 +219,9 @@ def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, ho
         for k in jax.random.split(k_refine, AUDIT_REFINE):
             bounds = refine(k, bounds)
         near = jax.random.uniform(k_near, (n_box, d), jnp.float32, *bounds)
-    states = jnp.concatenate([states, near])
+    prior = getattr(h, "prior", None)
+    own = prior.sample(jax.random.fold_in(key, 1), n_box, 1.1) if hasattr(prior, "sample") and n_box else states[:0]
+    states = jnp.concatenate([states, near, own])
     mask, _ = adversarial.counterexamples(h, model, policy, states, eps)
     return states, mask
 
