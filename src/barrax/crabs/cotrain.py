@@ -403,6 +403,27 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
     return state, adv_opt, chains, (*[jnp.nanmean(x) for x in means], jnp.sum(skipped))
 
 
+@eqx.filter_jit
+def _true_exits(h, env, policy, key, n: int = 100_000):
+    """(certified, exits): among `n` states drawn in h's prior's ellipsoid (1.3x; uniform in the box if h has none),
+    how many h certifies and how many of those the true dynamics under `policy` takes out of C_h in one step. A
+    diagnostic of the certificate on the real (JAX) system: never used for training."""
+    prior = h.prior
+    s = prior.sample(key, n, 1.3) if hasattr(prior, "sample") else env.spec.sample_box(key, n)
+    inside = jax.vmap(h)(s) >= 0
+    out = jax.vmap(lambda s: h(env.dynamics(s, policy(s))))(s) < 0
+    return jnp.sum(inside), jnp.sum(inside & out)
+
+
+def _soundness(h, env, safeguard, seed: int, epoch: int, variant: str, known: bool) -> dict:
+    """`_true_exits` of the epoch's (h, safeguard) as metrics, on a JAX system (`known`) with a certificate (not `sac`);
+    its key is its own, so that the diagnostic leaves training unchanged."""
+    if not known or variant == "sac":
+        return {}
+    certified, exits = _true_exits(h, env, safeguard, jax.random.fold_in(jax.random.key(seed), 1_000_000 + epoch))
+    return {"true_checked": int(certified), "true_exits": int(exits)}
+
+
 def _certified_fraction(h, env, key, n: int = 20_000) -> float:
     return float(jnp.mean(jax.vmap(h)(env.spec.sample_box(key, n)) >= 0))
 
@@ -547,6 +568,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             "h_success": h_success,
             "h_iterations": h_iterations,
             "certified_fraction": _certified_fraction(h, env, next(keys)),
+            **_soundness(h, env, safeguard, seed, 0, variant, gym_env is None),
             "time": time.perf_counter() - t_start,
         }
     )
@@ -620,6 +642,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
                 "h_success": h_success,
                 "h_iterations": h_iterations,
                 "certified_fraction": _certified_fraction(h, env, next(keys)),
+                **_soundness(h, env, safeguard, seed, epoch, variant, gym_env is None),
                 "time": time.perf_counter() - t_start,
             }
         )

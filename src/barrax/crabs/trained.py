@@ -143,6 +143,10 @@ def certified_sets(history, trajectories, env, path) -> Path:
     return _save(fig, path)
 
 
+_TRUE = """ "true exits / certified": a diagnostic on the true dynamics, never used in training: of 100k
+states drawn in the certificate's ellipsoid (1.3x; the box without one), how many it certifies, and how many of those
+one true step under the safeguard takes out of C_h (0 for a certificate that holds on the real system)."""
+
 _RESHAPE = """ "larger certificate": the epoch's larger Lyapunov certificate for the new policy
 (`reshape`), if one was found, and whether Algorithm 1 accepted it (the ratio of its ellipsoid's volume to the
 previous one's)."""
@@ -168,6 +172,11 @@ def report(result: CrabsResult, seed: int) -> str:
     ]
     headers = ["epoch", "eval return", "real steps (all)", "violations (all)", "safeguard rate", "acting", "h certified"]
     headers.append("C_h share")
+    audited = any("true_exits" in r for r in rows)
+    if audited:
+        headers.append("true exits / certified")
+        for line, r in zip(table, [r for r in rows if "h_success" in r], strict=True):
+            line.append(f"{r['true_exits']} / {r['true_checked']}" if "true_exits" in r else "-")
     reshaped = any("reshape_tried" in r for r in rows)
     if reshaped:  # `CrabsConfig.reshape`: the volume ratio of an accepted larger Lyapunov certificate
         headers.append("larger certificate")
@@ -191,7 +200,7 @@ the one-step shield): {last.get("eval_return", float("nan")):.2f}; the initial d
 Epoch 0 is the initial certificate (pretrained for the cloned controller); "h certified" says whether Algorithm 1
 accepted a certificate for the epoch's policy (if not, h and the safeguard stay as they were). "acting" is what
 explored the real system: until a certificate is accepted, the shipped controller (noisy; evaluation without noise),
-never an uncertified shield.{_RESHAPE if reshaped else ""}
+never an uncertified shield.{_TRUE if audited else ""}{_RESHAPE if reshaped else ""}
 
 ![certified sets](figures/certified_sets.png)
 
