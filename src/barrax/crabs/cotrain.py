@@ -618,12 +618,12 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             if not finite(part):
                 raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
         if variant == "crabs":
-            res, grown, actor = None, {}, sac_state.actor
+            res, grown, new_actor = None, {}, sac_state.actor
             if config.reshape and initial_fit(config) == "lyapunov":
-                res, grown = _regrow(config, h, env, model, actor, s0, chains, next(keys), next(keys), box_low, box_high)
+                res, grown = _regrow(config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high)
             if res is None or not res.success:
                 chains = chains if res is None else res.chains
-                res = train_barrier(h, h, model, actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
+                res = train_barrier(h, h, model, new_actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
             chains, h_success, h_iterations = res.chains, bool(res.success), res.iterations
             row.update(grown)
             if res.success:

@@ -155,7 +155,8 @@ previous one's)."""
 def report(result: CrabsResult, seed: int) -> str:
     config, rows = result.config, result.metrics
     last = rows[-1]
-    epochs = [r for r in rows if "h_success" in r and r["epoch"] >= 1]
+    epoch_rows = [r for r in rows if "h_success" in r]
+    epochs = [r for r in epoch_rows if r["epoch"] >= 1]
     table = [
         [
             str(r["epoch"]),
@@ -167,21 +168,19 @@ def report(result: CrabsResult, seed: int) -> str:
             "yes" if r["h_success"] else "no (h kept)",
             f"{r['certified_fraction']:.4f}",
         ]
-        for r in rows
-        if "h_success" in r
+        for r in epoch_rows
     ]
     headers = ["epoch", "eval return", "real steps (all)", "violations (all)", "safeguard rate", "acting", "h certified"]
     headers.append("C_h share")
     audited = any("true_exits" in r for r in rows)
     if audited:
         headers.append("true exits / certified")
-        for line, r in zip(table, [r for r in rows if "h_success" in r], strict=True):
+        for line, r in zip(table, epoch_rows, strict=True):
             line.append(f"{r['true_exits']} / {r['true_checked']}" if "true_exits" in r else "-")
     reshaped = any("reshape_tried" in r for r in rows)
     if reshaped:  # `CrabsConfig.reshape`: the volume ratio of an accepted larger Lyapunov certificate
         headers.append("larger certificate")
-        grown = [r for r in rows if "h_success" in r]
-        for line, r in zip(table, grown, strict=True):
+        for line, r in zip(table, epoch_rows, strict=True):
             if r["epoch"] == 0:
                 line.append("-")
             elif r.get("reshape_accepted"):
