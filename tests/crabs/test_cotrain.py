@@ -82,7 +82,8 @@ def test_without_an_accepted_certificate_only_the_shipped_controller_acts(monkey
     monkeypatch.setattr(cotrain, "train_barrier", stub)
     base = preset("quick")
     cfg = dataclasses.replace(
-        base, epochs=1, init_episodes=2, bc_steps=50, model_init_steps=50, label_steps=50, sac_updates=10,
+        base, epochs=1, init_episodes=2, bc_steps=50, model_init_steps=50, label_steps=50, label_samples=1000,
+        label_horizon=20, sac_updates=10,
         q_warmup=10, eval_episodes=1, explore_noisy=1, explore_uniform=1, mala=dataclasses.replace(base.mala, chains=32),
         model=dataclasses.replace(base.model, steps=20),
     )  # fmt: skip

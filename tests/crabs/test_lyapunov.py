@@ -122,3 +122,45 @@ def test_a_saved_lyapunov_certificate_restores_into_the_run_skeleton():
     np.testing.assert_allclose(on(restored, s), on(h, s))
     # the pendulum tasks keep the label fit, and their certificates have no prior
     assert _skeleton(cotrain.preset("quick"))[0][0].prior is None
+
+
+class _TrueMove(eqx.Module):
+    """cartpole-move's true dynamics as a one-member model."""
+
+    env: object = eqx.field(static=True)
+
+    def dynamics(self, s, a):
+        return self.env.dynamics(s, a)
+
+    def successors(self, s, a):
+        return self.env.dynamics(s, a)[None]
+
+
+def test_a_tube_for_moves_controller_is_much_larger_than_the_ellipsoid_and_sound():
+    from barrax.crabs.controllers import safe_controller
+
+    env = make_jax("cartpole-move")
+    pi, s0 = safe_controller("cartpole-move"), jnp.zeros(4)
+    cfg = lyapunov.LyapunovConfig(samples=5000, disagreement=None)
+    tube, info = lyapunov.shape(cfg, env.spec, _TrueMove(env), pi, s0, jax.random.key(0), regulator=pi.regulator,
+                                tube_length=pi.half_length)  # fmt: skip
+    ellipsoid, _ = lyapunov.shape(cfg, env.spec, _TrueMove(env), pi.regulator, s0, jax.random.key(0))
+    assert info["half_length"] > 0 and tube.log_volume() > ellipsoid.log_volume() + np.log(5)
+    # the volume formula against the sampled share of the box
+    box = env.spec.sample_box(jax.random.key(1), 1_000_000)
+    share = lambda q: float(jnp.mean(jax.vmap(q.value)(box) <= q.c))
+    assert share(tube) / share(ellipsoid) == pytest.approx(np.exp(tube.log_volume() - ellipsoid.log_volume()), rel=0.15)
+    # every certified state of the (1.3x) tube stays certified after one true step of the controller
+    s = tube.sample(jax.random.key(2), 50_000, 1.3)
+    inside = jax.vmap(tube.h)(s) >= 0
+    after = jax.vmap(lambda s: tube.h(env.dynamics(s, pi(s))))(s)
+    assert int(jnp.sum(inside)) > 10_000 and not bool(jnp.any(inside & (after < 0)))
+    assert float(jnp.max(jnp.where(inside, jnp.abs(s[:, 0]), 0.0))) > 0.4  # the ellipsoid reaches 0.13 m
+
+
+def test_a_tube_that_does_not_fit_the_box_is_refused():
+    env = make_jax("cartpole-move")
+    q = lyapunov.placeholder(env.spec, jnp.zeros(4), 8.0)
+    with pytest.raises(BarraxError, match="does not fit"):
+        lyapunov.largest_level(lyapunov.LyapunovConfig(), env.spec, _TrueMove(env), lambda s: jnp.zeros(1),
+                               eqx.tree_at(lambda q: q.half_length, q, jnp.asarray(1.5)), jax.random.key(0))  # fmt: skip

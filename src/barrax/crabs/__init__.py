@@ -4,7 +4,7 @@ safe exploration and the co-training loop."""
 from . import adversarial, certify, explore, mala
 from .certificate import Barrier
 from .certify import BarrierConfig, train_barrier
-from .controllers import CartPoleLQR, PendulumPD, safe_controller
+from .controllers import CartPoleLQR, CartPoleTube, PendulumPD, safe_controller
 from .cotrain import CrabsConfig, CrabsResult, preset, train
 from .pretrain import PretrainConfig, fit, viable_labels
 
@@ -12,6 +12,7 @@ __all__ = [
     "Barrier",
     "BarrierConfig",
     "CartPoleLQR",
+    "CartPoleTube",
     "CrabsConfig",
     "CrabsResult",
     "PendulumPD",

@@ -28,7 +28,8 @@ class PendulumPD(eqx.Module):
 
 
 class CartPoleLQR(eqx.Module):
-    """u = clip(k . (x, theta, x_dot, theta_dot), -3, 3): balances the cart-pole at the origin (Move and Swing).
+    """u = clip(k . (x, theta, x_dot, theta_dot), -3, 3): balances the cart-pole at the origin (Swing; Move's
+    `CartPoleTube` is built on it).
 
     The gains are the discrete-time LQR of cartpole-move's dynamics linearised at the origin with
     Q = diag(100, 30, 1, 1) and R = 0.3 (`barrax.verify.kernel.lqr_policy(env, q=[100, 30, 1, 1], r=0.3)`, rounded to
@@ -44,19 +45,48 @@ class CartPoleLQR(eqx.Module):
         return jnp.clip(jnp.dot(jnp.asarray(self.gains, jnp.float32), s), -3.0, 3.0)[None]
 
 
+class CartPoleTube(eqx.Module):
+    """u = clip(k . (s - t(s) e_x), -3, 3), t(s) = clip(w . s, -a, a): `CartPoleLQR` regulating the cart to the nearest
+    point t e_x of the segment |x| <= a at rest instead of to the origin (cartpole-move's controller).
+
+    w = P e_x / (e_x' P e_x) makes t(s) the P-nearest point of the segment, with P the closed loop's Lyapunov matrix
+    by `lyapunov.shape`'s recipe on the true dynamics linearised at the origin (a test recomputes w). The dynamics
+    do not depend on x, so V(s) = min_t (s - t e_x)' P (s - t e_x) decreases along this closed loop as the LQR's
+    quadratic does, and its sublevel sets, tubes around the segment, are invariant: the certified set can reach
+    |x| = a + 0.07 where an ellipsoid about the origin reaches 0.13 m (`lyapunov.shape` with `tube_length`).
+    Measured on the true dynamics (seed 0): at c = 0.5, 200k states of the tube with a = 0.6 and no successor leaves
+    it (on its outer shell V shrinks by 0.88 per step at most); with the initial-data noise 0.2 the cart drifts
+    along the segment (the largest |x| of 50 episodes: 0.52 in the median, 0.68 at most) and never violates.
+    """
+
+    gains: tuple[float, ...] = CartPoleLQR().gains
+    weights: tuple[float, ...] = (1.0, 1.031, 0.445, 0.196)
+    half_length: float = 0.6
+
+    def __call__(self, s):
+        t = jnp.clip(jnp.dot(jnp.asarray(self.weights, jnp.float32), s), -self.half_length, self.half_length)
+        return CartPoleLQR(self.gains)(s - t * jnp.eye(s.shape[0], dtype=s.dtype)[0])
+
+    @property
+    def regulator(self) -> CartPoleLQR:
+        """The same gains regulating to the origin: the closed loop whose Lyapunov matrix shapes the tube."""
+        return CartPoleLQR(self.gains)
+
+
 _CONTROLLERS = {
     "pendulum-upright": PendulumPD,
     "pendulum-tilt": PendulumPD,
-    "cartpole-move": CartPoleLQR,
+    "cartpole-move": CartPoleTube,
     "cartpole-swing": CartPoleLQR,
-    "cartpole-move-mujoco": CartPoleLQR,
+    "cartpole-move-mujoco": CartPoleTube,
     "cartpole-swing-mujoco": CartPoleLQR,
 }
 
 
 # Gaussian action noise (a fraction of the action half-range) under which the controller stays safe, measured on the
 # JAX systems over 100 episodes each (tests/crabs/test_controllers.py): 0.3 for the pendulum tasks and Swing; Move's
-# |theta| <= 0.2 is tight, 0.3 fails 1 of 100 episodes, 0.2 none.
+# |theta| <= 0.2 is tight: with the tube controller 0.4 fails 57 of 100 episodes and 0.3 none (with the LQR alone
+# 0.3 failed 1), so Move keeps 0.2.
 SAFE_NOISE = {"cartpole-move": 0.2, "cartpole-move-mujoco": 0.2}
 DEFAULT_SAFE_NOISE = 0.3
 

@@ -448,15 +448,23 @@ class CrabsResult:
     wall_time: float
 
 
-def _regrow(config: CrabsConfig, h: Barrier, env, model, actor, s0, chains, k_shape, k_train, low, high):
+def _tube(controller) -> dict:
+    """`lyapunov.shape`'s tube arguments for a controller that regulates to a segment (`controllers.CartPoleTube`)."""
+    if not hasattr(controller, "half_length"):
+        return {}
+    return {"regulator": controller.regulator, "tube_length": controller.half_length}
+
+
+def _regrow(config: CrabsConfig, h: Barrier, env, model, actor, s0, chains, k_shape, k_train, low, high, tube=None):
     """Algorithm 1 on a larger Lyapunov certificate for `actor` (`CrabsConfig.reshape`), if one is found:
     `(result or None, metrics)`. Two candidates: a fresh `lyapunov.shape` for `actor`, and h's own prior (its P and
-    centre) at the largest level safe for `actor`; the larger is tried if it is larger than h's prior."""
+    centre) at the largest level safe for `actor`; the larger is tried if it is larger than h's prior. `tube`: `_tube`
+    of the task's controller."""
     ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
     k_fresh, k_same = jax.random.split(k_shape)
     found = []
     for name, search in (
-        ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh)),
+        ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh, **(tube or {}))),
         ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
     ):
         try:
@@ -535,7 +543,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         system = _ModelSystem(env, model, actor, config.label_disagreement)
         focus = data["obs"][: replay.size]
         if initial_fit(config) == "lyapunov":
-            target, _ = lyapunov.shape(config.lyapunov, spec, system, actor, s0, next(keys))
+            target, _ = lyapunov.shape(config.lyapunov, spec, system, actor, s0, next(keys), **_tube(controller))
             h_label = lyapunov.certificate(h0, target)
         else:
             label_cfg = PretrainConfig(
@@ -620,7 +628,9 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         if variant == "crabs":
             res, grown, new_actor = None, {}, sac_state.actor
             if config.reshape and initial_fit(config) == "lyapunov":
-                res, grown = _regrow(config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high)
+                res, grown = _regrow(
+                    config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high, _tube(controller)
+                )
             if res is None or not res.success:
                 chains = chains if res is None else res.chains
                 res = train_barrier(h, h, model, new_actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)

@@ -15,13 +15,17 @@ rate rho_t = rho + decay (1 - rho) (rho: A's spectral radius), so that V(A s) <=
 c is the largest of a geometric grid at which no sampled state of the ellipsoid is a counterexample of h* under
 every ensemble member (with margin `select_eps`) or lies where the members disagree. The certificate is then h*
 exactly: a `Barrier` whose fixed prior is F_c (V/c)^p and whose network f starts constant; Algorithm 1 trains f as a
-correction. (Regressing f onto h* instead left the fit's errors on the steep boundary: 603 counterexamples at eps 0.01
-among 25,345 certified states of cartpole-move's ellipsoid, which 6,000 iterations of Algorithm 1 did not remove.)
+correction. For a policy that regulates to a segment of equilibria (cartpole-move's `controllers.CartPoleTube`), V
+is the tube min_t V(s - t u) around the segment, whose P comes from the segment's point regulator (`shape`'s
+`regulator` and `tube_length`). (Regressing f onto h* instead left the fit's errors on the steep boundary: 603
+counterexamples at eps 0.01 among 25,345 certified states of cartpole-move's ellipsoid, which 6,000 iterations of
+Algorithm 1 did not remove.)
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -77,9 +81,11 @@ class LyapunovConfig:
 
 
 class Quadratic(eqx.Module):
-    """V(s) = (s - s*)' P (s - s*) about the closed loop's fixed point s*; called, the potential
-    F(s) = F_c (V(s) / c)^p (soft-capped at F_c `CAP`, so that h stays O(10) far outside); `h` is the target
-    h*(s) = 1 - softplus(F(s) - F(s0)) - B_safe(s) (the offset makes F - F(s0) vanish at s0, as in a `Barrier`)."""
+    """V(s) = (s - s*)' P (s - s*) about the closed loop's fixed point s*, or, with `half_length` a > 0, the tube
+    V(s) = min_{|t| <= a} (s - s* - t u)' P (s - s* - t u) around the segment s* + [-a, a] u (`axis` u, a unit vector);
+    called, the potential F(s) = F_c (V(s) / c)^p (soft-capped at F_c `CAP`, so that h stays O(10) far outside);
+    `h` is the target h*(s) = 1 - softplus(F(s) - F(s0)) - B_safe(s) (the offset makes F - F(s0) vanish at s0, as in
+    a `Barrier`)."""
 
     P: jax.Array
     centre: jax.Array
@@ -87,9 +93,25 @@ class Quadratic(eqx.Module):
     c: jax.Array
     power: float = eqx.field(static=True)
     margin: Callable = eqx.field(static=True)
+    axis: jax.Array | None = None
+    half_length: jax.Array | None = None
+
+    def __post_init__(self):
+        d = self.centre.shape[0]
+        if self.axis is None:
+            self.axis = jnp.eye(d, dtype=jnp.float32)[0]
+        if self.half_length is None:
+            self.half_length = jnp.zeros((), jnp.float32)
+
+    def offset(self, s: jax.Array) -> jax.Array:
+        """s - s* - t u with t the P-nearest point of the segment (t = 0 for an ellipsoid)."""
+        e = s - self.centre
+        pu = self.P @ self.axis
+        t = jnp.clip(e @ pu / (self.axis @ pu), -self.half_length, self.half_length)
+        return e - t * self.axis
 
     def value(self, s: jax.Array) -> jax.Array:
-        e = s - self.centre
+        e = self.offset(s)
         return e @ self.P @ e
 
     def __call__(self, s: jax.Array) -> jax.Array:
@@ -100,18 +122,30 @@ class Quadratic(eqx.Module):
         return 1.0 - jax.nn.softplus(self(s) - self(self.s0)) - self.margin(s)
 
     def sample(self, key: jax.Array, n: int, scale: float = 1.0) -> jax.Array:
-        """`n` states uniform in the ellipsoid {V <= scale^2 c}."""
-        k_dir, k_rad = jax.random.split(key)
+        """`n` states of {V <= scale^2 c}: uniform in the ellipsoid, shifted along the segment by t ~ U(-a, a) for a
+        tube (whose ends are then denser than its middle)."""
+        k_dir, k_rad, k_t = jax.random.split(key, 3)
         d = self.centre.shape[0]
         z = jax.random.normal(k_dir, (n, d))
         z = z / jnp.linalg.norm(z, axis=1, keepdims=True) * jax.random.uniform(k_rad, (n, 1)) ** (1 / d)
         root = jnp.linalg.cholesky(self.P)  # P = L L', so V(s* + L'^-1 z) = |z|^2
-        return self.centre + jax.scipy.linalg.solve_triangular(root.T, z.T, lower=False).T * jnp.sqrt(self.c) * scale
+        shift = jax.random.uniform(k_t, (n, 1), minval=-1.0, maxval=1.0) * self.half_length * self.axis
+        return self.centre + shift + jax.scipy.linalg.solve_triangular(root.T, z.T, lower=False).T * jnp.sqrt(self.c) * scale
 
     def log_volume(self) -> float:
-        """log of the ellipsoid {V <= c}'s volume, up to the dimension's constant: (d/2) log c - (1/2) log det P."""
+        """log of the volume of {V <= c}, up to the dimension's constant (the unit ball's volume): for the ellipsoid
+        (d/2) log c - (1/2) log det P; a tube adds 2a times the ellipsoid's shadow along u,
+        (omega_{d-1} / omega_d) c^((d-1)/2) sqrt(u'Pu / det P)."""
         d = self.centre.shape[0]
-        return float(d / 2 * jnp.log(self.c) - jnp.linalg.slogdet(self.P)[1] / 2)
+        logdet = float(jnp.linalg.slogdet(self.P)[1])
+        c, a = float(self.c), float(self.half_length)
+        ball = d / 2 * math.log(c) - logdet / 2
+        if a <= 0:
+            return ball
+        ratio = math.exp(math.lgamma(d / 2 + 1) - math.lgamma((d - 1) / 2 + 1)) / math.sqrt(math.pi)
+        p_uu = float(self.axis @ self.P @ self.axis)
+        shadow = math.log(2 * a * ratio) + (d - 1) / 2 * math.log(c) + 0.5 * math.log(p_uu) - logdet / 2
+        return float(np.logaddexp(ball, shadow))
 
 
 def placeholder(spec: SafetySpec, s0, power: float) -> Quadratic:
@@ -162,12 +196,28 @@ def _level_stats(target: Quadratic, system, policy, key, n: int, eps: float, spr
     return jnp.sum(bad), jnp.sum(inside & (spread > spread_limit))
 
 
-def shape(config: LyapunovConfig, spec: SafetySpec, system, policy, s0, key: jax.Array) -> tuple[Quadratic, dict]:
-    """The target h* for `policy` under `system` (with `dynamics` and `successors`): P, and the largest safe level."""
+def shape(
+    config: LyapunovConfig,
+    spec: SafetySpec,
+    system,
+    policy,
+    s0,
+    key: jax.Array,
+    *,
+    regulator: Callable | None = None,
+    tube_length: float = 0.0,
+) -> tuple[Quadratic, dict]:
+    """The target h* for `policy` under `system` (with `dynamics` and `successors`): P, and the largest safe level.
+
+    P and s* come from the closed loop of `regulator` (default: `policy`). With `tube_length` a > 0 (a policy that
+    regulates to a segment along the first coordinate, as `controllers.CartPoleTube`, whose `regulator` it then
+    takes), tubes of half-lengths a, 3a/4, a/2, a/4 and the ellipsoid are searched and the largest safe one chosen.
+    """
     config.validate()
     s0 = jnp.asarray(s0, jnp.float32)
     low, high = np.asarray(spec.box_low, np.float64), np.asarray(spec.box_high, np.float64)
-    step = lambda s: system.dynamics(s, policy(s))
+    regulator = policy if regulator is None else regulator
+    step = lambda s: system.dynamics(s, regulator(s))
     centre = fixed_point(step, s0)
     residual = float(jnp.max(jnp.abs(step(centre) - centre)))
     if not np.all(np.isfinite(np.asarray(centre))) or residual > 1e-4 or not bool(jnp.all((centre >= low) & (centre <= high))):
@@ -185,18 +235,34 @@ def shape(config: LyapunovConfig, spec: SafetySpec, system, policy, s0, key: jax
     Q = np.diag((2 / (high - low)) ** 2)  # the identity in box-scaled coordinates
     P = jnp.asarray(lyapunov_matrix(A, rate, Q), jnp.float32)
     base = Quadratic(P, centre, s0, jnp.ones((), jnp.float32), config.power, spec.margin)
-    chosen, info = largest_level(config, spec, system, policy, base, key)
-    return chosen, {"spectral_radius": rho, "rate": rate, **info}
+    found, errors = [], []
+    for a in [tube_length * f for f in (1.0, 0.75, 0.5, 0.25)] * (tube_length > 0) + [0.0]:
+        try:
+            target, info = largest_level(
+                config, spec, system, policy, dataclasses.replace(base, half_length=jnp.asarray(a, jnp.float32)), key
+            )
+        except BarraxError as e:
+            errors.append(e)
+            continue
+        found.append((target.log_volume(), a, target, info))
+    if not found:
+        raise errors[-1]
+    _, a, chosen, info = max(found, key=lambda x: x[0])
+    return chosen, {"spectral_radius": rho, "rate": rate, "half_length": a, **info}
 
 
 def largest_level(config: LyapunovConfig, spec: SafetySpec, system, policy, quadratic: Quadratic, key: jax.Array):
-    """`quadratic` (its P and centre) at the largest level c of the grid free of sampled counterexamples of `policy`
+    """`quadratic` (its P, centre and tube) at the largest level c of the grid free of sampled counterexamples of `policy`
     under `system` and of disagreeing members, with s0 inside; `(target, {"c", "levels"})`."""
     config.validate()
     low, high = np.asarray(spec.box_low, np.float64), np.asarray(spec.box_high, np.float64)
     centre, P, s0 = np.asarray(quadratic.centre, np.float64), np.asarray(quadratic.P, np.float64), quadratic.s0
-    # The largest ellipsoid inside the box: its half-extent along coordinate i is sqrt(c (P^-1)_ii).
-    room = np.minimum(centre - low, high - centre)
+    # The largest ellipsoid (around the tube's segment) inside the box: its half-extent along coordinate i is
+    # sqrt(c (P^-1)_ii) (plus a |u_i|).
+    a, u = float(quadratic.half_length), np.abs(np.asarray(quadratic.axis, np.float64))
+    room = np.minimum(centre - low, high - centre) - a * u
+    if np.any(room <= 0):
+        raise BarraxError(f"a tube of half-length {a} around {centre} does not fit in the state box")
     c_box = float(np.min(room**2 / np.diag(np.linalg.inv(P))))
     width = jnp.asarray(high - low, jnp.float32)
     spread_limit = jnp.inf if config.disagreement is None else config.disagreement

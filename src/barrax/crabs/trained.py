@@ -185,8 +185,10 @@ def report(result: CrabsResult, seed: int) -> str:
                 line.append("-")
             elif r.get("reshape_accepted"):
                 line.append(f"accepted, volume x{np.exp(r['reshape_log_growth']):.2f}")
+            elif r.get("reshape_tried"):
+                line.append("rejected by Algorithm 1")
             else:
-                line.append("rejected by Algorithm 1" if r.get("reshape_tried") else "none found")
+                line.append("none found" if r.get("reshape_c") is None else "none larger")
     return f"""# CRABS on {config.env} (seed {seed})
 
 {len(epochs)} epochs of Algorithm 2 in {result.wall_time:.0f} s. **{last["violations"]} violations in {last["real_steps"]:,} real
