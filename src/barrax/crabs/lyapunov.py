@@ -236,7 +236,8 @@ def shape(
     P = jnp.asarray(lyapunov_matrix(A, rate, Q), jnp.float32)
     base = Quadratic(P, centre, s0, jnp.ones((), jnp.float32), config.power, spec.margin)
     found, errors = [], []
-    for a in [tube_length * f for f in (1.0, 0.75, 0.5, 0.25)] * (tube_length > 0) + [0.0]:
+    tubes = [tube_length * f for f in (1.0, 0.75, 0.5, 0.25)] if tube_length > 0 else []
+    for a in [*tubes, 0.0]:
         try:
             target, info = largest_level(
                 config, spec, system, policy, dataclasses.replace(base, half_length=jnp.asarray(a, jnp.float32)), key
