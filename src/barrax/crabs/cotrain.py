@@ -405,7 +405,7 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
 
 @eqx.filter_jit
 def _true_exits(h, env, policy, key, n: int = 100_000):
-    """(certified, exits): among `n` states drawn in h's prior's ellipsoid (1.3x; uniform in the box if h has none),
+    """(certified, exits): among `n` states drawn in h's prior's set (1.3x; uniform in the box if h has none),
     how many h certifies and how many of those the true dynamics under `policy` takes out of C_h in one step. A
     diagnostic of the certificate on the real (JAX) system: never used for training."""
     prior = h.prior
@@ -502,6 +502,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     box_low, box_high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
     keys = iter(jax.random.split(jax.random.key(seed), 64 + 16 * config.epochs))
     controller = safe_controller(twin(config.env))
+    tube = _tube(controller)
     d, m = spec.dim, int(np.prod(env.action_space.shape))
     replay = _Replay(config.buffer_size, d, m)
     counts = {"real_steps": 0, "violations": 0, "episodes": 0}
@@ -543,7 +544,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         system = _ModelSystem(env, model, actor, config.label_disagreement)
         focus = data["obs"][: replay.size]
         if initial_fit(config) == "lyapunov":
-            target, _ = lyapunov.shape(config.lyapunov, spec, system, actor, s0, next(keys), **_tube(controller))
+            target, _ = lyapunov.shape(config.lyapunov, spec, system, actor, s0, next(keys), **tube)
             h_label = lyapunov.certificate(h0, target)
         else:
             label_cfg = PretrainConfig(
@@ -629,7 +630,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
             res, grown, new_actor = None, {}, sac_state.actor
             if config.reshape and initial_fit(config) == "lyapunov":
                 res, grown = _regrow(
-                    config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high, _tube(controller)
+                    config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high, tube
                 )
             if res is None or not res.success:
                 chains = chains if res is None else res.chains
