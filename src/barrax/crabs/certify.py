@@ -116,22 +116,28 @@ def _where(cond: jax.Array, new, old):
     return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
 
 
+def _hyper(cfg: BarrierConfig) -> dict:
+    """The step's float settings as traced scalars, so that pretraining and the epochs (which differ in them and in
+    the iteration budgets) share one compiled `_chunk`."""
+    return {k: jnp.float32(getattr(cfg, k)) for k in ("lr", "weight_decay", "eps", "reg_coef")}
+
+
 @eqx.filter_jit
-def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, cfg: BarrierConfig, mcfg, n: int):
-    opt = optimizer(cfg)
+def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, hyper, max_cx: int, mcfg, n: int):
+    opt = optax.adamw(hyper["lr"], weight_decay=hyper["weight_decay"])
     pool_s, pool_on = pool
 
     def iteration(carry, k):
         params, opt_state, chains = carry
         h = eqx.combine(params, static)
-        chains, _ = mala.run(chains, k, adversarial.chain_objective, (h, model, policy, cfg.eps), low, high, mcfg, 1)
+        chains, _ = mala.run(chains, k, adversarial.chain_objective, (h, model, policy, hyper["eps"]), low, high, mcfg, 1)
         states = jnp.concatenate([chains.s, pool_s])
         active = jnp.concatenate([jnp.ones(chains.s.shape[0], bool), pool_on])
 
         def loss(p):
             h = eqx.combine(p, static)
             return adversarial.barrier_loss(
-                h, h_ref, model, policy, states, cfg.eps, cfg.reg_coef, cfg.max_counterexamples, active=active
+                h, h_ref, model, policy, states, hyper["eps"], hyper["reg_coef"], max_cx, active=active
             )
 
         (_, stats), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
@@ -259,15 +265,30 @@ def train_barrier(
 
     b_low, b_high, chains = search_box(h, k_box, keep=True)
     if cfg.burn_in:
-        params = (h, model, policy, cfg.eps)
+        params = (h, model, policy, jnp.float32(cfg.eps))
         chains, _ = mala.run(chains, k_burn, adversarial.chain_objective, params, b_low, b_high, mcfg, cfg.burn_in)
     params, static = _split(h)
     opt_state = optimizer(cfg).init(params)
+    hyper = _hyper(cfg)
     counts_all, clean, confirming, it = [], 0, False, 0
     pool = _Pool(max(cfg.audit_pool, 1), h.s0)
     for k in jax.random.split(k_loop, -(-cfg.max_iters // cfg.chunk)):
         params, opt_state, chains, counts = _chunk(
-            params, static, opt_state, h_ref, model, policy, chains, pool.arrays(), k, b_low, b_high, cfg, mcfg, cfg.chunk
+            params,
+            static,
+            opt_state,
+            h_ref,
+            model,
+            policy,
+            chains,
+            pool.arrays(),
+            k,
+            b_low,
+            b_high,
+            hyper,
+            cfg.max_counterexamples,
+            mcfg,
+            cfg.chunk,
         )
         counts = np.asarray(counts)
         if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params)):
@@ -318,7 +339,9 @@ class _Pool:
 def _audit(h, model, policy, key, low, high, cfg: BarrierConfig) -> jax.Array | None:
     if not cfg.audit_box and not cfg.audit_rollouts:
         return None
-    states, mask = audit(h, model, policy, key, low, high, h.s0, cfg.eps, cfg.audit_box, cfg.audit_rollouts, cfg.audit_horizon)
+    states, mask = audit(
+        h, model, policy, key, low, high, h.s0, jnp.float32(cfg.eps), cfg.audit_box, cfg.audit_rollouts, cfg.audit_horizon
+    )
     mask = np.asarray(mask)
     return jnp.asarray(np.asarray(states)[mask]) if mask.any() else None
 
