@@ -426,7 +426,7 @@ class Buffer:
 # --- the policy update (Eq. 5 + lambda eta^2) ------------------------------------------------------------------
 
 
-def _policy_objective(policy, model, B, env, key, cfg):
+def _policy_objective(policy, model, B, env, key, cfg, lam=None):
     spec = env.spec
     k0, k1 = jax.random.split(key)
     s0 = jax.vmap(spec.sample_initial)(jax.random.split(k0, cfg.policy_rollouts)).astype(jnp.float32)
@@ -445,7 +445,7 @@ def _policy_objective(policy, model, B, env, key, cfg):
 
     j_hat, b_max = jax.vmap(one)(jax.random.split(k1, cfg.policy_rollouts), s0)
     j_hat, eta = jnp.mean(j_hat), (jnp.max(b_max) if cfg.eta_over == "max" else jnp.mean(b_max))
-    loss = -j_hat / spec.horizon + cfg.lam * eta**2
+    loss = -j_hat / spec.horizon + (cfg.lam if lam is None else lam) * eta**2
     return loss, {"j_hat": j_hat, "eta": eta, "policy_loss": loss}
 
 
@@ -459,14 +459,17 @@ def _policy_optimizer(cfg: SoftBarrierConfig):
 
 
 @eqx.filter_jit
-def policy_update(policy: Policy, opt_state, model, B, env: SafeEnv, key: jax.Array, cfg: SoftBarrierConfig):
-    """`cfg.policy_steps` Adam steps on -(J_hat / T) + lambda eta^2 through the model (one `lax.scan`)."""
+def policy_update(
+    policy: Policy, opt_state, model, B, env: SafeEnv, key: jax.Array, cfg: SoftBarrierConfig, lam: jax.Array | None = None
+):
+    """`cfg.policy_steps` Adam steps on -(J_hat / T) + lambda eta^2 through the model (one `lax.scan`); lambda is
+    `lam` if given (traced: other values do not recompile), else `cfg.lam`."""
     _TRACES.append("policy_update")
     params, static = eqx.partition(policy, eqx.is_inexact_array)
     opt = _policy_optimizer(cfg)
 
     def loss_fn(p, k):
-        return _policy_objective(eqx.combine(p, static), model, B, env, k, cfg)
+        return _policy_objective(eqx.combine(p, static), model, B, env, k, cfg, lam)
 
     def body(carry, k):
         p, o = carry
@@ -573,7 +576,9 @@ def train_seeds(
     loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else spec.is_unsafe
     for it in range(config.iterations):
         t0 = time.perf_counter()
-        carry, keys, out = _iteration(carry, keys, env, config, loop_unsafe, coords)
+        # lambda is traced (the static config holds 0), so the lambda = 0 ablation shares the compiled iteration
+        static = dataclasses.replace(config, lam=0.0)
+        carry, keys, out = _iteration(carry, keys, env, static, loop_unsafe, coords, jnp.float32(config.lam))
         out = jax.device_get(out)
         elapsed = time.perf_counter() - t0
         for i, seed in enumerate(seeds):
@@ -663,8 +668,9 @@ def _init_carry(seeds, env, config, capacity):
 
 
 @eqx.filter_jit
-def _iteration(carry, keys, env, config, loop_unsafe, coords):
-    """Algorithm 1, lines 3-7, for every seed (vmapped): real episodes, model fit, barrier fit, policy update."""
+def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
+    """Algorithm 1, lines 3-7, for every seed (vmapped): real episodes, model fit, barrier fit, policy update (with
+    the traced `lam` for `config.lam`)."""
     _TRACES.append("iteration")
     spec = env.spec
 
@@ -675,7 +681,7 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords):
         model, m_opt, m_metrics = nsde.fit(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
         tm = transition(model)
         B, b_metrics = _barrier._fit_unchecked(c["B"], tm, c["policy"], loop_unsafe, spec, k_b, config.barrier, coords)
-        policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config)
+        policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config, lam)
         diag = barrier_diagnostics(B, tm, policy, env, k_diag)
         out = {
             "steps": jnp.sum(eps["alive"]),
