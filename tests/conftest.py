@@ -110,15 +110,14 @@ def sde2d_tiny() -> dict:
 
 
 @pytest.fixture(scope="session")
-def crabs_tiny(tmp_path_factory):
-    """`crabs-fig2` on pendulum-upright at a tiny CRABS budget (2 epochs), all three variants, seed 0, shared by the
-    CRABS loop tests and the experiment's test (group "crabs-tiny"): (output dir, {variant: CrabsResult})."""
+def crabs_tiny_config():
+    """`(task, variant, epochs=2) -> CrabsConfig`: the quick preset at the tiny budget of `crabs_tiny`. Tests that
+    train CRABS use it, so their programs match the fixture's and come from the compilation cache."""
     import dataclasses
 
     from barrax.crabs import cotrain
-    from barrax.experiments import crabs_fig2
 
-    def tiny(preset, task, variant, epochs=None):
+    def tiny(task, variant, epochs=None):
         cfg = cotrain.preset("quick")
         return dataclasses.replace(
             cfg,
@@ -139,6 +138,19 @@ def crabs_tiny(tmp_path_factory):
             explore_noisy=1,
             explore_uniform=1,
         )
+
+    return tiny
+
+
+@pytest.fixture(scope="session")
+def crabs_tiny(tmp_path_factory, crabs_tiny_config):
+    """`crabs-fig2` on pendulum-upright at a tiny CRABS budget (2 epochs), all three variants, seed 0, shared by the
+    CRABS loop tests and the experiment's test (group "crabs-tiny"): (output dir, {variant: CrabsResult})."""
+    from barrax.crabs import cotrain
+    from barrax.experiments import crabs_fig2
+
+    def tiny(preset, task, variant, epochs=None):
+        return crabs_tiny_config(task, variant, epochs)
 
     results, train = {}, cotrain.train
 

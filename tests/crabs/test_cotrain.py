@@ -65,7 +65,7 @@ def test_train_run_refuses_an_existing_directory_before_training(tmp_path):
     assert list((tmp_path / "run").iterdir()) == []
 
 
-def test_without_an_accepted_certificate_only_the_shipped_controller_acts(monkeypatch):
+def test_without_an_accepted_certificate_only_the_shipped_controller_acts(monkeypatch, crabs_tiny_config):
     """Pretraining fails (Algorithm 1 is stubbed to fail once, then to accept): the epoch before acceptance
     evaluates the controller itself, explores with its noisy version, never shields; after acceptance the shielded
     policy acts."""
@@ -80,13 +80,7 @@ def test_without_an_accepted_certificate_only_the_shipped_controller_acts(monkey
         return BarrierResult(h_ref if len(calls) == 1 else h, chains, len(calls) > 1, 1, np.zeros(1, int))
 
     monkeypatch.setattr(cotrain, "train_barrier", stub)
-    base = preset("quick")
-    cfg = dataclasses.replace(
-        base, epochs=1, init_episodes=2, bc_steps=50, model_init_steps=50, label_steps=50, label_samples=1000,
-        label_horizon=20, sac_updates=10,
-        q_warmup=10, eval_episodes=1, explore_noisy=1, explore_uniform=1, mala=dataclasses.replace(base.mala, chains=32),
-        model=dataclasses.replace(base.model, steps=20),
-    )  # fmt: skip
+    cfg = crabs_tiny_config("pendulum-upright", "crabs", epochs=1)  # the shared run's programs, mostly cached
     res = cotrain.train(cfg, 0)
     rows = res.metrics
     assert len(calls) == 2 and not rows[0]["h_success"] and rows[1]["h_success"]
