@@ -24,7 +24,7 @@ test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	rm -f .pytest-report.xml
 	@# a test whose worker crashed (an intermittent native fault in XLA) is rerun once, only if nothing else failed
-	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=15 --junitxml=.pytest-report.xml -m "not slow" tests \
+	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=30 --junitxml=.pytest-report.xml -m "not slow" tests \
 		|| $(BIN)/python tests/rerun_crashed.py .pytest-report.xml -p no:cacheprovider --durations=5
 
 test-slow: $(STAMP)
