@@ -574,11 +574,11 @@ def train_seeds(
     rows: list[list[dict]] = [[] for _ in seeds]
     coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
     loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else spec.is_unsafe
+    # lambda is traced (the static config holds 0), so the lambda = 0 ablation shares the compiled iteration
+    static, lam = dataclasses.replace(config, lam=0.0), jnp.float32(config.lam)
     for it in range(config.iterations):
         t0 = time.perf_counter()
-        # lambda is traced (the static config holds 0), so the lambda = 0 ablation shares the compiled iteration
-        static = dataclasses.replace(config, lam=0.0)
-        carry, keys, out = _iteration(carry, keys, env, static, loop_unsafe, coords, jnp.float32(config.lam))
+        carry, keys, out = _iteration(carry, keys, env, static, loop_unsafe, coords, lam)
         out = jax.device_get(out)
         elapsed = time.perf_counter() - t0
         for i, seed in enumerate(seeds):
