@@ -100,8 +100,9 @@ class BarrierResult(NamedTuple):
     """Counterexamples among the chains per iteration."""
 
 
-def optimizer(cfg: BarrierConfig) -> optax.GradientTransformation:
-    return optax.adamw(cfg.lr, weight_decay=cfg.weight_decay)
+def optimizer(lr, weight_decay) -> optax.GradientTransformation:
+    """Algorithm 1's AdamW (floats, or the traced scalars of `_hyper`: the state's structure is the same)."""
+    return optax.adamw(lr, weight_decay=weight_decay)
 
 
 def _split(h: Barrier):
@@ -124,7 +125,7 @@ def _hyper(cfg: BarrierConfig) -> dict:
 
 @eqx.filter_jit
 def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, hyper, max_cx: int, mcfg, n: int):
-    opt = optax.adamw(hyper["lr"], weight_decay=hyper["weight_decay"])
+    opt = optimizer(hyper["lr"], hyper["weight_decay"])
     pool_s, pool_on = pool
 
     def iteration(carry, k):
@@ -268,7 +269,7 @@ def train_barrier(
         params = (h, model, policy, jnp.float32(cfg.eps))
         chains, _ = mala.run(chains, k_burn, adversarial.chain_objective, params, b_low, b_high, mcfg, cfg.burn_in)
     params, static = _split(h)
-    opt_state = optimizer(cfg).init(params)
+    opt_state = optimizer(cfg.lr, cfg.weight_decay).init(params)
     hyper = _hyper(cfg)
     counts_all, clean, confirming, it = [], 0, False, 0
     pool = _Pool(max(cfg.audit_pool, 1), h.s0)
