@@ -27,6 +27,24 @@ def test_help_lists_commands_and_each_command_has_help(cli):
     assert "--preset" in cli("experiment", "--help").stdout
 
 
+def test_the_cli_keeps_compiled_programs_in_the_user_cache_unless_told_otherwise(tmp_path, monkeypatch):
+    import jax
+
+    from barrax.cli import compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+        assert compilation_cache() == str(tmp_path / "barrax" / "xla")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "barrax" / "xla")
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+        assert compilation_cache() == str(tmp_path / "mine")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "mine")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
 def test_envs_table_lists_every_system(cli):
     out = cli("envs").stdout
     for env_id in barrax.envs.env_ids():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import io
+import os
 import re
 import sys
 from dataclasses import dataclass, replace
@@ -703,6 +704,18 @@ commands:
 """
 
 
+def compilation_cache() -> str:
+    """Turn on JAX's persistent compilation cache for the CLI: `$JAX_COMPILATION_CACHE_DIR` if set, else
+    `<cache>/barrax/xla` (`<cache>`: `$XDG_CACHE_HOME`, else `~/.cache`). A second run of the same command loads its programs
+    instead of compiling them again (a quick CRABS run compiles for minutes on 2 cores). Returns the directory."""
+    import jax
+
+    cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(cache, "barrax", "xla")
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     commands = {
@@ -719,6 +732,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args[0] not in commands:
             raise unknown("command", args[0], commands)
+        compilation_cache()
         commands[args[0]](args[1:])
     except BarraxError as e:
         print(f"error: {e}", file=sys.stderr)

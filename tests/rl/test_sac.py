@@ -147,6 +147,40 @@ def test_violation_hook_changes_the_actor_gradient_only_where_u_is_positive():
     assert float(mc["violating"]) == 1.0 and float(mc["actor_loss"]) > SMALL.penalty
 
 
+def test_without_the_penalty_gradient_penalised_samples_move_the_actor_by_their_entropy_only():
+    cfg = replace(SMALL, penalty_grad=False)
+    state = sac.init(jax.random.key(0), OBS_DIM, LOW, HIGH, cfg)
+    unsafe_obs = jax.random.normal(jax.random.key(1), (64, OBS_DIM)).at[:, 0].set(1.0)  # u > 0 for every sample
+    key = jax.random.key(2)
+
+    @eqx.filter_jit
+    def loss_and_grad(c, hook):
+        loss = lambda actor: sac.actor_loss(actor, state.critics, state.log_alpha, unsafe_obs, key, c, hook)[0]
+        return eqx.filter_value_and_grad(loss)(state.actor)
+
+    def entropy_only(actor):
+        a, logp = jax.vmap(actor.sample)(jax.random.split(key, 64), unsafe_obs)
+        return jnp.mean(jnp.exp(state.log_alpha) * logp)
+
+    loss, g = loss_and_grad(cfg, violation)
+    g_entropy = eqx.filter_grad(entropy_only)(state.actor)
+    for x, y in zip(leaves(g), leaves(g_entropy), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    loss_grad, g_grad = loss_and_grad(SMALL, violation)
+    assert float(loss) == pytest.approx(float(loss_grad))  # the same objective value, penalty included
+    assert not same(g, g_grad)  # the original form also follows -u's action gradient
+
+
+def test_reward_scale_multiplies_the_reward_in_the_critic_target():
+    state = sac.init(jax.random.key(0), OBS_DIM, LOW, HIGH, SMALL)
+    batch = random_batch(jax.random.key(1))
+    target = eqx.filter_jit(lambda c: sac.critic_loss(state.critics, state, batch, jax.random.key(2), c)[1])
+    y1, y10 = np.asarray(target(SMALL)), np.asarray(target(replace(SMALL, reward_scale=10.0)))
+    np.testing.assert_allclose(y10 - y1, 9.0 * np.asarray(batch["reward"]), rtol=1e-4, atol=1e-4)
+    with pytest.raises(BarraxError, match="reward_scale"):
+        replace(SMALL, reward_scale=0.0).validate()
+
+
 def test_temperature_moves_toward_the_target_entropy():
     batch = random_batch(jax.random.key(1))
     for target, direction in [(None, -1), (2.0, +1)]:  # -|A| = -2 is below the initial entropy; +2 is above log 2^2

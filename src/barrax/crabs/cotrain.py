@@ -356,7 +356,9 @@ def _keep_finite(new, old):
 @eqx.filter_jit
 def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConfig, low, high, n, train_actor=True, plain=False):
     """`n` modified-SAC updates, with a MALA step + adversarial policy step every `adv_every` updates (with
-    `train_actor=False`: critic-only updates, no policy steps; with `plain`: unmodified SAC, the baseline)."""
+    `train_actor=False`: critic-only updates, no policy steps; with `plain`: unmodified SAC, the baseline).
+    `train_actor` is traced, so a warm-up as long as an epoch's updates reuses the epoch's program."""
+    train_actor = jnp.asarray(train_actor)
     scfg, eps = cfg.sac, cfg.barrier.eps
     adv = optax.adamw(cfg.adv_lr, weight_decay=1e-4)
     u = lambda o, a: adversarial.violation(h, model, o, a)
@@ -377,7 +379,7 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
         # found yet): such an update (SAC or adversarial) is dropped and counted (`sac_skipped` in the epoch metrics).
         state, skipped = _keep_finite(new, state)
         violating = m.get("violating", jnp.zeros((), jnp.float32))
-        if not train_actor or plain:
+        if plain:
             return (state, adv_opt, chains), (m["critic_loss"], m["q"], violating, skipped)
 
         def adv_step(args):
@@ -393,7 +395,8 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
             )
             return state._replace(actor=eqx.combine(p, static)), adv_opt, chains
 
-        a_state, a_opt, chains = jax.lax.cond(i % cfg.adv_every == 0, adv_step, lambda a: a, (state, adv_opt, chains))
+        adv_now = train_actor & (i % cfg.adv_every == 0)
+        a_state, a_opt, chains = jax.lax.cond(adv_now, adv_step, lambda a: a, (state, adv_opt, chains))
         # the chains' log densities may be -inf (chains outside C_h's support): only the networks are checked
         (state, adv_opt), skipped_adv = _keep_finite((a_state, a_opt), (state, adv_opt))
         return (state, adv_opt, chains), (m["critic_loss"], m["q"], violating, skipped + skipped_adv)
@@ -585,7 +588,20 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     data, size = replay.device()
     plain = variant == "sac"
     sac_state, adv_opt, chains, _ = _sac_phase(
-        sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, config.q_warmup, False, plain
+        sac_state,
+        adv_opt,
+        chains,
+        h,
+        model,
+        data,
+        size,
+        next(keys),
+        config,
+        box_low,
+        box_high,
+        config.q_warmup,
+        jnp.asarray(False),
+        plain,
     )
     if progress:
         progress(0, config.epochs, rows[-1])
@@ -620,7 +636,20 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), config.model)
         n_updates = config.sac_updates
         sac_state, adv_opt, chains, sstats = _sac_phase(
-            sac_state, adv_opt, chains, h, model, data, size, next(keys), config, box_low, box_high, n_updates, True, plain
+            sac_state,
+            adv_opt,
+            chains,
+            h,
+            model,
+            data,
+            size,
+            next(keys),
+            config,
+            box_low,
+            box_high,
+            n_updates,
+            jnp.asarray(True),
+            plain,
         )
         finite = lambda tree: all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_inexact_array)))
         for name, part in (("actor", sac_state.actor), ("critics", sac_state.critics), ("model", model), ("chains", chains.s)):

@@ -89,8 +89,14 @@ class SACConfig:
     """Learn alpha towards `target_entropy`; if False alpha stays at `init_alpha`."""
     target_entropy: float | None = None
     """Target entropy of the squashed action in [-1, 1]^|A|; None means -|A|."""
+    reward_scale: float = 1.0
+    """Multiplies the reward in the critics' target (Haarnoja et al. 2018's reward scale): the temperature and, with
+    a `violation` hook, the penalty act against Q in the reward's units times this. Returns are reported unscaled."""
     penalty: float = 1000.0
     """With a `violation` hook: the actor objective uses -penalty - u instead of Q where u > 0 (CRABS: 1000)."""
+    penalty_grad: bool = True
+    """With a `violation` hook: the actor follows -u's action gradient where u > 0 (the original). False: those
+    samples are constants in the objective, so only certified samples move the actor."""
     chunk_steps: int = 50_000
     """Environment steps per jitted chunk (progress and metrics are reported between chunks)."""
 
@@ -124,6 +130,7 @@ class SACConfig:
             "log_std_min": self.log_std_min < self.log_std_max,
             "init_alpha": self.init_alpha > 0,
             "penalty": self.penalty >= 0,
+            "reward_scale": self.reward_scale > 0,
             "chunk_steps": self.chunk_steps >= self.num_envs,
         }
         allowed = {
@@ -322,7 +329,7 @@ def critic_loss(
 ):
     """The twin soft-Bellman losses (summed over both critics), weighted per transition; `(loss, td_target)`.
 
-    y = r + gamma (1 - done) (min Q_target(s', a') - alpha log pi(a' | s')), a' ~ pi(s'). With `weight`,
+    y = scale r + gamma (1 - done) (min Q_target(s', a') - alpha log pi(a' | s')), a' ~ pi(s'). With `weight`,
     the loss is sum_i w_i (Q(s_i, a_i) - y_i)^2 / sum_i w_i (0 if every weight is 0).
     """
     b = batch["obs"].shape[0]
@@ -330,7 +337,7 @@ def critic_loss(
     next_q = jax.vmap(state.target_critics.min_q)(batch["next_obs"], next_a)
     alpha = jnp.exp(state.log_alpha)
     not_done = 1.0 - batch["done"].astype(jnp.float32)
-    y = jax.lax.stop_gradient(batch["reward"] + cfg.gamma * not_done * (next_q - alpha * next_logp))
+    y = jax.lax.stop_gradient(cfg.reward_scale * batch["reward"] + cfg.gamma * not_done * (next_q - alpha * next_logp))
     q = jax.vmap(critics)(batch["obs"], batch["action"])  # (B, 2)
     sq = jnp.sum((q - y[:, None]) ** 2, axis=1)
     if weight is None:
@@ -358,9 +365,15 @@ def actor_loss(
     q = jax.vmap(critics.min_q)(obs, a)
     if violation is not None:
         u = jax.vmap(violation)(obs, a)
-        q = jnp.where(u > 0, -cfg.penalty - u, q)
+        penalised = -cfg.penalty - (u if cfg.penalty_grad else jax.lax.stop_gradient(u))
+        q = jnp.where(u > 0, penalised, q)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
     return jnp.mean(alpha * logp - q), logp
+
+
+def _select(cond: jax.Array, new, old):
+    """`new` where `cond`, else `old`, leaf by leaf (non-array leaves from `new`)."""
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b) if eqx.is_array(a) else a, new, old)
 
 
 def update(
@@ -375,7 +388,8 @@ def update(
 ) -> tuple[SACState, dict[str, jax.Array]]:
     """One SAC gradient step on `batch` (obs, action, reward, next_obs, done = terminated); pure and jittable.
 
-    `train_actor=False` updates the critics (and their targets) only: a Q warm-up that leaves the policy as it is.
+    `train_actor=False` updates the critics (and their targets) only: a Q warm-up that leaves the policy as it is. It may
+    be a traced bool.
 
     `weight` (B,) weights the critic loss per transition; `violation` is the actor-objective hook (see
     `actor_loss`). Metrics: critic_loss, actor_loss, alpha_loss, alpha (after the step), entropy, q (mean
@@ -394,8 +408,9 @@ def update(
         state.actor, critics, state.log_alpha, batch["obs"], k_actor, cfg, violation
     )
     a_updates, actor_opt = optax.adam(cfg.actor_lr).update(a_grads, state.actor_opt, _params(state.actor))
-    actor = eqx.apply_updates(state.actor, a_updates) if train_actor else state.actor
-    actor_opt = actor_opt if train_actor else state.actor_opt
+    # train_actor may be traced (one compiled body for a critic warm-up and the training that follows)
+    train = jnp.asarray(train_actor)
+    actor, actor_opt = _select(train, (eqx.apply_updates(state.actor, a_updates), actor_opt), (state.actor, state.actor_opt))
 
     gap = jax.lax.stop_gradient(jnp.mean(logp) + _target_entropy(cfg, state.actor.action_dim))
 
@@ -404,9 +419,10 @@ def update(
 
     al_loss, al_grad = jax.value_and_grad(alpha_objective)(state.log_alpha)
     log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
-    if cfg.autotune and train_actor:
-        al_update, alpha_opt = optax.adam(cfg.alpha_lr).update(al_grad, state.alpha_opt, state.log_alpha)
-        log_alpha = optax.apply_updates(state.log_alpha, al_update)
+    if cfg.autotune:
+        al_update, new_alpha_opt = optax.adam(cfg.alpha_lr).update(al_grad, state.alpha_opt, state.log_alpha)
+        new_log_alpha = optax.apply_updates(state.log_alpha, al_update)
+        log_alpha, alpha_opt = _select(train, (new_log_alpha, new_alpha_opt), (log_alpha, alpha_opt))
 
     target = jax.tree.map(lambda t, o: (1.0 - cfg.tau) * t + cfg.tau * o if eqx.is_array(t) else t, state.target_critics, critics)
     metrics = {
