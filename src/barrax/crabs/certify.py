@@ -21,6 +21,7 @@ import numpy as np
 import optax
 
 from .._errors import BarraxError
+from .._tree import where
 from . import adversarial, mala
 from .certificate import Barrier
 
@@ -112,11 +113,6 @@ def _split(h: Barrier):
     return eqx.partition(h, spec)
 
 
-def _where(cond: jax.Array, new, old):
-    """`new` where the scalar `cond` holds, else `old` (every array leaf)."""
-    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
-
-
 def _hyper(cfg: BarrierConfig) -> dict:
     """The step's float settings as traced scalars, so that pretraining and the epochs (which differ in them and in
     the iteration budgets) share one compiled `_chunk`."""
@@ -146,7 +142,7 @@ def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, l
         # As in the original, h only moves on iterations with a counterexample: otherwise Adam's momentum, the weight
         # decay and the regulariser alone would keep moving C_h's boundary and make new counterexamples, so a streak
         # of clean iterations (the acceptance test) would be rare.
-        params, opt_state = _where(
+        params, opt_state = where(
             stats["counterexamples"] > 0, (eqx.apply_updates(params, updates), new_opt_state), (params, opt_state)
         )
         return (params, opt_state, chains), stats["counterexamples"]

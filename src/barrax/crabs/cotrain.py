@@ -40,6 +40,7 @@ import numpy as np
 import optax
 
 from .._errors import BarraxError, unknown
+from .._tree import where
 from ..envs import make, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
@@ -349,7 +350,7 @@ def _keep_finite(new, old):
     """`(new, 0)` if every float array of `new` is finite, else `(old, 1)`: a dropped update, counted."""
     leaves = jax.tree.leaves(eqx.filter(new, eqx.is_inexact_array))
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-    kept = jax.tree.map(lambda a, b: jnp.where(finite, a, b) if eqx.is_inexact_array(a) else a, new, old)
+    kept = where(finite, new, old)
     return kept, (~finite).astype(jnp.int32)
 
 
@@ -390,9 +391,7 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
             g = jax.grad(lambda p: adversarial.policy_loss(eqx.combine(p, static), h, model, chains.s, mask, eps))(p)
             upd, new_opt = adv.update(g, adv_opt, p)
             # only on a counterexample (the original's `if mask.any()`): else AdamW's momentum and decay move the actor
-            p, adv_opt = jax.tree.map(
-                lambda a, b: jnp.where(jnp.any(mask), a, b), (optax.apply_updates(p, upd), new_opt), (p, adv_opt)
-            )
+            p, adv_opt = where(jnp.any(mask), (optax.apply_updates(p, upd), new_opt), (p, adv_opt))
             return state._replace(actor=eqx.combine(p, static)), adv_opt, chains
 
         adv_now = train_actor & (i % cfg.adv_every == 0)

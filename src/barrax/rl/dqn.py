@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import optax
 
 from .._errors import BarraxError
+from .._tree import where
 from ..data import replay
 from ..envs import Discrete, EnvState, SafeEnv
 from ..nn import MLP, bounded
@@ -200,10 +201,10 @@ class DQN:
         updates, new_opt = self.optimizer.update(grads, opt_state, eqx.filter(params, eqx.is_array))
         new_params = eqx.apply_updates(params, updates)
         learn = step > c.learning_starts
-        params = _where(learn, new_params, params)
-        opt_state = _where(learn, new_opt, opt_state)
+        params = where(learn, new_params, params)
+        opt_state = where(learn, new_opt, opt_state)
         copy = (step // c.target_update_every) != (state.step // c.target_update_every)
-        target = _where(copy, params, state.target)
+        target = where(copy, params, state.target)
 
         metrics = {
             "td_loss": jnp.where(learn, td, jnp.nan),
@@ -228,7 +229,3 @@ class DQN:
             "epsilon": self.epsilon(state.step),
         }
         return state, summary
-
-
-def _where(pred, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(pred, x, y) if eqx.is_array(x) else x, a, b)

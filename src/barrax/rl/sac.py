@@ -37,6 +37,7 @@ import numpy as np
 import optax
 
 from .._errors import BarraxError
+from .._tree import where
 from ..data import replay
 from ..envs import Box, EnvState, SafeEnv
 from ..nn import ACTIVATIONS, MLP
@@ -371,11 +372,6 @@ def actor_loss(
     return jnp.mean(alpha * logp - q), logp
 
 
-def _select(cond: jax.Array, new, old):
-    """`new` where `cond`, else `old`, leaf by leaf (non-array leaves from `new`)."""
-    return jax.tree.map(lambda a, b: jnp.where(cond, a, b) if eqx.is_array(a) else a, new, old)
-
-
 def update(
     state: SACState,
     batch: Mapping[str, jax.Array],
@@ -410,7 +406,7 @@ def update(
     a_updates, actor_opt = optax.adam(cfg.actor_lr).update(a_grads, state.actor_opt, _params(state.actor))
     # train_actor may be traced (one compiled body for a critic warm-up and the training that follows)
     train = jnp.asarray(train_actor)
-    actor, actor_opt = _select(train, (eqx.apply_updates(state.actor, a_updates), actor_opt), (state.actor, state.actor_opt))
+    actor, actor_opt = where(train, (eqx.apply_updates(state.actor, a_updates), actor_opt), (state.actor, state.actor_opt))
 
     gap = jax.lax.stop_gradient(jnp.mean(logp) + _target_entropy(cfg, state.actor.action_dim))
 
@@ -422,7 +418,7 @@ def update(
     if cfg.autotune:
         al_update, new_alpha_opt = optax.adam(cfg.alpha_lr).update(al_grad, state.alpha_opt, state.log_alpha)
         new_log_alpha = optax.apply_updates(state.log_alpha, al_update)
-        log_alpha, alpha_opt = _select(train, (new_log_alpha, new_alpha_opt), (log_alpha, alpha_opt))
+        log_alpha, alpha_opt = where(train, (new_log_alpha, new_alpha_opt), (log_alpha, alpha_opt))
 
     target = jax.tree.map(lambda t, o: (1.0 - cfg.tau) * t + cfg.tau * o if eqx.is_array(t) else t, state.target_critics, critics)
     metrics = {
