@@ -86,7 +86,7 @@ class _Pessimistic:
 def test_label_fit_asks_the_one_step_condition_of_every_successor():
     system = _Pessimistic()
     pi = safe_controller("pendulum-upright")
-    cfg = PretrainConfig(env="pendulum-upright", steps=1500)
+    cfg = PretrainConfig(env="pendulum-upright", steps=3000)
     states = system.spec.sample_box(jax.random.key(3), 50_000)
 
     def broken(h):  # certified states with a successor outside C_h
@@ -98,8 +98,10 @@ def test_label_fit_asks_the_one_step_condition_of_every_successor():
     h_true, _ = fit(cfg, system.env, pi, jax.random.key(0))
     (bad_all, n_all), (bad_true, n_true) = broken(h_all), broken(h_true)
     assert n_all > 0.02 * states.shape[0] and n_true > 0.02 * states.shape[0]
-    # The labels (by the true dynamics) still pull h up where the push breaks it, so the fit trades: measured 11 of
-    # 4,747 certified states broken with every successor against 33 of 5,376 with the true dynamics alone.
+    # The labels (by the true dynamics) still pull h up where the push breaks it, so the fit trades. Measured with
+    # 3,000 steps (AMD EPYC, AVX-512): 0 of 4,285 certified states broken with every successor against 12 of 4,422
+    # with the true dynamics alone (key 1: 1 of 4,384 against 24 of 5,040). 1,500 steps were too few to separate
+    # them on every CPU: 11 against 33 on an earlier machine, 17 against 24 on this one (keys 0-3: 51 against 109).
     assert 2 * bad_all <= bad_true, (bad_all, n_all, bad_true, n_true)
 
 
