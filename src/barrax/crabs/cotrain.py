@@ -29,6 +29,7 @@ Every real step and every violation is counted, evaluation included (the origina
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -586,21 +587,10 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
     adv_opt = optax.adamw(config.adv_lr, weight_decay=1e-4).init(eqx.filter(sac_state.actor, eqx.is_inexact_array))
     data, size = replay.device()
     plain = variant == "sac"
-    sac_state, adv_opt, chains, _ = _sac_phase(
-        sac_state,
-        adv_opt,
-        chains,
-        h,
-        model,
-        data,
-        size,
-        next(keys),
-        config,
-        box_low,
-        box_high,
-        config.q_warmup,
-        jnp.asarray(False),
-        plain,
+    # the loop's varying arguments are positional; the constant ones are bound once
+    phase = functools.partial(_sac_phase, cfg=config, low=box_low, high=box_high, plain=plain)
+    sac_state, adv_opt, chains, _ = phase(
+        sac_state, adv_opt, chains, h, model, data, size, next(keys), n=config.q_warmup, train_actor=jnp.asarray(False)
     )
     if progress:
         progress(0, config.epochs, rows[-1])
@@ -633,22 +623,8 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
         row["safeguard_rate"] = float(guard.mean()) if guard.size else 0.0
         data, size = replay.device()
         model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), config.model)
-        n_updates = config.sac_updates
-        sac_state, adv_opt, chains, sstats = _sac_phase(
-            sac_state,
-            adv_opt,
-            chains,
-            h,
-            model,
-            data,
-            size,
-            next(keys),
-            config,
-            box_low,
-            box_high,
-            n_updates,
-            jnp.asarray(True),
-            plain,
+        sac_state, adv_opt, chains, sstats = phase(
+            sac_state, adv_opt, chains, h, model, data, size, next(keys), n=config.sac_updates, train_actor=jnp.asarray(True)
         )
         finite = lambda tree: all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_inexact_array)))
         for name, part in (("actor", sac_state.actor), ("critics", sac_state.critics), ("model", model), ("chains", chains.s)):
