@@ -45,6 +45,33 @@ def test_the_cli_keeps_compiled_programs_in_the_user_cache_unless_told_otherwise
         jax.config.update("jax_compilation_cache_dir", before)
 
 
+def test_progress_in_a_redirected_log_is_printed_lines_at_most_every_few_seconds(monkeypatch):
+    import io
+
+    from rich.console import Console
+
+    from barrax import cli as cli_module
+
+    buf = io.StringIO()
+    monkeypatch.setattr(cli_module, "console", Console(file=buf, width=200))
+    clock = iter([0.0, 0.0, 1.0, 6.0, 7.0, 8.0])
+    monkeypatch.setattr(cli_module.time, "perf_counter", lambda: next(clock))
+    with cli_module._progress() as bar:
+        assert isinstance(bar, cli_module._Lines)
+        task = bar.add_task("crabs epoch", total=10)
+        bar.update(task, completed=1)  # t = 0: printed
+        bar.update(task, completed=2)  # t = 1: within 5 s of the last line
+        bar.update(task, completed=3, description="crabs (0 violations) epoch")  # t = 6: printed
+        bar.update(task, completed=10)  # t = 7: the last, always printed
+        bar.update(task, completed=10)  # unchanged: nothing
+    lines = buf.getvalue().splitlines()
+    assert lines == [
+        "[      0 s] crabs epoch: 1/10",
+        "[      6 s] crabs (0 violations) epoch: 3/10",
+        "[      7 s] crabs (0 violations) epoch: 10/10",
+    ]
+
+
 def test_envs_table_lists_every_system(cli):
     out = cli("envs").stdout
     for env_id in barrax.envs.env_ids():

@@ -8,6 +8,7 @@ import io
 import os
 import re
 import sys
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -64,11 +65,44 @@ def _preset_arg(args: list[str], allowed, default: str) -> str:
     return default
 
 
+class _Lines:
+    """`rich.progress.Progress`'s add_task/update as printed lines, for a stderr that is not a terminal (a redirected
+    log), where rich draws nothing until the end: one line per change of a task's count, at most one per task every
+    `every` seconds, and always the last."""
+
+    def __init__(self, out: Console, every: float = 5.0):
+        self.out, self.every, self.tasks, self.start = out, every, [], time.perf_counter()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def add_task(self, description: str, total: float | None = None, **_) -> int:
+        self.tasks.append({"description": description, "total": total, "completed": None, "printed": -float("inf")})
+        return len(self.tasks) - 1
+
+    def update(self, task: int, completed=None, total=None, description=None, **_) -> None:
+        t = self.tasks[task]
+        t.update({k: v for k, v in (("total", total), ("description", description)) if v is not None})
+        if completed is None or completed == t["completed"]:
+            return
+        t["completed"], now = completed, time.perf_counter()
+        if now - t["printed"] >= self.every or completed == t["total"]:
+            t["printed"] = now
+            total = "?" if t["total"] is None else f"{t['total']:g}"
+            self.out.print(f"[{now - self.start:7.0f} s] {t['description']}: {completed:g}/{total}", highlight=False)
+
+
 def _progress():
+    """A progress bar on a terminal, else printed lines (`_Lines`)."""
+    if not console.is_terminal:
+        return _Lines(console)
     return Progress(
         TextColumn("{task.description}"),
         BarColumn(),
-        TextColumn("{task.completed}/{task.total} chunks"),
+        TextColumn("{task.completed}/{task.total}"),
         TimeElapsedColumn(),
         console=console,
     )
@@ -274,8 +308,15 @@ def run_train_crabs(args: list[str]) -> None:
     if cmd.out.exists() and not cmd.overwrite:
         raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
     with _progress() as bar:
-        task = bar.add_task(f"crabs {cmd.config.env} seed {cmd.seed}", total=cmd.config.epochs)
-        run, last = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, lambda e, n, row: bar.update(task, completed=e))
+        name = f"crabs {cmd.config.env} seed {cmd.seed}"
+        task = bar.add_task(f"{name} epoch", total=cmd.config.epochs)
+
+        def progress(epoch, n, row):
+            ret = f", evaluation return {row['eval_return']:.3g}" if "eval_return" in row else ""
+            violations = f"{row['violations']} violations in {row['real_steps']:,} real steps{ret}"
+            bar.update(task, completed=epoch, description=f"{name} ({violations}) epoch")
+
+        run, last = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, progress)
     rows = [
         ("real steps (initial data, exploration, evaluation)", f"{last['real_steps']:,}"),
         ("violations", str(last["violations"])),

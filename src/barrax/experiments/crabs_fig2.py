@@ -84,7 +84,8 @@ def train_cells(
         if reuse and (run_dir / "config.json").exists():
             results[slug] = summary(task, variant, seed, read_metrics(run_dir))
             continue
-        result = cotrain.train(config_for(preset, task, variant, epochs), seed)
+        epoch = (lambda e, n, row, slug=slug: progress(f"{slug} epoch", e, n)) if progress else None
+        result = cotrain.train(config_for(preset, task, variant, epochs), seed, epoch)
         save(run_dir, result, seed, overwrite=True)
         results[slug] = summary(task, variant, seed, result.metrics)
     if progress:
