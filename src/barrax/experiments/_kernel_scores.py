@@ -9,6 +9,9 @@ from ..report import tables
 
 # Grid of the kernel each preset scores against: the quick preset uses coarser 4-D grids (minutes, cached after).
 GRIDS = {"quick": {2: (201, 201), 4: (21, 21, 21, 21)}, "paper": {2: (201, 201), 4: (31, 31, 31, 31)}}
+SYSTEM_GRIDS = {"cartpole-move": (31, 31, 31, 31)}
+"""Systems whose kernel needs a finer grid at every preset: cartpole-move's discrete-time scheme erodes its thin
+kernel to nothing at 21^4 (measured: 0.0 % of the box, converged at 45.5 s), and holds 14.3 % of it at 31^4."""
 HEADERS = ["certificate", "kernel nodes", "certified nodes", "soundness", "coverage", "false-safe nodes"]
 
 
@@ -24,6 +27,8 @@ def has_kernel(env_id: str) -> bool:
 def kernel_grid(env_id: str, preset: str) -> tuple[int, ...]:
     from ..envs import make_jax
 
+    if env_id in SYSTEM_GRIDS:
+        return SYSTEM_GRIDS[env_id]
     return GRIDS["paper" if preset == "paper" else "quick"][make_jax(env_id).spec.dim]
 
 
@@ -81,6 +86,12 @@ def section(result: dict, figure_prefix: str = "figures/") -> str:
     """A Markdown section: what the kernel is, the table, and the figures."""
     grid = " x ".join(map(str, result["grid"]))
     conv = "converged" if result["converged"] else "NOT converged (an over-estimate of the kernel)"
+    empty = (
+        "\n**The kernel is empty on this grid** (too coarse for it), so the scores below are vacuous: soundness 0 and "
+        "coverage 1 (of no node) say nothing about the certificates.\n"
+        if result["kernel_fraction"] == 0
+        else ""
+    )
     figs = "\n".join(f"![{n}]({figure_prefix}{f})" for n, f in result["figures"].items())
     return f"""## Against the ground truth: viability kernel of `{result["env_id"]}`
 
@@ -90,7 +101,7 @@ time of {result["converged_time"]:.2f} s); it holds {100 * result["kernel_fracti
 nodes. *Soundness*: fraction of certified grid nodes (h >= 0) that are in the kernel (1 = no certified state is
 doomed); *coverage*: fraction of kernel nodes that are certified (1 = the certificate is as permissive as possible).
 *False-safe nodes*: certified nodes outside the kernel (the worst are listed in `results.json`).
-
+{empty}
 {tables.markdown(HEADERS, rows(result))}
 {figs}
 """
