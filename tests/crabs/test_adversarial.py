@@ -92,26 +92,6 @@ def test_equation4_step_fixes_counterexamples_on_fixed_states(spec):
     assert int(adversarial.counterexamples(printed, model, zero_policy, states, 0.01)[0].sum()) > n0 // 2
 
 
-def test_the_chains_densities_give_the_same_loss_and_gradient_as_evaluating_the_counterexamples(spec):
-    h = Barrier(spec, jnp.zeros(2), (16, 16), key=jax.random.key(1))
-    model, states, eps = RingModel(), spec.sample_box(jax.random.key(2), 2000), 0.01
-    logp = jax.vmap(lambda s: adversarial.objective(h, model, zero_policy, s, eps))(states)
-    known = adversarial.known_counterexamples(logp[:1500], eps)
-    mask, _ = adversarial.counterexamples(h, model, zero_policy, states[:1500], eps)
-    assert np.array_equal(np.asarray(known[0]), np.asarray(mask)) and int(mask.sum()) > 100
-    params, static = _split(h)
-
-    def loss(p, known):
-        return adversarial.barrier_loss(eqx.combine(p, static), h, model, zero_policy, states, eps, 0.1, 64, known=known)
-
-    (value, stats), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params, None)
-    (value_k, stats_k), grads_k = eqx.filter_value_and_grad(loss, has_aux=True)(params, known)
-    assert int(stats["counterexamples"]) == int(stats_k["counterexamples"]) > 100
-    np.testing.assert_allclose(float(value_k), float(value), rtol=1e-5)
-    for g, g_k in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_k)):
-        np.testing.assert_allclose(np.asarray(g_k), np.asarray(g), rtol=1e-4, atol=1e-7)
-
-
 def test_algorithm1_accepts_a_contracting_system_and_rolls_back_an_impossible_one(spec):
     low, high = jnp.asarray(spec.box_low), jnp.asarray(spec.box_high)
     mcfg = mala.MalaConfig(chains=256)

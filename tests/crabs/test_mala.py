@@ -64,7 +64,7 @@ def _sample(log_density, params, low, high, cfg, rule="mala", state=None, burn=B
         if rule == "mala":
             state, stats = mala.run(state, key, log_density, params, low, high, c, CHUNK)
         else:
-            state, stats = mala._run(state, key, log_density, params, low, high, mala._knobs(c, rule), CHUNK, jnp.asarray(False))
+            state, stats = mala._run(state, key, log_density, params, low, high, mala._knobs(c, rule), CHUNK)
         s = np.asarray(state.s)
         assert np.all((s >= np.asarray(low)) & (s <= np.asarray(high))), "a chain left the box"
         history.append(stats)
@@ -272,27 +272,6 @@ def test_no_retrace_for_new_weights_box_temperature_key_or_state_and_new_weights
         assert np.any(np.asarray(state.accepted) == np.asarray(prev.accepted))
         np.testing.assert_allclose(np.asarray(state.logp), np.asarray(jax.vmap(net)(state.s)[:, 0]), rtol=1e-5, atol=1e-6)
     assert len(_TRACES) == traced
-
-
-def test_a_reused_cache_follows_the_same_chains_and_holds_the_densitys_gradient():
-    """`reuse=True` trusts the state's logp and gradient instead of re-evaluating them: under unchanged params the
-    chains move as with re-evaluation, and the cached gradient is the z-gradient of the density at the chain."""
-    low, high = jnp.array([-1.0, -2.0]), jnp.array([1.0, 2.0])
-    net = MLP(2, 1, (16,), "tanh", key=jax.random.key(0))
-    state, _ = mala.run(mala.init(jax.random.key(1), low, high, SMALL), jax.random.key(2), _net_density, net, low, high, SMALL)
-    centre, half = (high + low) / 2, (high - low) / 2
-    grad = jax.vmap(jax.grad(lambda z: _net_density(net, centre + half * z)))((state.s - centre) / half)
-    np.testing.assert_allclose(np.asarray(state.grad), np.asarray(grad), rtol=1e-4, atol=1e-5)
-    fresh, cached = state, state
-    for k in jax.random.split(jax.random.key(3), 20):
-        fresh, _ = mala.run(fresh, k, _net_density, net, low, high, SMALL)
-        cached, _ = mala.run(cached, k, _net_density, net, low, high, SMALL, reuse=True)
-    same = np.all(np.abs(np.asarray(fresh.s) - np.asarray(cached.s)) < 1e-5, axis=1)
-    assert same.mean() > 0.99 and np.array_equal(np.asarray(fresh.proposed), np.asarray(cached.proposed))
-    # with new params the cache is stale: reuse must only be asked for when params have not changed
-    other = MLP(2, 1, (16,), "tanh", key=jax.random.key(9))
-    stale, _ = mala.run(state, jax.random.key(4), _net_density, other, low, high, dataclasses.replace(SMALL, steps=0), reuse=True)
-    np.testing.assert_array_equal(np.asarray(stale.logp), np.asarray(state.logp))
 
 
 def test_same_key_same_chains_other_key_other_chains():

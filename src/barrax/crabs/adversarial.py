@@ -54,13 +54,6 @@ def counterexamples(h: Callable, model, policy: Callable, states: jax.Array, eps
     return (hs >= 0) & (u + eps > 0), u
 
 
-def known_counterexamples(logp: jax.Array, eps) -> tuple[jax.Array, jax.Array]:
-    """`counterexamples`' `(mask, U)` from the chains' `objective` values `logp` under the same h, model, policy and
-    eps: U + eps inside C_h and h - 1000 <= -999 outside, so a counterexample is exactly logp > 0 (U is logp - eps
-    there, and unused elsewhere)."""
-    return logp > 0, logp - eps
-
-
 def _f_params(h):
     """The trainable part of a `Barrier`: its network f (s0 and the box scaling are constants)."""
     return eqx.filter(h.f, eqx.is_inexact_array)
@@ -77,7 +70,6 @@ def barrier_loss(
     max_counterexamples: int = 256,
     lagrange: str = "states",
     active: jax.Array | None = None,
-    known: tuple[jax.Array, jax.Array] | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The surrogate loss of Algorithm 1 line 7 (see the module docstring); differentiate it in h.f only.
 
@@ -90,13 +82,8 @@ def barrier_loss(
     counterexamples within 100 steps; "params" went from 20 to 43-78 with max U from 0.05 to 22 in 500 steps.
     Per-state gradients cost memory, so only the `max_counterexamples` worst (largest U) enter this term.
     `active` (m,) bool, if given, leaves the inactive states out of both terms (padding of a fixed-size pool).
-    `known = (mask, u)` of the first len(mask) states, if the caller has them (`known_counterexamples` of the MALA
-    chains' densities), spares their evaluation.
     """
-    n_known = 0 if known is None else known[0].shape[0]
-    mask, u = counterexamples(h, model, policy, states[n_known:], eps)
-    if known is not None:
-        mask, u = jnp.concatenate([known[0], mask]), jnp.concatenate([known[1], u])
+    mask, u = counterexamples(h, model, policy, states, eps)
     on = jnp.ones(states.shape[0], bool) if active is None else active
     mask = mask & on
     k = min(max_counterexamples, states.shape[0])
@@ -132,13 +119,4 @@ def policy_loss(policy, h, model, states: jax.Array, mask: jax.Array, eps: float
     return jnp.sum(jnp.where(mask, u + eps, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
-__all__ = [
-    "OUTSIDE_PENALTY",
-    "barrier_loss",
-    "chain_objective",
-    "counterexamples",
-    "known_counterexamples",
-    "objective",
-    "policy_loss",
-    "violation",
-]
+__all__ = ["OUTSIDE_PENALTY", "barrier_loss", "chain_objective", "counterexamples", "objective", "policy_loss", "violation"]

@@ -120,28 +120,21 @@ def _hyper(cfg: BarrierConfig) -> dict:
 
 
 @eqx.filter_jit
-def _chunk(
-    params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, hyper, max_cx: int, mcfg, n: int, cache=True
-):
-    """`n` iterations of Algorithm 1 (the module docstring). The chains' MALA densities are reused: on entry to the
-    next MALA step if h did not move, and as the counterexample test of the loss. `cache=False` evaluates them
-    afresh each time instead (the reference of `benchmarks/certify_iteration.py`)."""
+def _chunk(params, static, opt_state, h_ref, model, policy, chains, pool, key, low, high, hyper, max_cx: int, mcfg, n: int):
     opt = optimizer(hyper["lr"], hyper["weight_decay"])
     pool_s, pool_on = pool
 
     def iteration(carry, k):
-        params, opt_state, chains, same_h = carry
+        params, opt_state, chains = carry
         h = eqx.combine(params, static)
-        # if h did not move last iteration, the chains' cached densities and gradients are still h's
-        chains, _ = mala.run(chains, k, adversarial.chain_objective, (h, model, policy, hyper["eps"]), low, high, mcfg, 1, same_h)
+        chains, _ = mala.run(chains, k, adversarial.chain_objective, (h, model, policy, hyper["eps"]), low, high, mcfg, 1)
         states = jnp.concatenate([chains.s, pool_s])
         active = jnp.concatenate([jnp.ones(chains.s.shape[0], bool), pool_on])
-        known = adversarial.known_counterexamples(chains.logp, hyper["eps"]) if cache else None
 
         def loss(p):
             h = eqx.combine(p, static)
             return adversarial.barrier_loss(
-                h, h_ref, model, policy, states, hyper["eps"], hyper["reg_coef"], max_cx, active=active, known=known
+                h, h_ref, model, policy, states, hyper["eps"], hyper["reg_coef"], max_cx, active=active
             )
 
         (_, stats), grads = eqx.filter_value_and_grad(loss, has_aux=True)(params)
@@ -149,13 +142,12 @@ def _chunk(
         # As in the original, h only moves on iterations with a counterexample: otherwise Adam's momentum, the weight
         # decay and the regulariser alone would keep moving C_h's boundary and make new counterexamples, so a streak
         # of clean iterations (the acceptance test) would be rare.
-        moved = stats["counterexamples"] > 0
-        params, opt_state = where(moved, (eqx.apply_updates(params, updates), new_opt_state), (params, opt_state))
-        return (params, opt_state, chains, ~moved & cache), stats["counterexamples"]
+        params, opt_state = where(
+            stats["counterexamples"] > 0, (eqx.apply_updates(params, updates), new_opt_state), (params, opt_state)
+        )
+        return (params, opt_state, chains), stats["counterexamples"]
 
-    # the chains may have been re-drawn or moved since the last chunk: their densities are evaluated afresh first
-    carry = (params, opt_state, chains, jnp.asarray(False))
-    (params, opt_state, chains, _), counts = jax.lax.scan(iteration, carry, jax.random.split(key, n))
+    (params, opt_state, chains), counts = jax.lax.scan(iteration, (params, opt_state, chains), jax.random.split(key, n))
     return params, opt_state, chains, counts
 
 

@@ -119,8 +119,6 @@ class MalaState(NamedTuple):
     """(chains,) int32: accepted proposals since the chain was (re)drawn."""
     proposed: jax.Array
     """(chains,) int32: transitions since the chain was (re)drawn."""
-    grad: jax.Array
-    """(chains, d) the gradient of `logp` in the box-normalised z, as of the end of the last `run` (0 where unseen)."""
 
     @property
     def acceptance(self) -> jax.Array:
@@ -194,7 +192,6 @@ def init(key: jax.Array, low, high, cfg: MalaConfig) -> MalaState:
         logp=jnp.full((n,), -jnp.inf, jnp.float32),
         accepted=jnp.zeros((n,), jnp.int32),
         proposed=jnp.zeros((n,), jnp.int32),
-        grad=jnp.zeros((n, low.shape[0]), jnp.float32),
     )
 
 
@@ -209,7 +206,6 @@ def _reinit_outside(state: MalaState, key: jax.Array, keep_mask: jax.Array, low,
         logp=jnp.where(keep_mask, state.logp, -jnp.inf),
         accepted=jnp.where(keep_mask, state.accepted, 0),
         proposed=jnp.where(keep_mask, state.proposed, 0),
-        grad=jnp.where(keep_mask[:, None], state.grad, 0.0),
     )
 
 
@@ -258,7 +254,6 @@ def _run(
     high: jax.Array,
     knobs: _Knobs,
     steps: int,
-    reuse: jax.Array,
 ) -> tuple[MalaState, MalaStats]:
     value_grad = jax.vmap(_density(log_density, params, low, high))
     centre, half = (high + low) / 2, (high - low) / 2
@@ -272,8 +267,7 @@ def _run(
         return jnp.isfinite(logp) & in_box(s)
 
     z0 = (state.s - centre) / half
-    # the entry evaluation is half of a one-step call's work: skipped when the caller vouches for the cache
-    logp0, grad0 = jax.lax.cond(reuse, lambda: (state.logp, state.grad), lambda: value_grad(z0)[:2])
+    logp0, grad0, _ = value_grad(z0)
 
     def transition(carry, k):
         s, logp, grad, tau, accepted, proposed = carry
@@ -302,13 +296,13 @@ def _run(
         return carry, jnp.mean(accept)
 
     carry = (state.s, logp0, grad0, state.step, state.accepted, state.proposed)
-    (s, logp, grad, tau, accepted, proposed), acc = jax.lax.scan(transition, carry, jax.random.split(key, steps))
+    (s, logp, _, tau, accepted, proposed), acc = jax.lax.scan(transition, carry, jax.random.split(key, steps))
     stats = MalaStats(
         acceptance=jnp.sum(acc) / max(steps, 1),
         step=jnp.mean(tau),
         valid=jnp.mean(valid_of(s, logp)),
     )
-    return MalaState(s, tau, logp, accepted, proposed, grad), stats
+    return MalaState(s, tau, logp, accepted, proposed), stats
 
 
 def run(
@@ -320,7 +314,6 @@ def run(
     high,
     cfg: MalaConfig,
     steps: int | None = None,
-    reuse: bool | jax.Array = False,
 ) -> tuple[MalaState, MalaStats]:
     """`steps` (default `cfg.steps`) MALA transitions of every chain, as one jitted `lax.scan` vmapped over chains.
 
@@ -330,9 +323,7 @@ def run(
     (a module-level function, not a fresh lambda), or an Equinox module / `jax.tree_util.Partial`, whose arrays
     are traced as well. It compiles once per (log_density, steps, shapes and params structure): new params, a
     new box and new numeric config values (e.g. an annealed temperature) reuse the compiled code. `steps = 0`
-    only re-evaluates `logp` for the given params. `reuse` (may be traced): trust `state.logp` and `state.grad` as
-    this `log_density` and `params` in this box, i.e. `state` came from a call with the same ones, and skip their
-    re-evaluation on entry (a one-step call then costs half).
+    only re-evaluates `logp` for the given params.
     """
     cfg.validate()
     steps = cfg.steps if steps is None else steps
@@ -341,4 +332,4 @@ def run(
     if state.s.ndim != 2:
         raise BarraxError(f"state.s must have shape (chains, d), got {state.s.shape}")
     low, high = _box(low, high, state.s.shape[1])
-    return _run(state, key, log_density, params, low, high, _knobs(cfg), int(steps), jnp.asarray(reuse, bool))
+    return _run(state, key, log_density, params, low, high, _knobs(cfg), int(steps))
