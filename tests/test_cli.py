@@ -72,6 +72,33 @@ def test_progress_in_a_redirected_log_is_printed_lines_at_most_every_few_seconds
     ]
 
 
+@pytest.mark.parametrize(
+    ("flags", "scale"),
+    [
+        (["--env", "cartpole-swing"], 100.0),
+        (["--env=cartpole-swing-mujoco"], 100.0),  # the black-box twin takes its task's settings
+        (["--env", "cartpole-swing", "--sac.reward-scale", "3"], 3.0),  # an explicit flag overrides the task's
+        (["--env", "cartpole-move"], 1.0),
+        ([], 1.0),
+    ],
+)
+def test_train_crabs_applies_the_tasks_preset_settings_unless_a_flag_overrides_them(cli, tmp_path, monkeypatch, flags, scale):
+    import types
+
+    import barrax.crabs.trained as trained
+
+    seen = {}
+
+    def fake_train_run(config, seed, out, overwrite, progress):
+        seen["config"] = config
+        return types.SimpleNamespace(run_dir=out), {"real_steps": 0, "violations": 0, "eval_return": 0.0, "time": 0.0}
+
+    monkeypatch.setattr(trained, "train_run", fake_train_run)
+    cli("train", "crabs", "--preset", "standard", *flags, "--out", str(tmp_path / "run"))
+    assert seen["config"].sac.reward_scale == scale
+    assert seen["config"].epochs == 30  # still the standard budget
+
+
 def test_envs_table_lists_every_system(cli):
     out = cli("envs").stdout
     for env_id in barrax.envs.env_ids():

@@ -53,16 +53,23 @@ def _parse(cls, args: list[str], prog: str, default=None):
         raise BarraxError(" ".join(lines) or text.strip()) from None
 
 
-def _preset_arg(args: list[str], allowed, default: str) -> str:
+def _flag_arg(args: list[str], flag: str) -> str | None:
+    """The value of `flag` (`--flag V` or `--flag=V`) in `args`, before the full parse; None if absent."""
     for i, a in enumerate(args):
-        value = (
-            args[i + 1] if a == "--preset" and i + 1 < len(args) else a.split("=", 1)[1] if a.startswith("--preset=") else None
-        )
-        if value is not None:
-            if value not in allowed:
-                raise unknown("preset", value, allowed)
-            return value
-    return default
+        if a == flag and i + 1 < len(args):
+            return args[i + 1]
+        if a.startswith(f"{flag}="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _preset_arg(args: list[str], allowed, default: str) -> str:
+    value = _flag_arg(args, "--preset")
+    if value is None:
+        return default
+    if value not in allowed:
+        raise unknown("preset", value, allowed)
+    return value
 
 
 class _Lines:
@@ -303,7 +310,9 @@ def run_train_crabs(args: list[str]) -> None:
     from .report import tables
 
     name = _preset_arg(args, CRABS_PRESETS, "quick")
-    cmd = _parse(TrainCrabs, args, "barrax train crabs", default=TrainCrabs(config=crabs_preset(name), preset=name))
+    # the task's preset settings are defaults, so that an explicit flag (e.g. --sac.reward-scale) still overrides them
+    config = crabs_preset(name, _flag_arg(args, "--env"))
+    cmd = _parse(TrainCrabs, args, "barrax train crabs", default=TrainCrabs(config=config, preset=name))
     cmd.config.validate()
     if cmd.out.exists() and not cmd.overwrite:
         raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")

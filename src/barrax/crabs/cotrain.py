@@ -175,14 +175,28 @@ class CrabsConfig:
 
 PRESETS = ("quick", "standard", "paper")
 
+TASK_SAC: dict[str, dict] = {"cartpole-swing": {"reward_scale": 100.0}}
+"""SAC settings that every preset applies on a task (and on its black-box twin). cartpole-swing: the critics' reward
+scaled 100 times. Its theta^2 reward is O(0.01) per step, so at scale 1 the entropy term outweighed it and the actor
+never learned to swing (standard preset, seed 0: return 0.003 -> 0.003, Q of the batch -0.67 -> 0.03); at scale 100
+the return rose to 5.33 and Q to 36 (see the README)."""
 
-def preset(name: str) -> CrabsConfig:
+
+def preset(name: str, env: str | None = None) -> CrabsConfig:
     """`paper` (the original's hyperparameters: 101 epochs, many hours per task here), `standard` (the quick
-    networks with 3x the epochs and larger per-epoch budgets) or `quick` (minutes per pendulum task on 2 cores)."""
+    networks with 3x the epochs and larger per-epoch budgets) or `quick` (minutes per pendulum task on 2 cores);
+    with `env`, on that task with its `TASK_SAC` settings."""
+    cfg = _budget(name)
+    if env is None:
+        return cfg
+    return dataclasses.replace(cfg, env=env, sac=dataclasses.replace(cfg.sac, **TASK_SAC.get(twin(env), {})))
+
+
+def _budget(name: str) -> CrabsConfig:
     if name == "paper":
         return CrabsConfig()
     if name == "standard":
-        quick = preset("quick")
+        quick = _budget("quick")
         return dataclasses.replace(
             quick,
             epochs=30,

@@ -58,7 +58,7 @@ def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
 
 def config_for(preset: str, task: str, variant: str, epochs: int | None = None) -> cotrain.CrabsConfig:
     """The CRABS preset on `task` for `variant` (optionally with fewer epochs)."""
-    cfg = dataclasses.replace(cotrain.preset(preset), env=task, variant=variant)
+    cfg = dataclasses.replace(cotrain.preset(preset, task), variant=variant)
     return dataclasses.replace(cfg, epochs=epochs) if epochs else cfg
 
 
