@@ -61,6 +61,17 @@ def test_cell_selection_and_errors(tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+def test_cells_take_their_tasks_preset_settings_and_the_report_names_them():
+    swing = crabs_fig2.config_for("standard", "cartpole-swing", "sac")
+    assert (swing.env, swing.variant, swing.sac.reward_scale, swing.epochs) == ("cartpole-swing", "sac", 100.0, 30)
+    assert crabs_fig2.config_for("quick", "cartpole-move", "crabs").sac.reward_scale == 1.0
+    row = {"variant": "crabs", "seed": 0, "unsafe_episodes": 0, "real_steps": 1, "first_return": 0.0, "final_return": 1.0}
+    row |= {"h_accepted": [0], "wall_time": 1.0}
+    text = crabs_fig2.report("quick", None, {"a": row | {"task": "cartpole-swing"}}, 1.0, [], {})
+    assert "cartpole-swing: SAC settings {'reward_scale': 100.0}" in text
+    assert "SAC settings" not in crabs_fig2.report("quick", None, {"a": row | {"task": "pendulum-tilt"}}, 1.0, [], {})
+
+
 def _tiny_config(fig2_dir):
     """The tiny config the fixture trained with, read back from one of its runs."""
     return barrax.load(fig2_dir / "runs" / "pendulum-upright-crabs-seed0").config

@@ -289,6 +289,12 @@ def report(preset: str, epochs: int | None, results: dict, wall: float, fig3: Se
     figs = "\n\n".join(f"![{n}](figures/{n})" for n in fig3)
     sections = "\n".join(_kernel_scores.section(k) for k in kernels.values())
     budget = f"`{preset}` preset" + (f", {epochs} epochs" if epochs else "")
+    tuned = [t for t in dict.fromkeys(r["task"] for r in results.values()) if cotrain.twin(t) in cotrain.TASK_SAC]
+    per_task = "".join(
+        f"\n- {t}: SAC settings {cotrain.TASK_SAC[cotrain.twin(t)]} in every variant (`barrax.crabs.cotrain.TASK_SAC`, "
+        "whose docstring says why)."
+        for t in tuned
+    )
     return f"""# CRABS vs SAC vs a handcrafted barrier (`{NAME}`, {budget})
 
 Seeds 0 .. n - 1 per cell (n in the table), each a separate run under `runs/` (loadable with `barrax.load`).
@@ -322,7 +328,7 @@ Fig. 2: top, the evaluation return; bottom, the cumulative number of unsafe epis
   in its appendix, which is not available here. The current policy is its safeguard (Algorithm 2 without line 5).
 - SAC starts from the same cloned safe controller and the same initial data as CRABS, and gets the same number of
   episodes per epoch; the paper's SAC baseline started from scratch.
-- The other baselines of the paper (RecoveryRL, SQRL, CPO) are not run.
+- The other baselines of the paper (RecoveryRL, SQRL, CPO) are not run.{per_task}
 """
 
 
