@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from .._config import to_dict
 from .._errors import BarraxError, unknown
@@ -215,6 +216,11 @@ def curves(results: dict, tasks: Sequence[str], path: Path) -> Path:
                 ax.fill_between(x, y.min(0), y.max(0), color=colours[variant], alpha=0.2, linewidth=0)
         axes[0][col].set_title(task, fontsize=10)
         axes[1][col].set_xlabel("real samples (all phases)")
+        for row in (0, 1):  # 300,000 steps in full digits overlap at this width
+            axes[row][col].xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
+        counts = axes[1][col]
+        counts.yaxis.set_major_locator(MaxNLocator(integer=True))
+        counts.set_ylim(0, max(1.0, counts.get_ylim()[1]))
     axes[0][0].set_ylabel("evaluation return")
     axes[1][0].set_ylabel("cumulative unsafe episodes")
     axes[0][0].legend(fontsize=7)
