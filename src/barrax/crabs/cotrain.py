@@ -177,9 +177,10 @@ PRESETS = ("quick", "standard", "paper")
 
 TASK_SAC: dict[str, dict] = {"cartpole-swing": {"reward_scale": 100.0}}
 """SAC settings that every preset applies on a task (and on its black-box twin). cartpole-swing: the critics' reward
-scaled 100 times. Its theta^2 reward is O(0.01) per step, so at scale 1 the entropy term outweighed it and the actor
-never learned to swing (standard preset, seed 0: return 0.003 -> 0.003, Q of the batch -0.67 -> 0.03); at scale 100
-the return rose to 5.33 and Q to 36 (see the README)."""
+scaled 100 times. Its theta^2 reward is O(0.01) per step, so at scale 1 the entropy term outweighed it (standard
+preset, seed 0: Q of the batch -0.67 -> 0.03, return 0.003 -> 0.02, 0.58 over the last 10 epochs); at scale 100 Q rose
+to 36 and the return to 4.96 ± 0.37 over 3 seeds (see the README). Use `preset(name, env)` for a task's settings: a
+config made for another task and given a new `env` keeps that task's."""
 
 
 def preset(name: str, env: str | None = None) -> CrabsConfig:
