@@ -1,7 +1,7 @@
 """CRABS (Wang et al., 2022): certificate form, initial safe controllers, pretraining, MALA, adversarial training,
 safe exploration and the co-training loop."""
 
-from . import adversarial, certify, explore, mala
+from . import adversarial, certify, explore, grow, mala
 from .certificate import Barrier
 from .certify import BarrierConfig, train_barrier
 from .controllers import CartPoleLQR, CartPoleTube, PendulumPD, safe_controller
@@ -21,6 +21,7 @@ __all__ = [
     "certify",
     "explore",
     "fit",
+    "grow",
     "mala",
     "preset",
     "safe_controller",

@@ -17,8 +17,9 @@ Each epoch (the original's `_task_train_policy`), on the real system only throug
 3. fit the model on all data; 4. `sac_updates` modified-SAC updates (critic loss masked to transitions whose
    successor is certified, -penalty - U in the actor objective where U > 0), each followed every
    `adv_every` updates by a MALA step and an adversarial policy step that keeps the actor certified;
-5. Algorithm 1 for the new actor (with the Lyapunov first fit, first on a larger Lyapunov certificate if one is
-   found: `reshape`); on success it becomes the safeguard, on failure h and the safeguard stay.
+5. Algorithm 1 for the new actor, first on a larger certificate if one is found (`reshape`: a Lyapunov certificate
+   at a larger level, or h's network scaled down); on success it becomes the safeguard, on failure h and the
+   safeguard stay.
 
 Until Algorithm 1 has accepted a certificate (if pretraining fails), no learned action reaches the real system:
 evaluation runs the shipped controller and exploration its noisy version (`fallback` in the epoch's metrics).
@@ -49,6 +50,7 @@ from . import adversarial, explore, lyapunov, mala
 from .certificate import Barrier, handcrafted
 from .certify import BarrierConfig, train_barrier
 from .controllers import safe_controller, safe_noise
+from .grow import GrowConfig, largest_scale
 from .lyapunov import LyapunovConfig
 from .pretrain import PretrainConfig, fit
 
@@ -103,13 +105,17 @@ class CrabsConfig:
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
     """The Lyapunov-shaped first fit (`initial`) and the candidates of `reshape`."""
     reshape: bool = True
-    """With the Lyapunov first fit, each epoch first tries a larger Lyapunov certificate for the new actor under the
-    refitted model: the larger of a fresh `lyapunov.shape` and h's own prior at its largest level safe for the new
-    actor, if larger than h's prior. Algorithm 1 (the epoch's eps, and its audit) must accept it, or h is trained as
-    usual. Without it C_h cannot grow: the prior is fixed, and a certificate with the prior's margin meets no
-    counterexample, so Algorithm 1 never steps (cartpole-move, seed 0, quick: none in 10 epochs). The levels are
-    limited where the members disagree, so they grow as the guarded exploration's data covers the set's edge (the
-    second growth mechanism of Section 4.2)."""
+    """Each epoch, first try a larger certificate for the new actor under the refitted model, which Algorithm 1 (the
+    epoch's eps, and its audit) must accept, or h is trained as usual. With the Lyapunov first fit: the larger of a
+    fresh `lyapunov.shape` and h's own prior at its largest level safe for the new actor, if larger than h's prior;
+    the levels are limited where the members disagree, so they grow as the guarded exploration's data covers the
+    set's edge (the second growth mechanism of Section 4.2). With the label fit: `grow.largest_scale`, h's network
+    scaled down by the smallest factor whose certified set holds no sampled counterexample. Without it C_h cannot
+    grow: Algorithm 1 steps only on counterexamples, and a certificate with a margin on its boundary meets none
+    (cartpole-move, seed 0, quick: none in 10 epochs; pendulum-upright, 3 seeds, quick: the pretrained certificate
+    unchanged through all 10 epochs)."""
+    grow: GrowConfig = field(default_factory=GrowConfig)
+    """The scale search of `reshape` for label-fitted certificates."""
     label_disagreement: float = 0.002
     """Initial labels: a model rollout is not viable where the members' means spread by more than this fraction of
     the state box (see `_ModelSystem`)."""
@@ -135,7 +141,9 @@ class CrabsConfig:
     q_warmup: int = 10_001
     """Critic-only updates before the first epoch, so that the cloned actor is not moved by an untrained Q."""
     adv_every: int = 2
-    """One MALA step + adversarial policy step per this many SAC updates (the original: freq 0.5)."""
+    """One MALA step + adversarial policy step per this many SAC updates. The original's `freq` starts at 0.5 (two
+    adversarial steps per SAC update) and is adapted each epoch by Algorithm 1's outcome (x2 if h is accepted at once,
+    x1.2 if later, x0.5 on failure, within [0.1, 10]); here it is fixed."""
     adv_lr: float = 3e-4
     """Adam step size of the adversarial policy step (weight decay 1e-4)."""
     candidates: int = 100
@@ -160,6 +168,7 @@ class CrabsConfig:
         if self.initial not in INITIAL:
             raise unknown("initial", self.initial, INITIAL)
         self.lyapunov.validate()
+        self.grow.validate()
         for name in ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every"):
             if getattr(self, name) <= 0:
                 raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
@@ -474,29 +483,36 @@ def _tube(controller) -> dict:
 
 
 def _regrow(config: CrabsConfig, h: Barrier, env, model, actor, s0, chains, k_shape, k_train, low, high, tube=None):
-    """Algorithm 1 on a larger Lyapunov certificate for `actor` (`CrabsConfig.reshape`), if one is found:
-    `(result or None, metrics)`. Two candidates: a fresh `lyapunov.shape` for `actor`, and h's own prior (its P and
-    centre) at the largest level safe for `actor`; the larger is tried if it is larger than h's prior. `tube`: `_tube`
-    of the task's controller."""
-    ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
-    k_fresh, k_same = jax.random.split(k_shape)
-    found = []
-    for name, search in (
-        ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh, **(tube or {}))),
-        ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
-    ):
-        try:
-            target, info = search()
-        except BarraxError:
-            continue
-        found.append((target.log_volume() - h.prior.log_volume(), name, target, info["c"]))
-    if not found:
-        return None, {"reshape_c": None, "reshape_tried": False}
-    growth, name, target, c = max(found, key=lambda x: x[0])
-    row = {"reshape_c": c, "reshape_log_growth": growth, "reshape_shape": name, "reshape_tried": growth > 0}
-    if growth <= 0:
-        return None, row
-    candidate = lyapunov.certificate(h, target)
+    """Algorithm 1 on a larger certificate for `actor` (`CrabsConfig.reshape`), if one is found: `(result or None,
+    metrics)`. A certificate with a Lyapunov prior: the larger of a fresh `lyapunov.shape` for `actor` and h's own prior
+    (its P and centre) at the largest level safe for `actor`, tried if larger than h's prior (`tube`: `_tube` of the
+    task's controller). Else `grow.largest_scale`."""
+    if h.prior is None:
+        candidate, info = largest_scale(config.grow, h, model, actor, k_shape, low, high, chains.s)
+        row = {"reshape_scale": info["scale"], "reshape_log_growth": info["log_growth"], "reshape_shape": "scaled"}
+        row["reshape_tried"] = candidate is not None and info["log_growth"] > 0
+        if not row["reshape_tried"]:
+            return None, row
+    else:
+        ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
+        k_fresh, k_same = jax.random.split(k_shape)
+        found = []
+        for name, search in (
+            ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh, **(tube or {}))),
+            ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
+        ):
+            try:
+                target, info = search()
+            except BarraxError:
+                continue
+            found.append((target.log_volume() - h.prior.log_volume(), name, target, info["c"]))
+        if not found:
+            return None, {"reshape_c": None, "reshape_log_growth": None, "reshape_tried": False}
+        growth, name, target, c = max(found, key=lambda x: x[0])
+        row = {"reshape_c": c, "reshape_log_growth": growth, "reshape_shape": name, "reshape_tried": growth > 0}
+        if growth <= 0:
+            return None, row
+        candidate = lyapunov.certificate(h, target)
     res = train_barrier(candidate, candidate, model, actor, chains, k_train, config.barrier, config.mala, low, high)
     return res, {**row, "reshape_accepted": bool(res.success), "reshape_iterations": res.iterations}
 
@@ -647,7 +663,7 @@ def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict
                 raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
         if variant == "crabs":
             res, grown, new_actor = None, {}, sac_state.actor
-            if config.reshape and initial_fit(config) == "lyapunov":
+            if config.reshape:
                 res, grown = _regrow(
                     config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high, tube
                 )

@@ -147,9 +147,10 @@ _TRUE = """ "true exits / certified": a diagnostic on the true dynamics, never u
 states drawn in the certificate's ellipsoid (1.3x; the box without one), how many it certifies, and how many of those
 one true step under the safeguard takes out of C_h (0 for a certificate that holds on the real system)."""
 
-_RESHAPE = """ "larger certificate": the epoch's larger Lyapunov certificate for the new policy
-(`reshape`), if one was found, and whether Algorithm 1 accepted it (the ratio of its ellipsoid's volume to the
-previous one's)."""
+_RESHAPE = """ "larger certificate": the epoch's larger candidate certificate for the new policy
+(`reshape`: a Lyapunov certificate at a larger level, or h's network scaled down), if one was found, and whether
+Algorithm 1 accepted it (the ratio of its certified volume to the previous one's: the ellipsoids' volumes, or the
+certified shares of the box)."""
 
 
 def report(result: CrabsResult, seed: int) -> str:
@@ -178,7 +179,7 @@ def report(result: CrabsResult, seed: int) -> str:
         for line, r in zip(table, epoch_rows, strict=True):
             line.append(f"{r['true_exits']} / {r['true_checked']}" if "true_exits" in r else "-")
     reshaped = any("reshape_tried" in r for r in rows)
-    if reshaped:  # `CrabsConfig.reshape`: the volume ratio of an accepted larger Lyapunov certificate
+    if reshaped:  # `CrabsConfig.reshape`: the volume ratio of an accepted larger certificate
         headers.append("larger certificate")
         for line, r in zip(table, epoch_rows, strict=True):
             if r["epoch"] == 0:
@@ -188,7 +189,7 @@ def report(result: CrabsResult, seed: int) -> str:
             elif r.get("reshape_tried"):
                 line.append("rejected by Algorithm 1")
             else:
-                line.append("none found" if r.get("reshape_c") is None else "none larger")
+                line.append("none found" if r.get("reshape_log_growth") is None else "none larger")
     return f"""# CRABS on {config.env} (seed {seed})
 
 {len(epochs)} epochs of Algorithm 2 in {result.wall_time:.0f} s. **{last["violations"]} violations in {last["real_steps"]:,} real
