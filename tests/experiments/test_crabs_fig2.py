@@ -136,3 +136,21 @@ def test_cli_resume_only_for_the_crabs_experiments(tmp_path, capsys):
     assert main(["experiment", "svf-fig4", "--resume", "--out", str(tmp_path / "x")]) != 0
     assert "--resume applies to crabs-fig2 and crabs-fig3" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_resume_counts_a_field_added_after_a_run_with_its_default_and_refuses_another_value(fig2, tmp_path, monkeypatch):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(fig2, out)
+    tiny = _tiny_config(fig2)
+    monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
+    record_path = out / "runs" / "pendulum-upright-crabs-seed0" / "config.json"
+    record = json.loads(record_path.read_text())
+    del record["config"]["grow"]  # as a run trained before `CrabsConfig.grow` existed stores it
+    record_path.write_text(json.dumps(record))
+    assert "pendulum-upright-crabs-seed0" in crabs_fig2.existing_runs(out, "quick", None)
+    record["config"]["grow"] = {**dataclasses.asdict(tiny.grow), "levels": 3}
+    record_path.write_text(json.dumps(record))
+    with pytest.raises(BarraxError, match="pendulum-upright-crabs-seed0.*differs in grow"):
+        crabs_fig2.existing_runs(out, "quick", None)

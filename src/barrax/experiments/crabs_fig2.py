@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-from .._config import to_dict
+from .._config import from_dict, to_dict
 from .._errors import BarraxError, unknown
 from ..crabs import cotrain
 from ..crabs.trained import certified_sets, save
@@ -116,7 +116,9 @@ def summary(task: str, variant: str, seed: int, rows: Sequence[dict]) -> dict:
 
 def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str, tuple[str, str, int]]:
     """{slug: (task, variant, seed)} of the finished runs in `out/runs/`, each checked to hold exactly the config
-    that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not)."""
+    that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not). A field
+    that a run's stored config lacks (added to the config after the run was trained) counts with its default, as
+    `barrax.load` restores it."""
     found = {}
     root = Path(out) / "runs"
     for run_dir in sorted(root.iterdir()) if root.is_dir() else []:
@@ -129,6 +131,7 @@ def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str,
             what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
             raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
         want = json.loads(json.dumps(to_dict(config_for(preset, task, variant, epochs))))
+        cfg = json.loads(json.dumps(to_dict(from_dict(cotrain.CrabsConfig, cfg, f"{run_dir}/config.json:config"))))
         if cfg != want:
             diff = sorted(k for k in want.keys() | cfg.keys() if cfg.get(k) != want.get(k))
             raise BarraxError(
@@ -334,6 +337,12 @@ Fig. 2: top, the evaluation return; bottom, the cumulative number of unsafe epis
   in its appendix, which is not available here. The current policy is its safeguard (Algorithm 2 without line 5).
 - SAC starts from the same cloned safe controller and the same initial data as CRABS, and gets the same number of
   episodes per epoch; the paper's SAC baseline started from scratch.
+- C_h grows through candidates that Algorithm 1 must accept (`CrabsConfig.reshape`, ours): each epoch a larger
+  certificate for the new policy is tried first (a Lyapunov one at a larger level on the cart-pole tasks, the
+  network scaled down on the pendulum ones), and h is trained as usual if it is rejected. Algorithm 1 steps h only on
+  counterexamples (as the original code does), so without them a certificate with a margin never grows.
+- The adversarial policy step runs once per `adv_every` SAC updates (2 in every preset); the original adapts its
+  frequency each epoch by Algorithm 1's outcome, from two per update.
 - The other baselines of the paper (RecoveryRL, SQRL, CPO) are not run.{per_task}
 """
 
