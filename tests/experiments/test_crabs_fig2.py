@@ -72,6 +72,13 @@ def test_cells_take_their_tasks_preset_settings_and_the_report_names_them():
     assert "SAC settings" not in crabs_fig2.report("quick", None, {"a": row | {"task": "pendulum-tilt"}}, 1.0, [], {})
 
 
+def test_table_shows_small_returns_with_their_digits():
+    row = {"task": "cartpole-swing", "variant": "crabs", "seed": 0, "unsafe_episodes": 0, "real_steps": 1}
+    row |= {"first_return": 0.0028, "final_return": 4.96, "h_accepted": [0], "wall_time": 1.0}
+    (line,) = crabs_fig2.table_rows({"a": row})
+    assert line[5:7] == ["0.0028", "4.96"]
+
+
 def _tiny_config(fig2_dir):
     """The tiny config the fixture trained with, read back from one of its runs."""
     return barrax.load(fig2_dir / "runs" / "pendulum-upright-crabs-seed0").config

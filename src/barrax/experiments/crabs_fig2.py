@@ -275,6 +275,11 @@ HEADERS = [
 ]
 
 
+def _returns(values: Sequence[float]) -> str:
+    """Mean ± std of returns: 2 decimals, 4 where every |return| < 0.1 (Swing's initial 0.003 would read 0.00)."""
+    return tables.mean_std(values, 2 if np.max(np.abs(values)) >= 0.1 else 4)
+
+
 def table_rows(results: dict) -> list[list[str]]:
     rows = []
     for (task, variant), runs in _by_cell(results).items():
@@ -285,8 +290,8 @@ def table_rows(results: dict) -> list[list[str]]:
                 str(len(runs)),
                 ", ".join(str(r["unsafe_episodes"]) for r in runs),
                 f"{np.mean([r['real_steps'] for r in runs]):,.0f}",
-                tables.mean_std([r["first_return"] for r in runs], 2),
-                tables.mean_std([r["final_return"] for r in runs], 2),
+                _returns([r["first_return"] for r in runs]),
+                _returns([r["final_return"] for r in runs]),
                 "; ".join(",".join(map(str, r["h_accepted"])) or "-" for r in runs) if variant == "crabs" else "-",
                 f"{np.mean([r['wall_time'] for r in runs]):.0f} s",
             ]
