@@ -81,7 +81,7 @@ def test_an_actor_without_a_stable_fixed_point_gives_no_candidate():
     h = lyapunov.certificate(Barrier(env.spec, s0, (16,), key=jax.random.key(3)), lyapunov.placeholder(env.spec, s0, 8.0))
     unstable = _Actor(jnp.array([0.0, -20.0]))  # theta_dot' = 0.9 theta_dot + 0.2 theta_dot: spectral radius > 1
     res, row = _regrow(h, unstable)
-    assert res is None and row == {"reshape_c": None, "reshape_tried": False}
+    assert res is None and row == {"reshape_c": None, "reshape_log_growth": None, "reshape_tried": False}
 
 
 def test_log_volume_matches_the_sampled_fraction_of_the_box():
