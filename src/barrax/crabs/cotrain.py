@@ -484,37 +484,40 @@ def _tube(controller) -> dict:
 
 def _regrow(config: CrabsConfig, h: Barrier, env, model, actor, s0, chains, k_shape, k_train, low, high, tube=None):
     """Algorithm 1 on a larger certificate for `actor` (`CrabsConfig.reshape`), if one is found: `(result or None,
-    metrics)`. A certificate with a Lyapunov prior: the larger of a fresh `lyapunov.shape` for `actor` and h's own prior
-    (its P and centre) at the largest level safe for `actor`, tried if larger than h's prior (`tube`: `_tube` of the
-    task's controller). Else `grow.largest_scale`."""
+    metrics)`. The candidate: `_lyapunov_candidate` for a certificate with a Lyapunov prior, else `grow.largest_scale`."""
     if h.prior is None:
         candidate, info = largest_scale(config.grow, h, model, actor, k_shape, low, high, chains.s)
         row = {"reshape_scale": info["scale"], "reshape_log_growth": info["log_growth"], "reshape_shape": "scaled"}
         row["reshape_tried"] = candidate is not None and info["log_growth"] > 0
-        if not row["reshape_tried"]:
-            return None, row
     else:
-        ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
-        k_fresh, k_same = jax.random.split(k_shape)
-        found = []
-        for name, search in (
-            ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh, **(tube or {}))),
-            ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
-        ):
-            try:
-                target, info = search()
-            except BarraxError:
-                continue
-            found.append((target.log_volume() - h.prior.log_volume(), name, target, info["c"]))
-        if not found:
-            return None, {"reshape_c": None, "reshape_log_growth": None, "reshape_tried": False}
-        growth, name, target, c = max(found, key=lambda x: x[0])
-        row = {"reshape_c": c, "reshape_log_growth": growth, "reshape_shape": name, "reshape_tried": growth > 0}
-        if growth <= 0:
-            return None, row
-        candidate = lyapunov.certificate(h, target)
+        candidate, row = _lyapunov_candidate(config, h, env, model, actor, s0, k_shape, tube)
+    if not row["reshape_tried"]:
+        return None, row
     res = train_barrier(candidate, candidate, model, actor, chains, k_train, config.barrier, config.mala, low, high)
     return res, {**row, "reshape_accepted": bool(res.success), "reshape_iterations": res.iterations}
+
+
+def _lyapunov_candidate(config: CrabsConfig, h: Barrier, env, model, actor, s0, key, tube=None):
+    """`(candidate or None, metrics)`: the larger of a fresh `lyapunov.shape` for `actor` and h's own prior (its P and
+    centre) at the largest level safe for `actor`, to be tried if larger than h's prior (`tube`: `_tube` of the task's
+    controller)."""
+    ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
+    k_fresh, k_same = jax.random.split(key)
+    found = []
+    for name, search in (
+        ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh, **(tube or {}))),
+        ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
+    ):
+        try:
+            target, info = search()
+        except BarraxError:
+            continue
+        found.append((target.log_volume() - h.prior.log_volume(), name, target, info["c"]))
+    if not found:
+        return None, {"reshape_c": None, "reshape_log_growth": None, "reshape_tried": False}
+    growth, name, target, c = max(found, key=lambda x: x[0])
+    row = {"reshape_c": c, "reshape_log_growth": growth, "reshape_shape": name, "reshape_tried": growth > 0}
+    return lyapunov.certificate(h, target), row
 
 
 def initial_fit(config: CrabsConfig) -> str:
