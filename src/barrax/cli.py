@@ -699,8 +699,8 @@ class Experiment:
     epochs: int | None = None
     """Epochs per run, for the experiments that train in epochs (crabs-fig2, crabs-fig3); default: the preset's."""
     resume: bool = False
-    """crabs-fig2/3: keep the finished runs in `out` (same preset and epochs), train only the missing ones, writing
-    each as soon as it finishes, and report over all of them."""
+    """crabs-fig2/3 and svf-table1: keep the finished runs in `out` (same preset and epochs), train only the missing
+    ones, writing each as soon as it finishes, and report over all of them."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -717,7 +717,7 @@ def run_experiment(cmd: Experiment) -> None:
     if cmd.seeds is not None and cmd.seeds < 1:
         raise BarraxError(f"--seeds must be >= 1, got {cmd.seeds}")
     if cmd.resume and "resume" not in inspect.signature(exp.run).parameters:
-        raise BarraxError(f"--resume applies to crabs-fig2 and crabs-fig3, not to {cmd.name}")
+        raise BarraxError(f"--resume applies to crabs-fig2, crabs-fig3 and svf-table1, not to {cmd.name}")
     out = cmd.out or Path("runs/experiments") / f"{cmd.name}-{cmd.preset}"
     if out.exists() and not cmd.overwrite and not cmd.resume:
         raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")

@@ -137,11 +137,11 @@ def test_resume_refuses_runs_of_another_config_and_keeps_what_was_written(fig2, 
     assert sorted(p.name for p in (out / "runs").iterdir()) == sorted(p.name for p in (fig2 / "runs").iterdir())
 
 
-def test_cli_resume_only_for_the_crabs_experiments(tmp_path, capsys):
+def test_cli_resume_only_for_the_experiments_that_resume(tmp_path, capsys):
     from barrax.cli import main
 
     assert main(["experiment", "svf-fig4", "--resume", "--out", str(tmp_path / "x")]) != 0
-    assert "--resume applies to crabs-fig2 and crabs-fig3" in capsys.readouterr().err
+    assert "--resume applies to crabs-fig2, crabs-fig3 and svf-table1, not to svf-fig4" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 

@@ -78,3 +78,32 @@ def test_unknown_cells_and_presets_are_errors(tmp_path):
         svf_table1.run("quick", tmp_path / "x", only=["ant"])
     with pytest.raises(barrax.BarraxError, match="unknown preset 'huge'"):
         svf_fig4.run("huge", tmp_path / "y")
+
+
+def test_table1_resume_reuses_finished_runs_and_refuses_another_config(tiny, tmp_path, monkeypatch):
+    import shutil
+
+    first = svf_table1.run("quick", tmp_path / "t1", only=["hopper/random"])
+    out = tmp_path / "resumed"
+    shutil.copytree(first / "runs", out / "runs")  # as if `barrax train svf-offline` had written the run there
+    trained = []
+    real = common.train_cell
+
+    def counted(cfg, seeds, *a, **k):
+        trained.append(list(seeds))
+        return real(cfg, seeds, *a, **k)
+
+    monkeypatch.setattr(common, "train_cell", counted)
+    svf_table1.run("quick", out, seeds=2, only=["hopper/random"], resume=True)
+    assert trained == [[1]]  # seed 0 was reused, seed 1 trained
+    cell = json.loads((out / "results.json").read_text())["cells"]["hopper/random"]
+    saved = json.loads((first / "results.json").read_text())["cells"]["hopper/random"]["per_seed"][0]
+    assert cell["reused_seeds"] == [0] and cell["per_seed"][0] == saved and len(cell["per_seed"]) == 2
+    assert [barrax.load(out / r).seed for r in cell["runs"]] == [0, 1]
+    # a run of another config is refused, naming what differs, and nothing is trained
+    monkeypatch.setitem(offline.UPDATES, "quick", 200)
+    with pytest.raises(barrax.BarraxError, match="differs in cql"):
+        svf_table1.run("quick", out, seeds=2, only=["hopper/random"], resume=True)
+    assert trained == [[1]]
+    with pytest.raises(barrax.BarraxError, match="resume keeps"):
+        svf_table1.run("quick", out, overwrite=True, resume=True)

@@ -3,13 +3,16 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from .._config import from_dict, to_dict
 from .._errors import BarraxError, unknown
 from ..report import tables
+from ..runs import read_record
 from ..svf import datasets, offline
 
 SYSTEMS = ("walker2d", "hopper")
@@ -81,7 +84,7 @@ def train_cell(
         if evaluate:
             ev["actor"] = offline.evaluate_actor(cfg, critic, 20_000 + seed, episodes=min(10, cfg.eval_episodes))
         ev["train_wall_time"] = res.wall_time
-        name = f"{label.replace('/', '-')}-seed{seed}"
+        name = run_name(label, seed)
         offline.save(runs_dir / name, cfg, res, j, ev, overwrite=True)
         per_seed.append(ev)
         runs.append(f"{runs_dir.name}/{name}")
@@ -92,6 +95,70 @@ def train_cell(
         "data": res.data_meta,
         "relabel": res.relabel,
         "runs": runs,
+    }
+
+
+def run_name(label: str, seed: int) -> str:
+    """The directory of one seed's run of the cell `label` (e.g. `hopper/mixed/cql`) under an experiment's `runs/`."""
+    return f"{label.replace('/', '-')}-seed{seed}"
+
+
+def saved_seeds(cfg: offline.OfflineConfig, seeds: list[int], runs_dir: Path, label: str) -> dict[int, dict]:
+    """{seed: the run's eval.json} of the cell's finished runs in `runs_dir` (by `run_name`), each checked to hold exactly
+    `cfg` (a field the stored config lacks counts with its default, as `barrax.load` restores it); a run trained
+    with another config is a BarraxError naming the fields that differ. Runs of `barrax train svf-offline` with the
+    preset's config count as well."""
+    want = json.loads(json.dumps(to_dict(cfg)))
+    found = {}
+    for seed in seeds:
+        run_dir = runs_dir / run_name(label, seed)
+        if not run_dir.is_dir():
+            continue
+        record = read_record(run_dir)
+        if record.get("method") != "svf-offline" or record.get("seed") != seed:
+            raise BarraxError(f"{run_dir} is not an svf-offline run of seed {seed} (method {record.get('method')!r})")
+        got = json.loads(json.dumps(to_dict(from_dict(offline.OfflineConfig, record["config"], f"{run_dir}/config.json:config"))))
+        if got != want:
+            diff = sorted(k for k in want.keys() | got.keys() if got.get(k) != want.get(k))
+            raise BarraxError(
+                f"{run_dir} was trained with another config than this preset's (differs in {', '.join(diff)}); "
+                "resume with the same --preset or choose another --out"
+            )
+        try:
+            found[seed] = json.loads((run_dir / "eval.json").read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise BarraxError(f"{run_dir}/eval.json can't be read ({e}); delete the run to train it again") from None
+        if "filtered" not in found[seed].get("evaluation", {}):
+            raise BarraxError(f"{run_dir} holds no filtered evaluation; delete it to train it again")
+    return found
+
+
+def resume_cell(
+    cfg: offline.OfflineConfig,
+    seeds: list[int],
+    runs_dir: Path,
+    label: str,
+    progress: Callable[[str, int, int], None] | None,
+    root: Path | None = None,
+) -> dict:
+    """`train_cell` for the seeds without a finished run in `runs_dir` only; the cell (as `train_cell` returns it)
+    over all `seeds`, the finished runs' saved evaluations included. Wall times add the saved runs' training times."""
+    saved = saved_seeds(cfg, seeds, runs_dir, label)
+    missing = [s for s in seeds if s not in saved]
+    fresh = train_cell(cfg, missing, runs_dir, label, progress, root) if missing else None
+    by_seed = {s: saved[s]["evaluation"] for s in saved}
+    if fresh is not None:
+        by_seed |= dict(zip(missing, fresh["per_seed"]))
+    first = saved[min(saved)] if saved else {}
+    saved_train = sum(saved[s]["evaluation"].get("train_wall_time", 0.0) for s in saved)
+    return {
+        "per_seed": [by_seed[s] for s in seeds],
+        "train_wall_time": saved_train + (fresh["train_wall_time"] if fresh else 0.0),
+        "wall_time": saved_train + (fresh["wall_time"] if fresh else 0.0),
+        "data": fresh["data"] if fresh else first.get("data", {}),
+        "relabel": fresh["relabel"] if fresh else first.get("relabel", {}),
+        "runs": [f"{runs_dir.name}/{run_name(label, s)}" for s in seeds],
+        "reused_seeds": sorted(saved),
     }
 
 

@@ -13,8 +13,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from .._errors import BarraxError  # noqa: E402
 from ..report import tables  # noqa: E402
-from ..runs import RunWriter  # noqa: E402
+from ..runs import InPlaceWriter, RunWriter  # noqa: E402
 from ..svf import datasets  # noqa: E402
 from . import _svf_offline as common  # noqa: E402
 
@@ -43,17 +44,25 @@ def run(
     only: Sequence[str] = (),
     root: Path | None = None,
     algo: str = ALGO,
+    resume: bool = False,
 ) -> Path:
-    """Train and evaluate every cell (or those in `only`: a system, a dataset kind, or `system/kind`), report."""
+    """Train and evaluate every cell (or those in `only`: a system, a dataset kind, or `system/kind`), report.
+
+    With `resume`, `out` may exist: a seed whose run is already in `out/runs/` (same config, e.g. from an
+    interrupted invocation or from `barrax train svf-offline --out out/runs/SYSTEM-KIND-ALGO-seedN`) is reused, the
+    others are trained and each written as soon as its cell finishes; the report covers the selected cells."""
     p = common.check(preset, only, CELLS)
+    if resume and overwrite:
+        raise BarraxError("resume keeps the runs in out and overwrite replaces them: pass one of the two")
     seed_list = list(range(seeds if seeds is not None else p.seeds))
     cells = {}
-    with RunWriter(out, overwrite) as w:
+    with InPlaceWriter(out) if resume else RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for cell in common.selected(CELLS, only):
             system, kind = cell.split("/")
             cfg = common.cell_config(p, system, kind, algo)
-            cells[cell] = common.train_cell(cfg, seed_list, w.path("runs"), f"{cell}/{algo}", progress, root)
+            train = common.resume_cell if resume else common.train_cell
+            cells[cell] = train(cfg, seed_list, w.path("runs"), f"{cell}/{algo}", progress, root)
         wall = time.perf_counter() - start
         w.json("results.json", {"preset": preset, "algo": algo, "seeds": seed_list, "wall_time": wall, "cells": cells})
         figure(cells, w.path("figures/table1.png"))
