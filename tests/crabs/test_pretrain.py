@@ -86,7 +86,7 @@ class _Pessimistic:
 def test_label_fit_asks_the_one_step_condition_of_every_successor():
     system = _Pessimistic()
     pi = safe_controller("pendulum-upright")
-    cfg = PretrainConfig(env="pendulum-upright", steps=3000)
+    cfg = PretrainConfig(env="pendulum-upright", steps=6000)
     states = system.spec.sample_box(jax.random.key(3), 50_000)
 
     def broken(h):  # certified states with a successor outside C_h
@@ -102,6 +102,8 @@ def test_label_fit_asks_the_one_step_condition_of_every_successor():
     # 3,000 steps (AMD EPYC, AVX-512): 0 of 4,285 certified states broken with every successor against 12 of 4,422
     # with the true dynamics alone (key 1: 1 of 4,384 against 24 of 5,040). 1,500 steps were too few to separate
     # them on every CPU: 11 against 33 on an earlier machine, 17 against 24 on this one (keys 0-3: 51 against 109).
+    # 3,000 steps did not separate them on a later AMD EPYC machine either (13 of 4,851 against 12 of 4,590); 6,000
+    # steps there: 0 of 4,122 against 12 of 4,705.
     assert 2 * bad_all <= bad_true, (bad_all, n_all, bad_true, n_true)
 
 
