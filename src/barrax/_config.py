@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import typing
 from typing import Any
 
@@ -53,3 +54,11 @@ def _coerce(tp, value, where):
     if tp is str and not isinstance(value, str):
         raise BarraxError(f"{where} must be a string, got {value!r}")
     return value
+
+
+def differing_fields(cls, stored: Any, want, where: str = "config") -> list[str]:
+    """The top-level fields in which `stored` (a JSON config of `cls`; a field it lacks counts with its default, as
+    `from_dict` restores it) differs from the config `want`, compared as JSON; [] if they are the same."""
+    got = json.loads(json.dumps(to_dict(from_dict(cls, stored, where))))
+    expected = json.loads(json.dumps(to_dict(want)))
+    return sorted(k for k in expected.keys() | got.keys() if got.get(k) != expected.get(k))

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from .._config import from_dict, to_dict
+from .._config import differing_fields
 from .._errors import BarraxError, unknown
 from ..report import tables
 from ..runs import read_record
@@ -108,7 +108,6 @@ def saved_seeds(cfg: offline.OfflineConfig, seeds: list[int], runs_dir: Path, la
     `cfg` (a field the stored config lacks counts with its default, as `barrax.load` restores it); a run trained
     with another config is a BarraxError naming the fields that differ. Runs of `barrax train svf-offline` with the
     preset's config count as well."""
-    want = json.loads(json.dumps(to_dict(cfg)))
     found = {}
     for seed in seeds:
         run_dir = runs_dir / run_name(label, seed)
@@ -117,9 +116,8 @@ def saved_seeds(cfg: offline.OfflineConfig, seeds: list[int], runs_dir: Path, la
         record = read_record(run_dir)
         if record.get("method") != "svf-offline" or record.get("seed") != seed:
             raise BarraxError(f"{run_dir} is not an svf-offline run of seed {seed} (method {record.get('method')!r})")
-        got = json.loads(json.dumps(to_dict(from_dict(offline.OfflineConfig, record["config"], f"{run_dir}/config.json:config"))))
-        if got != want:
-            diff = sorted(k for k in want.keys() | got.keys() if got.get(k) != want.get(k))
+        diff = differing_fields(offline.OfflineConfig, record["config"], cfg, f"{run_dir}/config.json:config")
+        if diff:
             raise BarraxError(
                 f"{run_dir} was trained with another config than this preset's (differs in {', '.join(diff)}); "
                 "resume with the same --preset or choose another --out"

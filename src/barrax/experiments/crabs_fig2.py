@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-from .._config import from_dict, to_dict
+from .._config import differing_fields
 from .._errors import BarraxError, unknown
 from ..crabs import cotrain
 from ..crabs.trained import certified_sets, save
@@ -130,10 +130,9 @@ def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str,
         if record.get("method") != "crabs" or run_dir.name != f"{task}-{variant}-seed{seed}":
             what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
             raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
-        want = json.loads(json.dumps(to_dict(config_for(preset, task, variant, epochs))))
-        cfg = json.loads(json.dumps(to_dict(from_dict(cotrain.CrabsConfig, cfg, f"{run_dir}/config.json:config"))))
-        if cfg != want:
-            diff = sorted(k for k in want.keys() | cfg.keys() if cfg.get(k) != want.get(k))
+        want = config_for(preset, task, variant, epochs)
+        diff = differing_fields(cotrain.CrabsConfig, cfg, want, f"{run_dir}/config.json:config")
+        if diff:
             raise BarraxError(
                 f"{run_dir} was trained with another config than the {preset!r} preset"
                 + (f" with {epochs} epochs" if epochs else "")
