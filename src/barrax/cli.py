@@ -602,14 +602,15 @@ def run_eval(cmd: Eval) -> None:
 class DataMake:
     """Make an offline dataset NAME = SYSTEM-KIND (hopper|walker2d x random|medium|expert|mixed) as a Minari dataset.
 
-    medium and expert need the system's behaviour SAC; it is trained first (and cached) if it is not there yet.
+    medium and expert need the system's behaviour SAC: the cached one, else (standard and paper) the snapshots shipped
+    with barrax, else it is trained first (and cached).
     """
 
     name: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="NAME")]
     """e.g. hopper-medium or walker2d-mixed."""
     preset: Literal["quick", "standard", "paper"] = "quick"
-    """quick: 50k transitions per kind, a 30k-step behaviour SAC; standard: 200k and a 300k-step SAC (about an hour);
-    paper: 1M transitions and the 300k-step SAC."""
+    """quick: 50k transitions per kind, a 30k-step behaviour SAC; standard: 200k and a 300k-step SAC (shipped; about
+    an hour to retrain); paper: 1M transitions and the 300k-step SAC."""
     size: int | None = None
     """Transitions per kind instead of the preset's (the dataset id then ends in -nSIZE)."""
     seed: int = 0
@@ -618,6 +619,8 @@ class DataMake:
     """Dataset store (default: $BARRAX_DATA, else the user cache dir)."""
     overwrite: bool = False
     """Collect again even if the dataset exists."""
+    retrain_behaviour: bool = False
+    """Train the behaviour SAC here (about an hour for standard) instead of using the snapshots shipped with barrax."""
 
 
 @dataclass(frozen=True)
@@ -650,7 +653,14 @@ def run_data_make(cmd: DataMake) -> None:
     from .svf import datasets
 
     did = datasets.make_dataset(
-        cmd.name, cmd.preset, size=cmd.size, root=cmd.root, seed=cmd.seed, overwrite=cmd.overwrite, log=console.print
+        cmd.name,
+        cmd.preset,
+        size=cmd.size,
+        root=cmd.root,
+        seed=cmd.seed,
+        overwrite=cmd.overwrite,
+        retrain_behaviour=cmd.retrain_behaviour,
+        log=console.print,
     )
     run_data_info(DataInfo(did, cmd.root))
 

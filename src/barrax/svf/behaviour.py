@@ -6,12 +6,19 @@ evaluated actor kept. `expert` is the best evaluated snapshot, `medium` the snap
 third of it. The run lives in the data cache (`behaviour/<system>-sac-<steps>-s<seed>/`): `behaviour.json` (the
 config, every snapshot's evaluation, real steps and falls) and one `snap-<steps>.eqx` per snapshot, each written
 atomically as soon as it exists, so an interrupted run keeps what it evaluated.
+
+The standard/paper run of each system (`BehaviourConfig()`, about an hour) ships with barrax (`BUNDLED`): its record
+and the two snapshots that `medium` and `expert` pick, trained by `train` on this project's 2-core machines and
+written by `export_bundle`, with their SHA-256. `train` installs that bundle into the cache instead of training,
+unless asked to retrain (`barrax data make --retrain-behaviour`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,6 +34,8 @@ SYSTEMS = ("hopper", "walker2d")
 D4RL_EXPERT_RETURN = {"hopper": 3234.3, "walker2d": 4592.3}
 """D4RL's reference expert returns (Fu et al. 2020, `REF_MAX_SCORE`), for comparison in reports."""
 MEDIUM_FRACTION = 1 / 3
+BUNDLED = Path(__file__).parent / "behaviour_snapshots"
+"""Shipped behaviour runs (record + the medium and expert snapshots), one directory per `run_dir` name."""
 
 
 @dataclass(frozen=True)
@@ -70,12 +79,20 @@ def _skeleton(system: str, cfg: BehaviourConfig) -> sac.TanhGaussianActor:
     return sac.TanhGaussianActor(spec.obs_dim, low, high, cfg.sac_config(), key=jax.random.key(0))
 
 
-def train(system: str, cfg: BehaviourConfig, root: Path, progress=None) -> Path:
-    """Train (or find already trained) the behaviour SAC of `system` under `root`; returns its directory."""
+def train(system: str, cfg: BehaviourConfig, root: Path, progress=None, retrain: bool = False) -> Path:
+    """The behaviour SAC of `system` under `root`, trained if it is not there yet; returns its directory.
+
+    A run already in the cache is kept. Otherwise the shipped run of the same config (`BUNDLED`) is installed, unless
+    `retrain`: then SAC trains here, also replacing an installed bundle."""
     _check_system(system)
     out = run_dir(system, cfg, root)
-    if (out / "behaviour.json").exists() and json.loads((out / "behaviour.json").read_text()).get("complete"):
+    if (out / "behaviour.json").exists():
+        record = read(system, cfg, root)
+        if record.get("complete") and not (retrain and "bundled" in record):
+            return out
+    if not retrain and install_bundle(system, cfg, root):
         return out
+    shutil.rmtree(out, ignore_errors=True)  # an unfinished earlier run (training restarts from scratch) or a bundle
     out.mkdir(parents=True, exist_ok=True)
     record = {"system": system, "config": asdict(cfg), "snapshots": [], "complete": False}
 
@@ -94,6 +111,55 @@ def train(system: str, cfg: BehaviourConfig, root: Path, progress=None) -> Path:
         lambda: make(system).make_gym(), cfg.sac_config(), cfg.loop_config(), cfg.seed, on_snapshot=on_snapshot, progress=progress
     )
     record["complete"] = True
+    write_atomic(out / "behaviour.json", json.dumps(record, indent=1))
+    return out
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def bundled(system: str, cfg: BehaviourConfig) -> Path | None:
+    """The shipped run of `system` with exactly `cfg`, or None."""
+    src = BUNDLED / run_dir(system, cfg, Path()).name
+    if not (src / "behaviour.json").is_file():
+        return None
+    record = json.loads((src / "behaviour.json").read_text())
+    return src if record.get("config") == json.loads(json.dumps(asdict(cfg))) else None
+
+
+def install_bundle(system: str, cfg: BehaviourConfig, root: Path) -> bool:
+    """Copy the shipped run of `system` and `cfg` (if there is one) into the cache, checking every file's SHA-256;
+    replaces an unfinished run there. False if nothing is shipped for this config."""
+    src = bundled(system, cfg)
+    if src is None:
+        return False
+    record = json.loads((src / "behaviour.json").read_text())
+    for name, digest in record["bundled"]["sha256"].items():
+        if not (src / name).is_file() or _sha256(src / name) != digest:
+            raise BarraxError(f"the shipped behaviour snapshot {src / name} is missing or corrupt; reinstall barrax")
+    out = run_dir(system, cfg, root)
+    tmp = out.with_name(f".{out.name}.installing")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.replace(out)
+    return True
+
+
+def export_bundle(system: str, cfg: BehaviourConfig, root: Path, dest: Path | None = None) -> Path:
+    """Write the complete run of `system` under `root` as a shippable bundle in `dest`: its record (with the SHA-256
+    of each kept file) and the snapshots that `medium` and `expert` pick; `dest` defaults to `BUNDLED`."""
+    record = read(system, cfg, root)
+    if not record.get("complete"):
+        raise BarraxError(f"the behaviour run of {system} under {root} is not complete; train it first")
+    src = run_dir(system, cfg, root)
+    out = Path(BUNDLED if dest is None else dest) / src.name
+    out.mkdir(parents=True, exist_ok=True)
+    names = sorted({f"snap-{pick(record, kind)['steps']}.eqx" for kind in ("medium", "expert")})
+    for name in names:
+        shutil.copyfile(src / name, out / name)
+    record = dict(record, bundled={"sha256": {n: _sha256(out / n) for n in names}})
     write_atomic(out / "behaviour.json", json.dumps(record, indent=1))
     return out
 

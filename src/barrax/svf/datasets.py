@@ -2,7 +2,8 @@
 downloaded on these machines, so `random`, `medium`, `expert` and `mixed` are collected by barrax itself).
 
 - `random`: uniform actions; `medium` / `expert`: the sampled (stochastic) actions of the behaviour SAC's medium and
-  expert snapshots (`svf.behaviour`); `mixed`: expert + medium + random concatenated, as in the paper.
+  expert snapshots (`svf.behaviour`; for `standard` and `paper` the ones shipped with barrax unless retrained);
+  `mixed`: expert + medium + random concatenated, as in the paper.
 - Every transition is collected on gymnasium's MuJoCo v5 system with the safety predicate as termination
   (`SafetyWrapper`): an episode ends on the transition that falls, which carries `costs = 1`.
 - Stored as Minari datasets `barrax/<system>-<kind>-<preset>-v0` in the data cache (`$BARRAX_DATA`), with the
@@ -85,6 +86,7 @@ def _collect(system: str, kind: str, size: int, cfg: behaviour.BehaviourConfig, 
             "behaviour_return": snap["return"],
             "behaviour_return_std": snap["return_std"],
             "behaviour_steps": snap["steps"],
+            "behaviour_source": "shipped with barrax" if "bundled" in behaviour.read(system, cfg, root) else "trained here",
         }
     start = time.perf_counter()
     arrays = collect_gym(spec.make_gym(), policy, size, seed=seed)
@@ -108,9 +110,12 @@ def make_dataset(
     root: Path | None = None,
     seed: int = 0,
     overwrite: bool = False,
+    retrain_behaviour: bool = False,
     log=print,
 ) -> str:
-    """Make the `name` (= `<system>-<kind>`) dataset of `preset` (training its behaviour policy first if needed).
+    """Make the `name` (= `<system>-<kind>`) dataset of `preset`, getting its behaviour policy first if needed: the
+    cached run, else the one shipped with barrax for this preset (`behaviour.BUNDLED`), else trained here; with
+    `retrain_behaviour`, trained here in any case (about an hour for `standard`).
 
     Returns the Minari dataset id. An existing dataset is kept unless `overwrite`.
     """
@@ -125,15 +130,23 @@ def make_dataset(
         return did
     if kind == "mixed":
         parts = [
-            load(make_dataset(f"{system}-{k}", preset, size=size, root=root, seed=seed, log=log), root)[0] for k in KINDS[:3]
+            load(
+                make_dataset(
+                    f"{system}-{k}", preset, size=size, root=root, seed=seed, retrain_behaviour=retrain_behaviour, log=log
+                ),
+                root,
+            )[0]
+            for k in KINDS[:3]
         ]
         meta = {"kind": "mixed", "parts": [dataset_id(system, k, preset, size) for k in KINDS[:3]]}
         offline.save(did, offline.concat(parts), env_id=make(system).gym_id, metadata=meta, root=root, overwrite=True)
         return did
     if kind != "random":
         where = behaviour.run_dir(system, p.behaviour, root)
-        log(f"behaviour SAC for {system}: {p.behaviour.steps:,} real steps (cached under {where})")
-        behaviour.train(system, p.behaviour, root)
+        shipped = not retrain_behaviour and behaviour.bundled(system, p.behaviour) is not None
+        how = "the snapshots shipped with barrax (--retrain-behaviour trains them here)" if shipped else "training"
+        log(f"behaviour SAC for {system}, {p.behaviour.steps:,} real steps: {how}; cached under {where}")
+        behaviour.train(system, p.behaviour, root, retrain=retrain_behaviour)
     log(f"collecting {n:,} transitions of {system}-{kind}")
     arrays, info = _collect(system, kind, n, p.behaviour, root, seed)
     meta = {"system": system, "kind": kind, "preset": preset, "seed": seed, "behaviour_config": asdict(p.behaviour), **info}
