@@ -25,6 +25,7 @@ from pathlib import Path
 import equinox as eqx
 import jax
 
+from .._config import differing_fields
 from .._errors import BarraxError
 from ..envs import make
 from ..rl import sac, sac_gym
@@ -125,7 +126,7 @@ def bundled(system: str, cfg: BehaviourConfig) -> Path | None:
     if not (src / "behaviour.json").is_file():
         return None
     record = json.loads((src / "behaviour.json").read_text())
-    return src if record.get("config") == json.loads(json.dumps(asdict(cfg))) else None
+    return None if differing_fields(BehaviourConfig, record.get("config", {}), cfg, str(src)) else src
 
 
 def install_bundle(system: str, cfg: BehaviourConfig, root: Path) -> bool:
