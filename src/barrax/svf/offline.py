@@ -111,7 +111,8 @@ PRESETS = tuple(UPDATES)
 def _learner_preset(algo: str, name: str):
     """The learner of a preset. `paper` is rl-cbf-2's CQL (3x256 nets, 10 sampled actions per CQL term): about
     180 ms per update on this 2-core machine, 50 hours for 1M updates. `quick` and `standard` use 2x256 nets and 4
-    sampled actions (about 20 ms per update) and fewer updates; every report states the preset it used."""
+    sampled actions (36-39 ms per update alone on a 2-core AMD EPYC, 60-90 ms with a second job beside it) and fewer
+    updates; every report states the preset it used."""
     n = UPDATES[name]
     if algo == "cql":
         small = {} if name == "paper" else {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
