@@ -12,7 +12,7 @@ if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="barrax-xla-cache-")
 # Cache every program, not only those that compile in over 1 s (jax's default): most of the suite's programs take
 # 0.1-0.3 s each (275 of them in the tiny CRABS run), so with the default the other worker compiled them again.
-# Measured on tests/crabs with -n 2: 337 s -> 317 s.
+# Measured on tests/crabs with -n 2: 337 s -> 317 s; the whole suite (`.ci/run` on a fresh clone): 1,059 s -> 937 s.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import pytest  # noqa: E402
