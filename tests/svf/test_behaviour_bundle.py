@@ -64,7 +64,11 @@ def test_the_export_keeps_the_medium_and_expert_snapshots_with_their_hashes(bund
 def test_a_dataset_is_made_from_the_installed_bundle_without_training(bundle, tmp_path, no_training):
     trained, _ = bundle
     root = tmp_path / "cache"
-    did = datasets.make_dataset("hopper-medium", "quick", root=root, log=lambda *a: None)
+    lines = []
+    did = datasets.make_dataset("hopper-medium", "quick", root=root, log=lines.append)
+    datasets.make_dataset("hopper-expert", "quick", root=root, log=lines.append)
+    said = [line for line in lines if line.startswith("behaviour SAC")]
+    assert "the snapshots shipped with barrax" in said[0] and "the cached run (shipped with barrax)" in said[1]
     _, meta = store.load(did, root=root)
     assert meta["behaviour_source"] == "shipped with barrax"
     assert meta["behaviour_steps"] == 800 and meta["behaviour_return"] == RETURNS[800]
@@ -75,10 +79,14 @@ def test_a_dataset_is_made_from_the_installed_bundle_without_training(bundle, tm
             np.testing.assert_array_equal(a, b)
 
 
-def test_a_corrupt_shipped_snapshot_is_an_error_and_installs_nothing(bundle, tmp_path, no_training):
+def test_a_corrupt_shipped_snapshot_or_record_is_an_error_and_installs_nothing(bundle, tmp_path, no_training):
     _, out = bundle
+    record = (out / "behaviour.json").read_text()
     (out / "snap-800.eqx").write_bytes(b"truncated")
     with pytest.raises(BarraxError, match="snap-800.eqx is missing or corrupt"):
+        datasets.make_dataset("hopper-expert", "quick", root=tmp_path / "cache", log=lambda *a: None)
+    (out / "behaviour.json").write_text(record[: len(record) // 2])
+    with pytest.raises(BarraxError, match=r"shipped behaviour record .*behaviour.json is corrupt"):
         datasets.make_dataset("hopper-expert", "quick", root=tmp_path / "cache", log=lambda *a: None)
     assert not behaviour.run_dir("hopper", TINY.behaviour, tmp_path / "cache").exists()
 
@@ -86,6 +94,11 @@ def test_a_corrupt_shipped_snapshot_is_an_error_and_installs_nothing(bundle, tmp
 def test_no_bundle_is_used_for_another_config_or_when_retraining(bundle, tmp_path, no_training):
     other = behaviour.BehaviourConfig(steps=1200, learning_starts=400, eval_every=400, eval_episodes=2)
     assert behaviour.bundled("hopper", TINY.behaviour) is not None and behaviour.bundled("hopper", other) is None
+    assert behaviour.source("hopper", other, tmp_path / "cache") == "training"
+    assert behaviour.source("hopper", TINY.behaviour, tmp_path / "cache", retrain=True) == "training"
+    trained, _ = bundle
+    for retrain in (False, True):  # a run trained here is kept either way
+        assert behaviour.source("hopper", TINY.behaviour, trained, retrain) == "the cached run (trained here)"
     with pytest.raises(Trained):
         behaviour.train("hopper", other, tmp_path / "cache")
     root = tmp_path / "cache"

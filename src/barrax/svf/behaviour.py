@@ -80,6 +80,24 @@ def _skeleton(system: str, cfg: BehaviourConfig) -> sac.TanhGaussianActor:
     return sac.TanhGaussianActor(spec.obs_dim, low, high, cfg.sac_config(), key=jax.random.key(0))
 
 
+def _cached(system: str, cfg: BehaviourConfig, root: Path, retrain: bool) -> dict | None:
+    """The record of the complete run in the cache that `train` keeps, or None."""
+    if not (run_dir(system, cfg, root) / "behaviour.json").exists():
+        return None
+    record = read(system, cfg, root)
+    return record if record.get("complete") and not (retrain and "bundled" in record) else None
+
+
+def source(system: str, cfg: BehaviourConfig, root: Path, retrain: bool = False) -> str:
+    """Which run `train(system, cfg, root, retrain=retrain)` uses, in words."""
+    record = _cached(system, cfg, root, retrain)
+    if record is not None:
+        return f"the cached run ({'shipped with barrax' if 'bundled' in record else 'trained here'})"
+    if not retrain and bundled(system, cfg) is not None:
+        return "the snapshots shipped with barrax (--retrain-behaviour trains them here)"
+    return "training"
+
+
 def train(system: str, cfg: BehaviourConfig, root: Path, progress=None, retrain: bool = False) -> Path:
     """The behaviour SAC of `system` under `root`, trained if it is not there yet; returns its directory.
 
@@ -87,10 +105,8 @@ def train(system: str, cfg: BehaviourConfig, root: Path, progress=None, retrain:
     `retrain`: then SAC trains here, also replacing an installed bundle."""
     _check_system(system)
     out = run_dir(system, cfg, root)
-    if (out / "behaviour.json").exists():
-        record = read(system, cfg, root)
-        if record.get("complete") and not (retrain and "bundled" in record):
-            return out
+    if _cached(system, cfg, root, retrain) is not None:
+        return out
     if not retrain and install_bundle(system, cfg, root):
         return out
     shutil.rmtree(out, ignore_errors=True)  # an unfinished earlier run (training restarts from scratch) or a bundle
@@ -120,22 +136,30 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def bundled(system: str, cfg: BehaviourConfig) -> Path | None:
-    """The shipped run of `system` with exactly `cfg`, or None."""
+def _shipped(system: str, cfg: BehaviourConfig) -> tuple[Path, dict] | None:
     src = BUNDLED / run_dir(system, cfg, Path()).name
     if not (src / "behaviour.json").is_file():
         return None
-    record = json.loads((src / "behaviour.json").read_text())
-    return None if differing_fields(BehaviourConfig, record.get("config", {}), cfg, str(src)) else src
+    try:
+        record = json.loads((src / "behaviour.json").read_text())
+    except json.JSONDecodeError as e:
+        raise BarraxError(f"the shipped behaviour record {src / 'behaviour.json'} is corrupt ({e}); reinstall barrax") from None
+    return None if differing_fields(BehaviourConfig, record.get("config", {}), cfg, str(src)) else (src, record)
+
+
+def bundled(system: str, cfg: BehaviourConfig) -> Path | None:
+    """The shipped run of `system` with exactly `cfg`, or None."""
+    shipped = _shipped(system, cfg)
+    return None if shipped is None else shipped[0]
 
 
 def install_bundle(system: str, cfg: BehaviourConfig, root: Path) -> bool:
     """Copy the shipped run of `system` and `cfg` (if there is one) into the cache, checking every file's SHA-256;
     replaces an unfinished run there. False if nothing is shipped for this config."""
-    src = bundled(system, cfg)
-    if src is None:
+    shipped = _shipped(system, cfg)
+    if shipped is None:
         return False
-    record = json.loads((src / "behaviour.json").read_text())
+    src, record = shipped
     for name, digest in record["bundled"]["sha256"].items():
         if not (src / name).is_file() or _sha256(src / name) != digest:
             raise BarraxError(f"the shipped behaviour snapshot {src / name} is missing or corrupt; reinstall barrax")

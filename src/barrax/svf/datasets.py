@@ -143,8 +143,7 @@ def make_dataset(
         return did
     if kind != "random":
         where = behaviour.run_dir(system, p.behaviour, root)
-        shipped = not retrain_behaviour and behaviour.bundled(system, p.behaviour) is not None
-        how = "the snapshots shipped with barrax (--retrain-behaviour trains them here)" if shipped else "training"
+        how = behaviour.source(system, p.behaviour, root, retrain_behaviour)
         log(f"behaviour SAC for {system}, {p.behaviour.steps:,} real steps: {how}; cached under {where}")
         behaviour.train(system, p.behaviour, root, retrain=retrain_behaviour)
     log(f"collecting {n:,} transitions of {system}-{kind}")
