@@ -183,6 +183,7 @@ def test_bad_config_and_data_are_rejected_with_the_value_and_what_is_allowed():
         ("cql_temp", 0.0, "> 0"),
         ("activation", "gelu", "elu, relu, silu, tanh"),
         ("log_std_min", 5.0, "< log_std_max"),
+        ("actor_ema", 1.5, r"in \[0, 1\]"),
     ]:
         with pytest.raises(BarraxError, match=rf"CQL config value {field}={re.escape(repr(value))}; allowed: {allowed}"):
             replace(SMALL, **{field: value}).validate()
@@ -221,3 +222,23 @@ def test_mc_lower_bound_raises_the_target_to_the_data_return_only_where_it_is_hi
         update(state, data, key, on)
     with pytest.raises(BarraxError, match=r"data\['mc_return'\] must be \(4096,\) finite numbers"):
         module.train(dict(line_data(jax.random.key(0)), mc_return=jnp.full(4096, jnp.nan)), on, jax.random.key(0))
+
+
+def test_avg_actor_is_the_running_mean_then_an_ema_and_the_actor_itself_when_off():
+    data = {k: v[:64] for k, v in line_data(jax.random.key(0)).items()}
+    cfg = replace(SMALL, actor_ema=0.25)
+    update = eqx.filter_jit(cql.update)
+    state = cql.init(jax.random.key(1), data, -1.0, 1.0, cfg)
+    actors = []
+    for k in range(6):
+        state = update(state, data, jax.random.key(10 + k), cfg)[0]
+        actors.append(leaves(state.actor))
+    # rates 1, 1/2, 1/3, 1/4 (a running mean of the first four actors), then 0.25
+    expected = [np.mean([a[j] for a in actors[:4]], axis=0) for j in range(len(actors[0]))]
+    got = leaves(state.avg_actor)
+    for j, e in enumerate(expected):
+        want = 0.75 * (0.75 * e + 0.25 * actors[4][j]) + 0.25 * actors[5][j]
+        np.testing.assert_allclose(got[j], want, rtol=1e-5, atol=1e-6)
+    assert not all(np.allclose(g, a) for g, a in zip(got, actors[5]))
+    off = update(cql.init(jax.random.key(1), data, -1.0, 1.0, SMALL), data, jax.random.key(10), SMALL)[0]
+    assert all(np.array_equal(g, a) for g, a in zip(leaves(off.avg_actor), leaves(off.actor)))

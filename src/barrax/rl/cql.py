@@ -106,6 +106,10 @@ class CQLConfig:
     """Normalise observations by the dataset's mean and std (stored with the networks)."""
     obs_std_eps: float = 1e-3
     """Added to the dataset's observation std."""
+    actor_ema: float = 0.0
+    """Polyak rate of `CQLState.avg_actor`, the averaged actor that the SVF filter falls back on (not in CORL or
+    the paper; 0 keeps it equal to the trained actor). The rate is max(actor_ema, 1/step), so the first 1/actor_ema
+    updates are a plain running mean rather than a pull towards the initial weights."""
     fused_critics: bool = False
     """Run the twin critics as one batched matmul per layer (vmap over stacked parameters) instead of one after the
     other; the same values, but measured slower with XLA on CPU (`benchmarks/cql_update.py`)."""
@@ -126,6 +130,7 @@ class CQLConfig:
             "activation": self.activation in ACTIVATIONS,
             "log_std_min": self.log_std_min < self.log_std_max,
             "obs_std_eps": self.obs_std_eps >= 0,
+            "actor_ema": 0 <= self.actor_ema <= 1,
         }
         allowed |= {
             "n_actions": ">= 1",
@@ -136,6 +141,7 @@ class CQLConfig:
             "activation": ", ".join(sorted(ACTIVATIONS)),
             "log_std_min": "< log_std_max",
             "obs_std_eps": ">= 0",
+            "actor_ema": "in [0, 1]",
         }
         _offline.check_config("CQL", self, checks, allowed)
 
@@ -176,7 +182,8 @@ class GaussianPolicy(eqx.Module):
 
 
 class CQLState(NamedTuple):
-    """The learner: policy, twin critics and their Polyak targets, log alpha, the three Adam states, update count."""
+    """The learner: policy, twin critics and their Polyak targets, log alpha, the three Adam states, update count,
+    and the averaged policy (`CQLConfig.actor_ema`)."""
 
     actor: GaussianPolicy
     critics: BoundedTwinCritic
@@ -186,6 +193,7 @@ class CQLState(NamedTuple):
     critic_opt: optax.OptState
     alpha_opt: optax.OptState
     step: jax.Array
+    avg_actor: GaussianPolicy
 
     @property
     def alpha(self) -> jax.Array:
@@ -212,6 +220,7 @@ def _fresh(key: jax.Array, norm: Normalizer, low, high, cfg: CQLConfig) -> CQLSt
         critic_opt=optax.adam(cfg.qf_lr).init(_offline.params(critics)),
         alpha_opt=optax.adam(cfg.alpha_lr).init(log_alpha),
         step=jnp.zeros((), jnp.int32),
+        avg_actor=actor,
     )
 
 
@@ -332,7 +341,12 @@ def update(state: CQLState, batch: Mapping[str, jax.Array], key: jax.Array, cfg:
         "q": jnp.mean(q_data),
         "q_target": jnp.mean(y),
     }
-    new = CQLState(new_actor, critics, target, log_alpha, actor_opt, critic_opt, alpha_opt, state.step + 1)
+    step = state.step + 1
+    if cfg.actor_ema > 0:
+        avg_actor = _offline.polyak(state.avg_actor, new_actor, jnp.maximum(cfg.actor_ema, 1.0 / step))
+    else:
+        avg_actor = new_actor
+    new = CQLState(new_actor, critics, target, log_alpha, actor_opt, critic_opt, alpha_opt, step, avg_actor)
     return new, metrics
 
 
