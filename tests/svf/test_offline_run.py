@@ -152,6 +152,24 @@ def test_config_errors_name_the_bad_value():
         datasets.parse_name("hopper-replay")
 
 
+def test_presets_state_each_learners_budget():
+    paper, standard = offline.preset("paper"), offline.preset("standard")
+    assert paper.cql.num_updates == paper.td3bc.num_updates == 1_000_000
+    assert paper.cql.critic_hidden == (256, 256, 256) and paper.cql.n_actions == 10
+    assert (standard.cql.num_updates, standard.td3bc.num_updates) == (20_000, 200_000)
+    for cfg in (standard.cql, standard.td3bc, offline.preset("quick").td3bc):
+        assert cfg.num_updates % cfg.chunk_updates == 0
+        cfg.validate()
+
+
+def test_the_saved_critic_falls_back_on_the_averaged_actor():
+    high = np.ones(3, np.float32)
+    stats = (np.zeros(11, np.float32), np.ones(11, np.float32))
+    state = offline.cql.init(jax.random.key(0), stats, -high, high, tiny(offline.preset("quick")).cql)
+    other = offline.cql.init(jax.random.key(1), stats, -high, high, tiny(offline.preset("quick")).cql).actor
+    assert offline._critic_of(state._replace(avg_actor=other)).actor is other
+
+
 def test_corrupt_checkpoint_is_a_clear_error(run, tmp_path):
     import shutil
 

@@ -87,12 +87,13 @@ def table_rows(cells: dict) -> list[list[str]]:
 
 def report(preset: str, p, seeds: list[int], cells: dict, wall: float) -> str:
     cfg = common.cell_config(p, "hopper", "mixed", "cql")
+    n_td3bc = common.cell_config(p, "hopper", "mixed", "td3bc").learner.num_updates
     return f"""# SVF Table III: CQL vs TD3+BC safety filters (`{NAME}`, preset `{preset}`)
 
-Both learners train bounded critics (Q in [0, 1/(1 - gamma)]) on the same zero-one relabelled datasets for
-{cfg.learner.num_updates:,} updates, seeds {seeds} vmapped; the filter is the same (random nominal action unless
-Q(x, a) < R = {cfg.threshold:g}, then the actor's action). Measured on gymnasium's MuJoCo v5 systems, {p.episodes}
-episodes per seed, T = 1000, mean ± std over the seeds' means. Wall time {wall:.0f} s.
+Both learners train bounded critics (Q in [0, 1/(1 - gamma)]) on the same zero-one relabelled datasets, CQL for
+{cfg.learner.num_updates:,} updates and TD3+BC for {n_td3bc:,}, seeds {seeds} vmapped; the filter is the same (random
+nominal action unless Q(x, a) < R = {cfg.threshold:g}, then the actor's action). Measured on gymnasium's MuJoCo v5
+systems, {p.episodes} episodes per seed, T = 1000, mean ± std over the seeds' means. Wall time {wall:.0f} s.
 
 {tables.markdown(HEADERS, table_rows(cells))}
 The paper's claim to check: CQL's conservatism (pushing down Q of out-of-distribution actions) is what makes the
@@ -101,7 +102,9 @@ critic a usable CBF; TD3+BC's behaviour-cloning term regularises the actor, not 
 ## Deviations from the paper
 
 - TD3+BC is CORL's (alpha 2.5, policy noise 0.2, clip 0.5, delay 2) with the same sigmoid-bounded critics as CQL.
-- The datasets and budgets are those of `svf-table1` at this preset (see its report).
+- The datasets are those of `svf-table1` at this preset (see its report). The paper trains both for 1M updates
+  (the `paper` preset); below it, TD3+BC gets more updates than CQL for about the same wall time, its update being
+  about 8x cheaper (`offline.TD3BC_UPDATES`).
 
 Per-seed runs are in `runs/`; raw numbers in `results.json`.
 """

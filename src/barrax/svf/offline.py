@@ -104,7 +104,10 @@ class OfflineConfig:
 
 
 UPDATES = {"quick": 5_000, "standard": 20_000, "paper": 1_000_000}
-"""Gradient updates per preset: the paper's 1M, and what fits on 2 CPU cores (see `_learner_preset`)."""
+"""CQL's gradient updates per preset: the paper's 1M, and what fits on 2 CPU cores (see `_learner_preset`)."""
+TD3BC_UPDATES = {"quick": 5_000, "standard": 200_000, "paper": 1_000_000}
+"""TD3+BC's: its update is about 8x cheaper than CQL's (20k took 156 s against 1,234 s here, side by side), so
+`standard` gives it 200k updates in about the same wall time."""
 PRESETS = tuple(UPDATES)
 
 
@@ -112,11 +115,13 @@ def _learner_preset(algo: str, name: str):
     """The learner of a preset. `paper` is rl-cbf-2's CQL (3x256 nets, 10 sampled actions per CQL term): about
     180 ms per update on this 2-core machine, 50 hours for 1M updates. `quick` and `standard` use 2x256 nets and 4
     sampled actions (36-39 ms per update alone on a 2-core AMD EPYC, 60-90 ms with a second job beside it) and fewer
-    updates; every report states the preset it used."""
-    n = UPDATES[name]
+    updates; TD3+BC (2x256 nets at every preset, CORL's) gets `TD3BC_UPDATES`. Every report states the preset it
+    used."""
     if algo == "cql":
+        n = UPDATES[name]
         small = {} if name == "paper" else {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
         return cql.CQLConfig(num_updates=n, chunk_updates=n // 10, **small)
+    n = TD3BC_UPDATES[name]
     return td3bc.TD3BCConfig(num_updates=n, chunk_updates=n // 10)
 
 
@@ -157,7 +162,8 @@ def _module(algo: str):
 
 
 def _critic_of(state) -> OfflineCritic:
-    return OfflineCritic(state.critics, state.actor)
+    actor = state.avg_actor if isinstance(state, cql.CQLState) else state.actor
+    return OfflineCritic(state.critics, actor)
 
 
 def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
