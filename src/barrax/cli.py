@@ -231,7 +231,8 @@ class TrainSvfOffline:
 
     config: Annotated[OfflineConfig, tyro.conf.arg(name="")]
     preset: Literal["quick", "standard", "paper"] = "quick"
-    """quick (5k updates, 50k-transition datasets per kind), standard (20k, 200k) or paper (1M, 1M); see `svf.offline.UPDATES`."""
+    """quick (5k updates, 50k-transition datasets per kind), standard (CQL 20k, TD3+BC 200k; 200k) or paper (1M; 1M);
+    see `svf.offline.UPDATES`."""
     seed: int = 0
     """Random seed."""
     out: Path = Path("runs/svf-offline")

@@ -23,7 +23,7 @@ def tiny(tmp_path_factory):
         "quick",
         datasets.DataPreset(320, behaviour.BehaviourConfig(steps=800, learning_starts=400, eval_every=400, eval_episodes=1)),
     )
-    mp.setitem(offline.UPDATES, "quick", 100)
+    mp.setitem(offline.UPDATES, "quick", {"cql": 100, "td3bc": 100})
     mp.setitem(common.PRESETS, "quick", common.Preset("quick", 1, 2))
     yield root
     mp.undo()
@@ -101,7 +101,7 @@ def test_table1_resume_reuses_finished_runs_and_refuses_another_config(tiny, tmp
     assert cell["reused_seeds"] == [0] and cell["per_seed"][0] == saved and len(cell["per_seed"]) == 2
     assert [barrax.load(out / r).seed for r in cell["runs"]] == [0, 1]
     # a run of another config is refused, naming what differs, and nothing is trained
-    monkeypatch.setitem(offline.UPDATES, "quick", 200)
+    monkeypatch.setitem(offline.UPDATES, "quick", {"cql": 200, "td3bc": 200})
     with pytest.raises(barrax.BarraxError, match="differs in cql"):
         svf_table1.run("quick", out, seeds=2, only=["hopper/random"], resume=True)
     assert trained == [[1]]

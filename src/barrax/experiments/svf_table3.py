@@ -104,7 +104,7 @@ critic a usable CBF; TD3+BC's behaviour-cloning term regularises the actor, not 
 - TD3+BC is CORL's (alpha 2.5, policy noise 0.2, clip 0.5, delay 2) with the same sigmoid-bounded critics as CQL.
 - The datasets are those of `svf-table1` at this preset (see its report). The paper trains both for 1M updates
   (the `paper` preset); below it, TD3+BC gets more updates than CQL for about the same wall time, its update being
-  about 8x cheaper (`offline.TD3BC_UPDATES`).
+  about 8x cheaper (`offline.UPDATES`).
 
 Per-seed runs are in `runs/`; raw numbers in `results.json`.
 """

@@ -103,11 +103,14 @@ class OfflineConfig:
                 )
 
 
-UPDATES = {"quick": 5_000, "standard": 20_000, "paper": 1_000_000}
-"""CQL's gradient updates per preset: the paper's 1M, and what fits on 2 CPU cores (see `_learner_preset`)."""
-TD3BC_UPDATES = {"quick": 5_000, "standard": 200_000, "paper": 1_000_000}
-"""TD3+BC's: its update is about 8x cheaper than CQL's (20k took 156 s against 1,234 s here, side by side), so
-`standard` gives it 200k updates in about the same wall time."""
+UPDATES = {
+    "quick": {"cql": 5_000, "td3bc": 5_000},
+    "standard": {"cql": 20_000, "td3bc": 200_000},
+    "paper": {"cql": 1_000_000, "td3bc": 1_000_000},
+}
+"""Gradient updates per preset and learner: the paper's 1M, and what fits on 2 CPU cores (see `_learner_preset`).
+TD3+BC's update is about 8x cheaper than CQL's (20k took 156 s against 1,234 s here, side by side), so `standard`
+gives it 200k updates in about CQL's wall time."""
 PRESETS = tuple(UPDATES)
 
 
@@ -115,13 +118,11 @@ def _learner_preset(algo: str, name: str):
     """The learner of a preset. `paper` is rl-cbf-2's CQL (3x256 nets, 10 sampled actions per CQL term): about
     180 ms per update on this 2-core machine, 50 hours for 1M updates. `quick` and `standard` use 2x256 nets and 4
     sampled actions (36-39 ms per update alone on a 2-core AMD EPYC, 60-90 ms with a second job beside it) and fewer
-    updates; TD3+BC (2x256 nets at every preset, CORL's) gets `TD3BC_UPDATES`. Every report states the preset it
-    used."""
+    updates; TD3+BC keeps CORL's 2x256 nets at every preset. Every report states the preset it used."""
+    n = UPDATES[name][algo]
     if algo == "cql":
-        n = UPDATES[name]
         small = {} if name == "paper" else {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
         return cql.CQLConfig(num_updates=n, chunk_updates=n // 10, **small)
-    n = TD3BC_UPDATES[name]
     return td3bc.TD3BCConfig(num_updates=n, chunk_updates=n // 10)
 
 
