@@ -31,7 +31,6 @@ SMALL = td3bc.TD3BCConfig(
 # on one-action-per-state data the critic extrapolates freely off the data's line; alpha 2.5 can let its slope beat
 # the BC term at some states (and should where the behaviour is unsafe), so the BC check weights Q less
 BC = replace(SMALL, alpha=0.1)
-PENALISED = replace(BC, cql_alpha=1.0, policy_noise=0.0)  # see TD3BCConfig.cql_alpha on the target-policy noise
 KEYS = jnp.stack([jax.random.key(1), jax.random.key(2)])
 
 
@@ -67,11 +66,9 @@ def actions(state, s):
 
 @pytest.fixture(scope="module")
 def trained():
-    """Two seeds, vmapped, on uniform random actions, and on the behaviour policy with a smaller alpha, without and
-    with the conservative penalty."""
+    """Two seeds, vmapped, on uniform random actions, and on the behaviour policy with a smaller alpha."""
     out = {}
-    runs = [("uniform", None, SMALL), ("behaviour", behaviour, BC), ("penalised", behaviour, PENALISED)]
-    for name, policy, cfg in runs:
+    for name, policy, cfg in [("uniform", None, SMALL), ("behaviour", behaviour, BC)]:
         data = line_data(jax.random.key(0), policy=policy)
         chunks = []
         state, m = td3bc.train(data, cfg, KEYS, on_chunk=lambda i, s, m, chunks=chunks: chunks.append(s))
@@ -105,22 +102,6 @@ def test_behaviour_cloning_pulls_the_actor_to_the_data_policy(trained):
     # with uniform data the same actor is not pulled there (the check is about the data, not the init)
     other = np.abs(np.asarray(actions(trained["uniform"][0], s)) - np.asarray(behaviour(s))[None])
     assert np.all(other.max(axis=1) > 0.3), other
-
-
-def test_the_penalty_lowers_q_off_the_data_and_keeps_it_on_the_data(trained):
-    """The behaviour is safe from every interior state, and so is one other action followed by it: the true Q is
-    1 / (1 - gamma) = 10 on and off the data. Without the penalty the critic extrapolates off the data's line; with
-    it Q falls there (a conservative estimate) and stays near the truth on the data."""
-    s = jnp.linspace(-0.5, 0.5, 11)
-    on = {k: np.asarray(q_grid(trained[k][0], s, behaviour(s))) for k in ("behaviour", "penalised")}
-    off_a = jnp.clip(behaviour(s) + jnp.where(behaviour(s) > 0, -1.0, 1.0), -1.0, 1.0)  # 1 away from the data
-    off = {k: np.asarray(q_grid(trained[k][0], s, off_a)) for k in ("behaviour", "penalised")}
-    print("on", {k: v.mean() for k, v in on.items()}, "off", {k: v.mean() for k, v in off.items()})
-    assert np.all(on["penalised"] > 9.0), on["penalised"]
-    assert np.all(off["penalised"].mean(axis=1) < off["behaviour"].mean(axis=1) - 2.0), off
-    m = trained["penalised"][1]
-    assert np.all(m["cql_loss"] != 0) and np.all(trained["behaviour"][1]["cql_loss"] == 0)
-    np.testing.assert_allclose(trained["behaviour"][1]["critic_loss"], trained["behaviour"][1]["bellman_loss"])
 
 
 def test_chunks_compile_once(trained):
@@ -166,8 +147,6 @@ def test_bad_config_and_data_are_rejected():
         ("tau", 0.0, r"in \(0, 1\]"),
         ("chunk_updates", 3000, "a divisor of num_updates=2000"),
         ("critic_hidden", (), "a non-empty tuple"),
-        ("cql_alpha", -1.0, ">= 0"),
-        ("cql_n_actions", 0, ">= 1"),
     ]:
         with pytest.raises(BarraxError, match=rf"TD3\+BC config value {field}={re.escape(repr(value))}; allowed: {allowed}"):
             replace(SMALL, **{field: value}).validate()

@@ -8,10 +8,9 @@ on actions scaled to [-1, 1] (CORL's `max_action` = 1). The critics are `_offlin
 `bounded=True` gives Q = sigmoid(raw) / (1 - gamma) in [0, 1/(1 - gamma)].
 
 One update (`update`): the critics on y = r + gamma (1 - done) min_j Qtarget_j(s', clip(mu_target(s') + clip(
-noise))), plus with `cql_alpha` > 0 a conservative penalty on uniform actions (`critic_loss`); every
-`policy_delay`-th update (counting from 1) also the actor on -lambda Q_1(s, mu(s)) + mean |mu(s) - a_data|^2
-with lambda = alpha / mean |Q_1(s, mu(s))| (on the updated critics), then the Polyak average of the target actor
-and critics.
+noise))); every `policy_delay`-th update (counting from 1) also the actor on -lambda Q_1(s, mu(s)) +
+mean |mu(s) - a_data|^2 with lambda = alpha / mean |Q_1(s, mu(s))| (on the updated critics), then the Polyak
+average of the target actor and critics.
 """
 
 from __future__ import annotations
@@ -60,15 +59,6 @@ class TD3BCConfig:
     """Critic updates per actor (and target) update."""
     bounded: bool = True
     """Bound each critic to [0, 1/(1 - gamma)] with a sigmoid (the SVF bounding)."""
-    cql_alpha: float = 0.0
-    """Weight of a conservative (CQL) penalty on each critic, cql_alpha * mean_s(logsumexp_k Q_i(s, a_k) -
-    Q_i(s, a_data)) over `cql_n_actions` uniform actions a_k (not in TD3+BC or the paper): it pushes down Q on
-    actions the data does not hold, so a filter on data without bad actions does not pass them. 0: off.
-    Use it with `policy_noise=0`: the smoothed target actions fall where the penalty pushed Q down, and the backup
-    carries that everywhere (on the tests' 1-D problem Q on the data fell from 9.7 to 1.5-1.8 of 10 with noise 0.2,
-    for cql_alpha 0.1-1)."""
-    cql_n_actions: int = 4
-    """Uniform actions per state in that penalty."""
     mc_lower_bound: bool = False
     """Raise each Bellman target to the data's discounted return `mc_return` (`_offline.lower_bounded`; not in
     CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics."""
@@ -97,8 +87,6 @@ class TD3BCConfig:
             "policy_noise": self.policy_noise >= 0,
             "noise_clip": self.noise_clip >= 0,
             "policy_delay": self.policy_delay >= 1,
-            "cql_alpha": self.cql_alpha >= 0,
-            "cql_n_actions": self.cql_n_actions >= 1,
             "actor_hidden": len(self.actor_hidden) > 0 and all(w >= 1 for w in self.actor_hidden),
             "critic_hidden": len(self.critic_hidden) > 0 and all(w >= 1 for w in self.critic_hidden),
             "activation": self.activation in ACTIVATIONS,
@@ -109,8 +97,6 @@ class TD3BCConfig:
             "policy_noise": ">= 0",
             "noise_clip": ">= 0",
             "policy_delay": ">= 1",
-            "cql_alpha": ">= 0",
-            "cql_n_actions": ">= 1",
             "actor_hidden": "a non-empty tuple of widths >= 1",
             "critic_hidden": "a non-empty tuple of widths >= 1",
             "activation": ", ".join(sorted(ACTIVATIONS)),
@@ -187,18 +173,10 @@ def init(key: jax.Array, data_or_stats, action_low, action_high, cfg: TD3BCConfi
     return _offline.initializer(_fresh, cfg, low, high, False)(key, norm)
 
 
-def critic_loss(critics: BoundedTwinCritic, batch, y, rand_a=None, cql_alpha: float = 0.0):
-    """sum over the two critics of mean (Q_i(s, a) - y)^2, plus with `rand_a` (B, n, A) the conservative penalty
-    cql_alpha * mean_s(logsumexp_k Q_i(s, rand_a_k) - Q_i(s, a)); `(loss, (bellman, penalty, q))`."""
+def critic_loss(critics: BoundedTwinCritic, batch, y):
+    """sum over the two critics of mean (Q_i(s, a) - y)^2; `(loss, q)`."""
     q = jax.vmap(critics)(batch["obs"], batch["action"])  # (B, 2)
-    bellman = jnp.sum(jnp.mean((q - y[:, None]) ** 2, axis=0))
-    if rand_a is None:
-        return bellman, (bellman, jnp.zeros(()), q)
-    b, n, _ = rand_a.shape
-    obs = jnp.repeat(batch["obs"], n, axis=0)  # one flat batch of B n: measured faster on CPU than a nested vmap
-    q_rand = jax.vmap(critics)(obs, rand_a.reshape(b * n, -1)).reshape(b, n, 2)
-    penalty = cql_alpha * jnp.sum(jnp.mean(jax.nn.logsumexp(q_rand, axis=1) - q, axis=0))
-    return bellman + penalty, (bellman, penalty, q)
+    return jnp.sum(jnp.mean((q - y[:, None]) ** 2, axis=0)), q
 
 
 def actor_loss(actor: DeterministicPolicy, critics: BoundedTwinCritic, batch, cfg: TD3BCConfig):
@@ -214,9 +192,8 @@ def actor_loss(actor: DeterministicPolicy, critics: BoundedTwinCritic, batch, cf
 def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cfg: TD3BCConfig):
     """One TD3+BC step on `batch` (obs, action, reward, next_obs, done = terminated); pure and jittable.
 
-    Metrics: critic_loss (bellman_loss + cql_loss, the penalty, 0 when off), q (mean Q(s, a_data) of both
-    critics), q_target, and actor_loss, bc_loss (NaN on the updates without an actor step, so chunk means use
-    `nanmean`).
+    Metrics: critic_loss, q (mean Q(s, a_data) of both critics), q_target, and actor_loss, bc_loss (NaN on the
+    updates without an actor step, so chunk means use `nanmean`).
     """
     b = check_batch(batch, state.actor.obs_dim, state.actor.action_dim)
     actor = state.target_actor
@@ -228,14 +205,7 @@ def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cf
     y = jax.lax.stop_gradient(
         _offline.lower_bounded(batch["reward"] + cfg.gamma * not_done * target_q, batch, cfg.mc_lower_bound)
     )
-    rand_a = None
-    if cfg.cql_alpha > 0:
-        shape = (b, cfg.cql_n_actions, actor.action_dim)
-        k_rand = jax.random.fold_in(key, 1)  # `key` alone still draws the noise: runs without the penalty are unchanged
-        rand_a = jax.random.uniform(k_rand, shape, minval=jnp.asarray(actor.low), maxval=jnp.asarray(actor.high))
-    (c_loss, (bellman, penalty, q)), c_grads = eqx.filter_value_and_grad(critic_loss, has_aux=True)(
-        state.critics, batch, y, rand_a, cfg.cql_alpha
-    )
+    (c_loss, q), c_grads = eqx.filter_value_and_grad(critic_loss, has_aux=True)(state.critics, batch, y)
     c_updates, critic_opt = optax.adam(cfg.critic_lr).update(c_grads, state.critic_opt, _offline.params(state.critics))
     critics = eqx.apply_updates(state.critics, c_updates)
 
@@ -272,15 +242,7 @@ def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cf
         critic_opt=critic_opt,
         step=state.step + 1,
     )
-    metrics = {
-        "critic_loss": c_loss,
-        "bellman_loss": bellman,
-        "cql_loss": penalty,
-        "actor_loss": a_loss,
-        "bc_loss": bc,
-        "q": jnp.mean(q),
-        "q_target": jnp.mean(y),
-    }
+    metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "bc_loss": bc, "q": jnp.mean(q), "q_target": jnp.mean(y)}
     return new, metrics
 
 
