@@ -548,6 +548,10 @@ class Eval:
     """Episodes of the filtered random policy on gymnasium's own version of the system (e.g. CartPole-v1); 0 skips."""
     seed: int = 0
     """Evaluation seed."""
+    threshold_fraction: float | None = None
+    """svf-offline runs: evaluate at R = this / (1 - gamma) instead of the run's own."""
+    ensemble: tuple[Path, ...] = ()
+    """svf-offline runs: more runs of the system whose critics join RUN_DIR's (Q = the least of all; RUN_DIR's actor)."""
 
 
 def run_eval(cmd: Eval) -> None:
@@ -566,11 +570,18 @@ def run_eval(cmd: Eval) -> None:
     if cmd.episodes < 1 or cmd.gym_episodes < 0:
         raise BarraxError(f"--episodes must be >= 1 and --gym-episodes >= 0, got {cmd.episodes} and {cmd.gym_episodes}")
     run = load(cmd.run_dir)
+    if run.method != "svf-offline" and (cmd.ensemble or cmd.threshold_fraction is not None):
+        raise BarraxError(f"--ensemble and --threshold-fraction are for svf-offline runs; {cmd.run_dir} is a {run.method} run")
     if run.method == "svf-offline":  # a black-box MuJoCo system: filtered episodes on gymnasium's
         from .svf import offline
 
+        run = offline.ensemble([run, *map(load, cmd.ensemble)], cmd.threshold_fraction)
         ev = offline.evaluate(replace(run.config, eval_episodes=cmd.episodes), run.critic, cmd.seed)
-        title = f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes"
+        members = f", the least Q of {1 + len(cmd.ensemble)} runs" if cmd.ensemble else ""
+        title = (
+            f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes, "
+            f"R = {run.config.threshold:g}{members}"
+        )
         tables.show(title, ["metric", "value"], offline.metric_rows(ev), _out())
         return
     if run.method != "svf":

@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._errors import BarraxError
+
 
 class Critic(Protocol):
     """What the value-threshold filter needs: a value of an action and a safe action."""
@@ -36,6 +38,28 @@ class ValueThresholdFilter(eqx.Module):
         safe = self.critic.safe_action(obs)
         action = jnp.where(intervene, safe, nominal_action)
         return action, {"intervened": intervene, "value": value}
+
+
+class MinCritic(eqx.Module):
+    """Several critics as one pessimistic `Critic`: Q(s, a) = min over the members, the first member's safe action.
+
+    Independently trained critics disagree most on actions their data never held, so the least of them admits
+    fewer of those than any one member; the fallback stays a single policy (averaging actions of different policies
+    need not give a safe one).
+    """
+
+    members: tuple
+
+    def __init__(self, members):
+        self.members = tuple(members)
+        if not self.members:
+            raise BarraxError("MinCritic needs at least one critic, got none")
+
+    def q_value(self, obs, action):
+        return jnp.min(jnp.stack([m.q_value(obs, action) for m in self.members]))
+
+    def safe_action(self, obs):
+        return self.members[0].safe_action(obs)
 
 
 class ShieldWrapper(gymnasium.ActionWrapper):

@@ -208,3 +208,51 @@ def test_cli_data_and_train(root, tmp_path, capsys):
     assert main(args + ["--algo", "iql"]) == 2
     assert main(["eval", str(out), "--episodes", "2"]) == 0
     assert "filter passthrough" in capsys.readouterr().out
+
+
+def test_an_ensemble_filters_by_the_least_q_of_its_members(run):
+    r, _ = run
+    other = offline.SvfOfflineRun(None, r.config, offline._skeleton(r.config), 1)  # an untrained critic and actor
+    obs = np.stack([barrax.make("hopper").make_gym().reset(seed=s)[0] for s in range(32)]).astype(np.float32)
+    nominal = np.random.default_rng(0).uniform(-1, 1, (32, 3)).astype(np.float32)
+    q = np.stack([np.asarray(jax.vmap(m.critic.q_value)(obs, nominal)) for m in (r, other)])
+    frac = float(np.median(q.min(0))) / 100.0  # R inside the members' values (gamma 0.99: R = 100 frac)
+    ens = offline.ensemble([r, other], threshold_fraction=frac)
+    assert ens.config.threshold == pytest.approx(100 * frac) and r.config.threshold == pytest.approx(50.0)
+    R = ens.config.threshold
+    # the members disagree somewhere: one admits what the other rejects
+    assert ((q.min(0) < R) & (q.max(0) >= R)).any() and (q.min(0) >= R).any()
+    pi = np.asarray(jax.vmap(r.critic.safe_action)(obs))
+    for i in range(32):
+        action, info = ens.filter(jax.random.key(i), obs[i], nominal[i])
+        assert bool(info["intervened"]) == bool(q[:, i].min() < R)
+        np.testing.assert_allclose(np.asarray(action), pi[i] if q[:, i].min() < R else nominal[i], rtol=1e-5, atol=1e-6)
+    q_pi = np.stack([np.asarray(jax.vmap(m.critic.q_value)(obs, pi)) for m in (r, other)])
+    np.testing.assert_allclose(np.asarray(ens.certificate(obs)), q_pi.min(0) - R, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(ens.policy(obs)), pi, rtol=1e-5, atol=1e-6)  # the first member's actor
+    # one member is that run itself
+    np.testing.assert_allclose(np.asarray(offline.ensemble([r]).certificate(obs)), np.asarray(r.certificate(obs)), rtol=1e-6)
+
+
+def test_ensemble_errors_name_the_bad_member(run):
+    r, _ = run
+    walker = replace(r.config, env="walker2d")
+    with pytest.raises(BarraxError, match="share the system"):
+        offline.ensemble([r, offline.SvfOfflineRun(None, walker, offline._skeleton(walker), 0)])
+    with pytest.raises(BarraxError, match="at least one"):
+        offline.ensemble([])
+    with pytest.raises(BarraxError, match="threshold_fraction=1.5"):
+        offline.ensemble([r], threshold_fraction=1.5)
+    with pytest.raises(BarraxError, match="svf-offline runs"):
+        offline.ensemble([r, object()])
+
+
+def test_cli_eval_of_an_ensemble_at_another_threshold(run, capsys):
+    r, _ = run
+    args = ["eval", str(r.run_dir), "--episodes", "2", "--ensemble", str(r.run_dir)]
+    assert main(args + ["--threshold-fraction", "1.0"]) == 0
+    out = capsys.readouterr().out
+    assert "R = 100" in out and "least Q of 2 runs" in out
+    assert "0.000" in out.split("filter passthrough")[1].splitlines()[0]  # nothing reaches Q >= 1/(1 - gamma)
+    assert main(args + ["--threshold-fraction", "1.5"]) == 2
+    assert "threshold_fraction=1.5" in capsys.readouterr().err

@@ -28,7 +28,7 @@ from .._config import from_dict, to_dict
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make
-from ..filters import ShieldedRun, ValueThresholdFilter
+from ..filters import MinCritic, ShieldedRun, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
@@ -153,9 +153,6 @@ class OfflineCritic(eqx.Module):
 
     def safe_action(self, obs):
         return self.actor(obs)
-
-    def certificate(self, obs, threshold):
-        return self.q_value(obs, self.safe_action(obs)) - threshold
 
 
 def _module(algo: str):
@@ -311,15 +308,43 @@ class SvfOfflineRun(ShieldedRun):
 
     method = "svf-offline"
 
-    def __init__(self, run_dir: Path | None, config: OfflineConfig, critic: OfflineCritic, seed: int):
+    def __init__(self, run_dir: Path | None, config: OfflineConfig, critic: OfflineCritic | MinCritic, seed: int):
         self.run_dir, self.config, self.critic, self.seed = run_dir, config, critic, seed
         self.env_id = config.env
         self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32))
-        self._serve(lambda o: critic.certificate(o, config.threshold), critic.safe_action, self.safety_filter)
+        h = lambda o: critic.q_value(o, critic.safe_action(o)) - config.threshold  # noqa: E731
+        self._serve(h, critic.safe_action, self.safety_filter)
 
     @property
     def metrics(self) -> list[dict]:
         return read_metrics(self.run_dir) if self.run_dir else []
+
+
+def ensemble(runs, threshold_fraction: float | None = None) -> SvfOfflineRun:
+    """Offline SVF runs of one system as one filter: Q = the least of all their critics (`filters.MinCritic`), the
+    first run's actor as the fallback, and R = threshold_fraction / (1 - gamma) (default: the first run's).
+
+    Independently trained critics (other seeds) disagree on actions their data never held, so the ensemble admits
+    fewer of them than any one member.
+    """
+    runs = list(runs)
+    if not runs:
+        raise BarraxError("an ensemble needs at least one offline SVF run, got none")
+    for r in runs:
+        if not isinstance(r, SvfOfflineRun):
+            what = getattr(r, "method", type(r).__name__)
+            raise BarraxError(f"an ensemble takes svf-offline runs; {getattr(r, 'run_dir', r)} is a {what} run")
+    first = runs[0].config
+    for r in runs[1:]:
+        if (r.config.env, r.config.gamma) != (first.env, first.gamma):
+            raise BarraxError(
+                f"ensemble members must share the system and gamma: {r.run_dir} is {r.config.env} with gamma "
+                f"{r.config.gamma}, {runs[0].run_dir} is {first.env} with gamma {first.gamma}"
+            )
+    config = first if threshold_fraction is None else replace(first, threshold_fraction=threshold_fraction)
+    config.validate()
+    critic = MinCritic([r.critic for r in runs]) if len(runs) > 1 else runs[0].critic
+    return SvfOfflineRun(None, config, critic, runs[0].seed)
 
 
 def _skeleton(config: OfflineConfig) -> OfflineCritic:
