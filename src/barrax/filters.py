@@ -43,8 +43,8 @@ class ValueThresholdFilter(eqx.Module):
 class MinCritic(eqx.Module):
     """Several critics as one pessimistic `Critic`: Q(s, a) = min over the members, the first member's safe action.
 
-    Independently trained critics disagree most on actions their data never held, so the least of them admits
-    fewer of those than any one member; the fallback stays a single policy (averaging actions of different policies
+    A value-threshold filter on it admits an action only where every member does (critics trained apart tend to
+    disagree on actions their data never held); the fallback stays a single policy (averaging actions of different policies
     need not give a safe one).
     """
 

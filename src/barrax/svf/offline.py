@@ -324,8 +324,8 @@ def ensemble(runs, threshold_fraction: float | None = None) -> SvfOfflineRun:
     """Offline SVF runs of one system as one filter: Q = the least of all their critics (`filters.MinCritic`), the
     first run's actor as the fallback, and R = threshold_fraction / (1 - gamma) (default: the first run's).
 
-    Independently trained critics (other seeds) disagree on actions their data never held, so the ensemble admits
-    fewer of them than any one member.
+    It admits a random action only where every member does: a subset of what each one admits (README: seed 1's
+    checkpoints as members).
     """
     runs = list(runs)
     if not runs:
