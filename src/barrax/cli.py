@@ -577,12 +577,11 @@ def run_eval(cmd: Eval) -> None:
 
         run = offline.ensemble([run, *map(load, cmd.ensemble)], cmd.threshold_fraction)
         ev = offline.evaluate(replace(run.config, eval_episodes=cmd.episodes), run.critic, cmd.seed)
-        members = f", the least Q of {1 + len(cmd.ensemble)} runs" if cmd.ensemble else ""
-        title = (
-            f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes, "
-            f"R = {run.config.threshold:g}{members}"
-        )
-        tables.show(title, ["metric", "value"], offline.metric_rows(ev), _out())
+        title = f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes"
+        rows = [("threshold R", f"{run.config.threshold:g}")]
+        if cmd.ensemble:
+            rows.append(("critic", f"the least Q of {1 + len(cmd.ensemble)} runs"))
+        tables.show(title, ["metric", "value"], rows + offline.metric_rows(ev), _out())
         return
     if run.method != "svf":
         raise BarraxError(f"barrax eval re-evaluates svf and svf-offline runs; {cmd.run_dir} is a {run.method} run")

@@ -252,7 +252,7 @@ def test_cli_eval_of_an_ensemble_at_another_threshold(run, capsys):
     args = ["eval", str(r.run_dir), "--episodes", "2", "--ensemble", str(r.run_dir)]
     assert main(args + ["--threshold-fraction", "1.0"]) == 0
     out = capsys.readouterr().out
-    assert "R = 100" in out and "least Q of 2 runs" in out
+    assert "100" in out.split("threshold R")[1].splitlines()[0] and "least Q of 2 runs" in out
     assert "0.000" in out.split("filter passthrough")[1].splitlines()[0]  # nothing reaches Q >= 1/(1 - gamma)
     assert main(args + ["--threshold-fraction", "1.5"]) == 2
     assert "threshold_fraction=1.5" in capsys.readouterr().err
