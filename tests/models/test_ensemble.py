@@ -192,6 +192,19 @@ def test_bad_input_is_rejected_with_the_shapes():
         jax.jit(lambda n: fit(ens, opt_state, good, n, jax.random.key(2), TINY)[2])(0)
 
 
+def test_the_jitted_fit_of_a_checked_size_holds_no_host_callback():
+    """As for the neural SDE: no run-time check (a host callback, never persistently cached) in the compiled fit of
+    a size checked on the host; a traced size keeps it, in the caller's program."""
+    from barrax.models._data import transitions
+
+    ens = init(jax.random.key(0), 3, 2, TINY)
+    opt_state = init_optimizer(ens, TINY)
+    good = linear_data(1, 16)
+    data, size = transitions(good, 16, 3, 2)
+    assert "callback" not in ensemble_module._fit.lower(ens, opt_state, data, size, jax.random.key(2), TINY).as_text()
+    assert "callback" in jax.jit(lambda n: fit(ens, opt_state, good, n, jax.random.key(2), TINY)[2]).lower(3).as_text()
+
+
 def test_presets_are_valid():
     for cfg in PRESETS.values():
         cfg.validate()

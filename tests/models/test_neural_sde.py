@@ -257,6 +257,21 @@ def test_bad_config_is_rejected_naming_the_value():
     assert ns.config_for(make_jax("cartpole-sde"), "paper").dt == 0.1
 
 
+def test_the_jitted_fit_of_a_checked_size_holds_no_host_callback():
+    """A concrete size is checked on the host, so the compiled fit has no run-time check: a program with a host
+    callback is never written to the persistent compilation cache (each process would compile it again). A traced
+    size keeps the run-time check, in the caller's program."""
+    from barrax.models._data import transitions
+
+    model = ns.init(jax.random.key(0), 2, 1, TINY)
+    opt_state = ns.init_optimizer(model, TINY)
+    good = {k: np.asarray(v) for k, v in box_data(1, 16).items()}
+    data, size = transitions(good, 16, 2, 1)
+    assert "callback" not in ns._fit.lower(model, opt_state, data, size, jax.random.key(2), TINY).as_text()
+    outer = jax.jit(lambda n: ns.fit(model, opt_state, good, n, jax.random.key(2), TINY)[2])
+    assert "callback" in outer.lower(3).as_text()
+
+
 def test_bad_shapes_are_rejected():
     model = ns.init(jax.random.key(0), 2, 1, TINY)
     opt_state = ns.init_optimizer(model, TINY)

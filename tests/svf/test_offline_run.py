@@ -121,6 +121,23 @@ def test_threshold_zero_passes_everything_and_one_passes_nothing(run):
     assert high["filtered"]["lengths"] == actor["lengths"]
 
 
+def test_batched_q_and_pi_agree_with_the_critic_and_compile_once_per_power_of_two(run):
+    """Validity asks Q and pi for a batch of each state-sample size: padded to the next power of two, 40 to 61
+    states take one compiled program, and the padded rows change nothing."""
+    r, _ = run
+    q, pi = offline._batched(r.critic)
+    obs = np.asarray(jax.random.normal(jax.random.key(0), (61, 11)), np.float32)
+    act = np.asarray(jax.random.uniform(jax.random.key(1), (61, 3), minval=-1, maxval=1), np.float32)
+    want_q = np.asarray(jax.vmap(r.critic.q_value)(obs, act))
+    want_pi = np.asarray(jax.vmap(r.critic.safe_action)(obs))
+    before = offline._q_batch._cached._cache_size()
+    for n in (40, 53, 61):
+        np.testing.assert_allclose(q(obs[:n], act[:n]), want_q[:n], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(pi(obs[:n]), want_pi[:n], rtol=1e-5, atol=1e-5)
+    assert q(obs[:3], act[:3]).shape == (3,) and pi(obs[:1]).shape == (1, 3)
+    assert offline._q_batch._cached._cache_size() - before <= 2  # 64 (and 8, unless an earlier test compiled it)
+
+
 def test_validity_rejects_a_certified_unsafe_state():
     env = barrax.make("hopper").make_gym()
     env.reset(seed=0)

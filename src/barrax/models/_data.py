@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -12,7 +13,9 @@ KEYS = ("obs", "action", "next_obs")
 
 def transitions(data: dict[str, jax.Array], size, obs_dim: int, act_dim: int) -> tuple[dict[str, jax.Array], jax.Array]:
     """`(data restricted to obs/action/next_obs, size as int32)`; clear errors for missing keys, wrong shapes and a
-    concrete `size` outside [1, capacity] (a traced `size` is checked at run time by the jitted fit)."""
+    concrete `size` outside [1, capacity]. A traced `size` (a fit inside the caller's jit) is checked when the
+    caller's program runs (`eqx.error_if`, a host callback); the jitted fits themselves hold no check, so that they
+    are kept in the persistent compilation cache, which skips programs with host callbacks."""
     missing = [k for k in KEYS if k not in data]
     if missing:
         raise BarraxError(f"data is missing {', '.join(missing)}; it needs obs, action and next_obs")
@@ -30,4 +33,7 @@ def transitions(data: dict[str, jax.Array], size, obs_dim: int, act_dim: int) ->
         n = None
     if n is not None and not 1 <= n <= capacity:
         raise BarraxError(f"size must be in [1, {capacity}] (the data's capacity), got {n}")
-    return {k: data[k] for k in KEYS}, jnp.asarray(size, jnp.int32)
+    size = jnp.asarray(size, jnp.int32)
+    if n is None:
+        size = eqx.error_if(size, (size < 1) | (size > capacity), f"fit: size must be in [1, {capacity}]")
+    return {k: data[k] for k in KEYS}, size

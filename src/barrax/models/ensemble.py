@@ -240,7 +240,6 @@ def fit(
 
 @eqx.filter_jit
 def _fit(ensemble, opt_state, data, size, key, cfg):
-    size = eqx.error_if(size, (size < 1) | (size > data["obs"].shape[0]), "fit: size must be in [1, capacity]")
     s, s_next = data["obs"].astype(jnp.float32), data["next_obs"].astype(jnp.float32)
     a = data["action"].astype(jnp.float32).reshape(s.shape[0], ensemble.act_dim)
     norm = _fit_normalizer(s, a, s_next, size)

@@ -678,7 +678,10 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
         key, k_real, k_fit, k_b, k_p, k_diag = jax.random.split(key, 6)
         eps = real_episodes(env, c["policy"], k_real, config.real_episodes, jnp.float32(config.action_noise))
         buffer, size = _buffer_add(c["buffer"], c["size"], eps)
-        model, m_opt, m_metrics = nsde.fit(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
+        # nsde's jitted fit without `nsde.fit`'s run-time check of a traced size (a host callback, which keeps this
+        # body out of the persistent compilation cache): 1 <= size <= capacity holds by construction, every
+        # iteration adding 1 to real_episodes x horizon steps to a buffer sized for all of them
+        model, m_opt, m_metrics = nsde._fit(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
         tm = transition(model)
         B, b_metrics = _barrier._fit_unchecked(c["B"], tm, c["policy"], loop_unsafe, spec, k_b, config.barrier, coords)
         policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config, lam)

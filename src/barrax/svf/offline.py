@@ -251,16 +251,23 @@ _q_batch = eqx.filter_jit(lambda critic, o, a: jax.vmap(critic.q_value)(o, a))
 _pi_batch = eqx.filter_jit(lambda critic, o: jax.vmap(critic.safe_action)(o))
 
 
+def _padded(fn, critic, *arrays: np.ndarray) -> np.ndarray:
+    """`fn(critic, *arrays)` with the batch padded to the next power of two (at least 8), then cut back: validity
+    asks for a batch of every size of state sample, and each new size would compile the network again."""
+    n = len(arrays[0])
+    size = max(8, 1 << max(n - 1, 0).bit_length())
+    pad = [np.concatenate([x, np.zeros((size - n, *x.shape[1:]), np.float32)]) for x in map(_f32, arrays)]
+    return np.asarray(fn(critic, *pad))[:n]
+
+
+def _f32(x) -> np.ndarray:
+    return np.asarray(x, np.float32)
+
+
 def _batched(critic: OfflineCritic):
-    """Host-array Q and pi over a batch; compiled once per network shape and batch size, not per critic."""
-
-    def q(o, a):
-        return np.asarray(_q_batch(critic, jnp.asarray(o, jnp.float32), jnp.asarray(a, jnp.float32)))
-
-    def pi(o):
-        return np.asarray(_pi_batch(critic, jnp.asarray(o, jnp.float32)))
-
-    return q, pi
+    """Host-array Q and pi over a batch; compiled once per network shape and power-of-two batch size, not per
+    critic."""
+    return (lambda o, a: _padded(_q_batch, critic, o, a)), (lambda o: _padded(_pi_batch, critic, o))
 
 
 def evaluate(
