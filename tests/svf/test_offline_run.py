@@ -122,10 +122,10 @@ def test_threshold_zero_passes_everything_and_one_passes_nothing(run):
 
 
 def test_batched_q_and_pi_agree_with_the_critic_and_compile_once_per_power_of_two(run):
-    """Validity asks Q and pi for a batch of each state-sample size: padded to the next power of two, 40 to 61
-    states take one compiled program, and the padded rows change nothing."""
+    """Validity asks Q and pi for a batch of each state-sample size: padded to the next power of two (`pad=True`,
+    what `evaluate` gives validity), 40 to 61 states take one compiled program, and the padded rows change nothing."""
     r, _ = run
-    q, pi = offline._batched(r.critic)
+    q, pi = offline._batched(r.critic, pad=True)
     obs = np.asarray(jax.random.normal(jax.random.key(0), (61, 11)), np.float32)
     act = np.asarray(jax.random.uniform(jax.random.key(1), (61, 3), minval=-1, maxval=1), np.float32)
     want_q = np.asarray(jax.vmap(r.critic.q_value)(obs, act))

@@ -251,23 +251,29 @@ _q_batch = eqx.filter_jit(lambda critic, o, a: jax.vmap(critic.q_value)(o, a))
 _pi_batch = eqx.filter_jit(lambda critic, o: jax.vmap(critic.safe_action)(o))
 
 
-def _padded(fn, critic, *arrays: np.ndarray) -> np.ndarray:
-    """`fn(critic, *arrays)` with the batch padded to the next power of two (at least 8), then cut back: validity
-    asks for a batch of every size of state sample, and each new size would compile the network again."""
+def _padded(fn, critic, *arrays) -> np.ndarray:
+    """`fn(critic, *arrays)` with the batch padded to the next power of two (at least 8), then cut back."""
+    arrays = [np.asarray(x, np.float32) for x in arrays]
     n = len(arrays[0])
     size = max(8, 1 << max(n - 1, 0).bit_length())
-    pad = [np.concatenate([x, np.zeros((size - n, *x.shape[1:]), np.float32)]) for x in map(_f32, arrays)]
+    pad = [np.concatenate([x, np.zeros((size - n, *x.shape[1:]), np.float32)]) for x in arrays]
     return np.asarray(fn(critic, *pad))[:n]
 
 
-def _f32(x) -> np.ndarray:
-    return np.asarray(x, np.float32)
+def _batched(critic: OfflineCritic, pad: bool = False):
+    """Host-array Q and pi over a batch; compiled once per network shape and batch size, not per critic. With
+    `pad`, the batch size is rounded up to a power of two: validity asks for a batch of every state-sample size,
+    each of which would compile the network again (the filtered episodes keep their one, exact batch size)."""
+    if pad:
+        return (lambda o, a: _padded(_q_batch, critic, o, a)), (lambda o: _padded(_pi_batch, critic, o))
 
+    def q(o, a):
+        return np.asarray(_q_batch(critic, jnp.asarray(o, jnp.float32), jnp.asarray(a, jnp.float32)))
 
-def _batched(critic: OfflineCritic):
-    """Host-array Q and pi over a batch; compiled once per network shape and power-of-two batch size, not per
-    critic."""
-    return (lambda o, a: _padded(_q_batch, critic, o, a)), (lambda o: _padded(_pi_batch, critic, o))
+    def pi(o):
+        return np.asarray(_pi_batch(critic, jnp.asarray(o, jnp.float32)))
+
+    return q, pi
 
 
 def evaluate(
@@ -291,7 +297,7 @@ def evaluate(
     out = {"threshold_fraction": frac, "threshold": threshold, "filtered": filtered}
     if states is not None and nv:
         out["validity"] = gym_eval.validity(
-            system.make_gym, q, pi, threshold, system.is_unsafe, states, config.validity_alpha, seed=seed
+            system.make_gym, *_batched(critic, pad=True), threshold, system.is_unsafe, states, config.validity_alpha, seed=seed
         )
     return out
 
