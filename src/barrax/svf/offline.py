@@ -251,29 +251,21 @@ _q_batch = eqx.filter_jit(lambda critic, o, a: jax.vmap(critic.q_value)(o, a))
 _pi_batch = eqx.filter_jit(lambda critic, o: jax.vmap(critic.safe_action)(o))
 
 
-def _padded(fn, critic, *arrays) -> np.ndarray:
-    """`fn(critic, *arrays)` with the batch padded to the next power of two (at least 8), then cut back."""
-    arrays = [np.asarray(x, np.float32) for x in arrays]
-    n = len(arrays[0])
-    size = max(8, 1 << max(n - 1, 0).bit_length())
-    pad = [np.concatenate([x, np.zeros((size - n, *x.shape[1:]), np.float32)]) for x in arrays]
-    return np.asarray(fn(critic, *pad))[:n]
-
-
 def _batched(critic: OfflineCritic, pad: bool = False):
     """Host-array Q and pi over a batch; compiled once per network shape and batch size, not per critic. With
-    `pad`, the batch size is rounded up to a power of two: validity asks for a batch of every state-sample size,
-    each of which would compile the network again (the filtered episodes keep their one, exact batch size)."""
-    if pad:
-        return (lambda o, a: _padded(_q_batch, critic, o, a)), (lambda o: _padded(_pi_batch, critic, o))
+    `pad`, the batch is padded to the next power of two (at least 8) and cut back: validity asks for a batch of
+    every state-sample size, each of which would compile the network again (the filtered episodes keep their one,
+    exact batch size)."""
 
-    def q(o, a):
-        return np.asarray(_q_batch(critic, jnp.asarray(o, jnp.float32), jnp.asarray(a, jnp.float32)))
+    def call(fn, *arrays):
+        arrays = [np.asarray(x, np.float32) for x in arrays]
+        n = len(arrays[0])
+        size = max(8, 1 << max(n - 1, 0).bit_length()) if pad else n
+        if size > n:
+            arrays = [np.concatenate([x, np.zeros((size - n, *x.shape[1:]), np.float32)]) for x in arrays]
+        return np.asarray(fn(critic, *arrays))[:n]
 
-    def pi(o):
-        return np.asarray(_pi_batch(critic, jnp.asarray(o, jnp.float32)))
-
-    return q, pi
+    return (lambda o, a: call(_q_batch, o, a)), (lambda o: call(_pi_batch, o))
 
 
 def evaluate(
