@@ -127,6 +127,33 @@ def test_the_actor_and_targets_move_every_second_update():
     np.testing.assert_array_equal(np.asarray(two.target_actor.norm.mean), np.asarray(state.actor.norm.mean))
 
 
+def test_avg_actor_averages_the_actor_after_each_actor_update_and_is_the_actor_itself_when_off():
+    data = jax.tree.map(lambda x: x[:64], line_data(jax.random.key(0), n=256))
+    cfg = replace(SMALL, actor_ema=0.25)
+    step = td3bc.make_update(cfg)
+    state = td3bc.init(jax.random.key(1), data, -1.0, 1.0, cfg)
+    actors = []
+    for k in range(12):
+        before = leaves(state.avg_actor)
+        state = step(state, data, jax.random.key(10 + k))[0]
+        if k % 2 == 1:  # an actor update (policy_delay 2)
+            actors.append(leaves(state.actor))
+        else:  # the critic-only updates leave the average alone
+            assert all(np.array_equal(g, b) for g, b in zip(leaves(state.avg_actor), before, strict=True))
+    # rates 1, 1/2, 1/3, 1/4 over the first four actor updates (their running mean), then 0.25
+    got = leaves(state.avg_actor)
+    for j in range(len(got)):
+        mean4 = np.mean([a[j] for a in actors[:4]], axis=0)
+        want = 0.75 * (0.75 * mean4 + 0.25 * actors[4][j]) + 0.25 * actors[5][j]
+        np.testing.assert_allclose(got[j], want, rtol=1e-5, atol=1e-6)
+    assert not all(np.allclose(g, a) for g, a in zip(got, actors[5]))
+    off = state0 = td3bc.init(jax.random.key(1), data, -1.0, 1.0, SMALL)
+    for k in range(2):
+        off = td3bc.make_update(SMALL)(off, data, jax.random.key(10 + k))[0]
+    assert all(np.array_equal(g, a) for g, a in zip(leaves(off.avg_actor), leaves(off.actor)))
+    assert not all(np.array_equal(g, a) for g, a in zip(leaves(off.actor), leaves(state0.actor)))
+
+
 def test_vmapped_seeds_equal_separate_runs_and_a_key_is_deterministic(trained):
     _, m, data, chunks = trained["uniform"]
     vmapped = chunks[0]  # both seeds after the first chunk of 100 updates (rounding differences grow in long runs)
@@ -147,6 +174,7 @@ def test_bad_config_and_data_are_rejected():
         ("tau", 0.0, r"in \(0, 1\]"),
         ("chunk_updates", 3000, "a divisor of num_updates=2000"),
         ("critic_hidden", (), "a non-empty tuple"),
+        ("actor_ema", -0.1, r"in \[0, 1\]"),
     ]:
         with pytest.raises(BarraxError, match=rf"TD3\+BC config value {field}={re.escape(repr(value))}; allowed: {allowed}"):
             replace(SMALL, **{field: value}).validate()

@@ -74,6 +74,10 @@ class TD3BCConfig:
     """Normalise observations by the dataset's mean and std (stored with the networks)."""
     obs_std_eps: float = 1e-3
     """Added to the dataset's observation std."""
+    actor_ema: float = 0.0
+    """Polyak rate, per actor update, of `TD3BCState.avg_actor`, the averaged actor that the SVF filter falls back on
+    (not in CORL or the paper; 0 keeps it equal to the trained actor). It never feeds back into training. The rate
+    is max(actor_ema, 1/actor updates), so the first 1/actor_ema actor updates are a plain running mean."""
     fused_critics: bool = False
     """Run the twin critics as one batched matmul per layer (vmap over stacked parameters) instead of one after the
     other; the same values, but measured slower with XLA on CPU (`benchmarks/cql_update.py`)."""
@@ -87,6 +91,7 @@ class TD3BCConfig:
             "policy_noise": self.policy_noise >= 0,
             "noise_clip": self.noise_clip >= 0,
             "policy_delay": self.policy_delay >= 1,
+            "actor_ema": 0 <= self.actor_ema <= 1,
             "actor_hidden": len(self.actor_hidden) > 0 and all(w >= 1 for w in self.actor_hidden),
             "critic_hidden": len(self.critic_hidden) > 0 and all(w >= 1 for w in self.critic_hidden),
             "activation": self.activation in ACTIVATIONS,
@@ -97,6 +102,7 @@ class TD3BCConfig:
             "policy_noise": ">= 0",
             "noise_clip": ">= 0",
             "policy_delay": ">= 1",
+            "actor_ema": "in [0, 1]",
             "actor_hidden": "a non-empty tuple of widths >= 1",
             "critic_hidden": "a non-empty tuple of widths >= 1",
             "activation": ", ".join(sorted(ACTIVATIONS)),
@@ -130,7 +136,8 @@ class DeterministicPolicy(eqx.Module):
 
 
 class TD3BCState(NamedTuple):
-    """The learner: actor and twin critics, their Polyak targets, the two Adam states, update count."""
+    """The learner: actor and twin critics, their Polyak targets, the two Adam states, update count, and the
+    averaged actor (`TD3BCConfig.actor_ema`)."""
 
     actor: DeterministicPolicy
     critics: BoundedTwinCritic
@@ -139,6 +146,7 @@ class TD3BCState(NamedTuple):
     actor_opt: optax.OptState
     critic_opt: optax.OptState
     step: jax.Array
+    avg_actor: DeterministicPolicy
 
 
 def _fresh(key: jax.Array, norm: Normalizer, low, high, cfg: TD3BCConfig) -> TD3BCState:
@@ -157,6 +165,7 @@ def _fresh(key: jax.Array, norm: Normalizer, low, high, cfg: TD3BCConfig) -> TD3
         actor_opt=optax.adam(cfg.actor_lr).init(_offline.params(actor)),
         critic_opt=optax.adam(cfg.critic_lr).init(_offline.params(critics)),
         step=jnp.zeros((), jnp.int32),
+        avg_actor=actor,
     )
 
 
@@ -218,6 +227,7 @@ def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cf
             actor_opt,
             _offline.params(_offline.polyak(state.target_actor, new_actor, cfg.tau)),
             _offline.params(_offline.polyak(state.target_critics, critics, cfg.tau)),
+            _offline.params(_averaged(state, new_actor, cfg)),
         )
         return arrays, a_loss, bc
 
@@ -227,11 +237,14 @@ def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cf
             state.actor_opt,
             _offline.params(state.target_actor),
             _offline.params(state.target_critics),
+            _offline.params(state.avg_actor),
         )
         return arrays, jnp.full((), jnp.nan), jnp.full((), jnp.nan)
 
     do_actor = (state.step + 1) % cfg.policy_delay == 0
-    (actor_p, actor_opt, target_actor_p, target_critics_p), a_loss, bc = jax.lax.cond(do_actor, actor_step, skip, None)
+    (actor_p, actor_opt, target_actor_p, target_critics_p, avg_actor_p), a_loss, bc = jax.lax.cond(
+        do_actor, actor_step, skip, None
+    )
     static = lambda m: eqx.partition(m, eqx.is_array)[1]  # noqa: E731
     new = TD3BCState(
         actor=eqx.combine(actor_p, static(state.actor)),
@@ -241,9 +254,17 @@ def update(state: TD3BCState, batch: Mapping[str, jax.Array], key: jax.Array, cf
         actor_opt=actor_opt,
         critic_opt=critic_opt,
         step=state.step + 1,
+        avg_actor=eqx.combine(avg_actor_p, static(state.avg_actor)),
     )
     metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "bc_loss": bc, "q": jnp.mean(q), "q_target": jnp.mean(y)}
     return new, metrics
+
+
+def _averaged(state: TD3BCState, new_actor: DeterministicPolicy, cfg: TD3BCConfig) -> DeterministicPolicy:
+    if cfg.actor_ema == 0:
+        return new_actor
+    n = (state.step + 1) // cfg.policy_delay  # actor updates so far, this one included
+    return _offline.polyak(state.avg_actor, new_actor, jnp.maximum(cfg.actor_ema, 1.0 / n))
 
 
 def make_update(cfg: TD3BCConfig):

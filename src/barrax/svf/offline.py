@@ -160,8 +160,7 @@ def _module(algo: str):
 
 
 def _critic_of(state) -> OfflineCritic:
-    actor = state.avg_actor if isinstance(state, cql.CQLState) else state.actor
-    return OfflineCritic(state.critics, actor)
+    return OfflineCritic(state.critics, state.avg_actor)
 
 
 def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
