@@ -187,6 +187,21 @@ def test_the_saved_critic_falls_back_on_the_averaged_actor():
     assert offline._critic_of(state._replace(avg_actor=other)).actor is other
 
 
+def test_fallback_target_is_td3bcs_target_actor_and_only_td3bcs():
+    high = np.ones(3, np.float32)
+    stats = (np.zeros(11, np.float32), np.ones(11, np.float32))
+    cfg = tiny(offline.preset("quick", algo="td3bc")).td3bc
+    state = offline.td3bc.init(jax.random.key(0), stats, -high, high, cfg)
+    other = offline.td3bc.init(jax.random.key(1), stats, -high, high, cfg).actor
+    assert offline._critic_of(state._replace(target_actor=other), "target").actor is other
+    assert offline._critic_of(state._replace(target_actor=other)).actor is state.avg_actor
+    replace(offline.preset("quick", algo="td3bc"), fallback="target").validate()
+    with pytest.raises(BarraxError, match="unknown fallback 'best'"):
+        replace(offline.preset("quick", algo="td3bc"), fallback="best").validate()
+    with pytest.raises(BarraxError, match="algo 'cql' has none"):
+        replace(offline.preset("quick"), fallback="target").validate()
+
+
 def test_corrupt_checkpoint_is_a_clear_error(run, tmp_path):
     import shutil
 

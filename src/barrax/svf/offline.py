@@ -35,6 +35,7 @@ from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
 from . import datasets, gym_eval
 
 ALGOS = ("cql", "td3bc")
+FALLBACKS = ("actor", "target")
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,9 @@ class OfflineConfig:
     """CQL hyperparameters (rl-cbf-2's, bounded critics)."""
     td3bc: td3bc.TD3BCConfig = field(default_factory=td3bc.TD3BCConfig)
     """TD3+BC hyperparameters (CORL's, bounded critics)."""
+    fallback: str = "actor"
+    """The actor the filter falls back on: `actor` (the learner's, averaged with its `actor_ema`) or `target` (TD3+BC
+    only: its Polyak target actor, the policy that its Bellman backup evaluates)."""
     threshold_fraction: float = 0.5
     """R = threshold_fraction / (1 - gamma); the paper's 1/2."""
     eval_episodes: int = 30
@@ -87,6 +91,10 @@ class OfflineConfig:
             raise unknown("data preset", self.data_preset, datasets.DATA_PRESETS)
         if self.algo not in ALGOS:
             raise unknown("algo", self.algo, ALGOS)
+        if self.fallback not in FALLBACKS:
+            raise unknown("fallback", self.fallback, FALLBACKS)
+        if self.fallback == "target" and self.algo != "td3bc":
+            raise BarraxError(f"fallback 'target' is TD3+BC's target actor; algo {self.algo!r} has none (use 'actor')")
         self.learner.validate()
         checks = {
             "threshold_fraction": 0 <= self.threshold_fraction <= 1,
@@ -159,8 +167,8 @@ def _module(algo: str):
     return cql if algo == "cql" else td3bc
 
 
-def _critic_of(state) -> OfflineCritic:
-    return OfflineCritic(state.critics, state.avg_actor)
+def _critic_of(state, fallback: str = "actor") -> OfflineCritic:
+    return OfflineCritic(state.critics, state.target_actor if fallback == "target" else state.avg_actor)
 
 
 def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
@@ -202,9 +210,10 @@ class TrainResult:
     relabel: dict
     wall_time: float
     seeds: list[int]
+    fallback: str = "actor"
 
     def critic(self, i: int) -> OfflineCritic:
-        return _critic_of(jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, self.states))
+        return _critic_of(jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, self.states), self.fallback)
 
     def checkpoint(self, i: int, j: int) -> tuple[int, OfflineCritic]:
         """Seed i's critic at checkpoint j: (update count, critic)."""
@@ -225,7 +234,7 @@ def train(config: OfflineConfig, seeds: list[int], root: Path | None = None, pro
     def on_chunk(i, state, m):
         step = int(np.asarray(state.step).reshape(-1)[0])
         if step % every == 0:
-            checkpoints.append((step, _critic_of(state)))
+            checkpoints.append((step, _critic_of(state, config.fallback)))
 
     keys = jnp.stack([jax.random.key(s) for s in seeds])
     high = np.full(system.action_dim, system.action_high, np.float32)
@@ -233,7 +242,8 @@ def train(config: OfflineConfig, seeds: list[int], root: Path | None = None, pro
     states, metrics = module.train(
         data, lcfg, keys, on_chunk=on_chunk, progress=progress, **_init_kwargs(module, data, high, lcfg, keys)
     )
-    return TrainResult(states, metrics, checkpoints, meta, summary, time.perf_counter() - start, list(seeds))
+    wall = time.perf_counter() - start
+    return TrainResult(states, metrics, checkpoints, meta, summary, wall, list(seeds), config.fallback)
 
 
 def _init_kwargs(module, data, high, lcfg, keys) -> dict:
