@@ -76,8 +76,9 @@ class TD3BCConfig:
     """Added to the dataset's observation std."""
     actor_ema: float = 0.0
     """Polyak rate, per actor update, of `TD3BCState.avg_actor`, the averaged actor that the SVF filter falls back on
-    (not in CORL or the paper; 0 keeps it equal to the trained actor). It never feeds back into training. The rate
-    is max(actor_ema, 1/actor updates), so the first 1/actor_ema actor updates are a plain running mean."""
+    with `fallback="actor"` (not in CORL or the paper; 0 keeps it equal to the trained actor). It never feeds back into
+    training. The rate is max(actor_ema, 1/actor updates), so the first 1/actor_ema actor updates are a plain running
+    mean."""
     fused_critics: bool = False
     """Run the twin critics as one batched matmul per layer (vmap over stacked parameters) instead of one after the
     other; the same values, but measured slower with XLA on CPU (`benchmarks/cql_update.py`)."""
