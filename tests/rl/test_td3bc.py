@@ -148,8 +148,9 @@ def test_avg_actor_averages_the_actor_after_each_actor_update_and_is_the_actor_i
         np.testing.assert_allclose(got[j], want, rtol=1e-5, atol=1e-6)
     assert not all(np.allclose(g, a) for g, a in zip(got, actors[5]))
     off = state0 = td3bc.init(jax.random.key(1), data, -1.0, 1.0, SMALL)
+    step_off = td3bc.make_update(SMALL)
     for k in range(2):
-        off = td3bc.make_update(SMALL)(off, data, jax.random.key(10 + k))[0]
+        off = step_off(off, data, jax.random.key(10 + k))[0]
     assert all(np.array_equal(g, a) for g, a in zip(leaves(off.avg_actor), leaves(off.actor)))
     assert not all(np.array_equal(g, a) for g, a in zip(leaves(off.actor), leaves(state0.actor)))
 
