@@ -132,14 +132,16 @@ def test_bad_input_gives_one_error_line_and_exit_2(cli, args, message):
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
 
 
-def test_train_then_eval_a_tiny_run(tmp_path):
+@pytest.mark.xdist_group("tiny_svf_run")
+def test_train_then_eval_a_tiny_run(cli, tmp_path):
     out = tmp_path / "tiny"
-    args = ["train", "svf", "--out", str(out), "--dqn.total-steps", "4000", "--dqn.learning-starts", "1000"]
-    args += ["--dqn.chunk-steps", "2000", "--eval-episodes", "8", "--coverage-samples", "500"]
-    proc = cli_process(*args)
+    # the `tiny_svf_run` fixture's config (and its worker): its programs come from the jit and compilation caches
+    args = ["train", "svf", "--out", str(out), "--dqn.total-steps", "6000", "--dqn.learning-starts", "1000"]
+    args += ["--dqn.chunk-steps", "3000", "--eval-episodes", "4", "--coverage-samples", "500"]
+    proc = cli(*args)
     assert "filtered episode length" in proc.stdout and (out / "report.md").is_file()
-    assert barrax.load(out).config.dqn.total_steps == 4000
-    again = cli_process(*args, check=False)
+    assert barrax.load(out).config.dqn.total_steps == 6000
+    again = cli_process(*args, check=False)  # the installed entry point, as a process: its exit status
     assert again.returncode == 2 and "already exists" in again.stderr
-    ev = cli_process("eval", str(out), "--episodes", "8", "--gym-episodes", "2")
+    ev = cli("eval", str(out), "--episodes", "4", "--gym-episodes", "2")
     assert "CartPole-v1 (gymnasium, its own starts)" in ev.stdout
