@@ -266,6 +266,23 @@ def test_an_ensemble_filters_by_the_least_q_of_its_members(run):
     np.testing.assert_allclose(np.asarray(offline.ensemble([r]).certificate(obs)), np.asarray(r.certificate(obs)), rtol=1e-6)
 
 
+def test_an_ensemble_may_mix_learners_and_falls_back_on_the_first_runs_actor(run):
+    # docs/svf-offline.md, walker2d expert: TD3+BC's actor behind the least Q of a TD3+BC and a CQL critic
+    r, _ = run
+    td3 = replace(r.config, algo="td3bc")
+    first = offline.SvfOfflineRun(None, td3, offline._skeleton(td3), 1)
+    ens = offline.ensemble([first, r], threshold_fraction=0.74)
+    assert ens.config.algo == "td3bc" and ens.config.threshold == pytest.approx(74.0)
+    obs = np.stack([barrax.make("hopper").make_gym().reset(seed=s)[0] for s in range(16)]).astype(np.float32)
+    nominal = np.random.default_rng(1).uniform(-1, 1, (16, 3)).astype(np.float32)
+    q = np.stack([np.asarray(jax.vmap(m.critic.q_value)(obs, nominal)) for m in (first, r)])
+    assert not np.allclose(q[0], q[1])
+    np.testing.assert_allclose(np.asarray(jax.vmap(ens.critic.q_value)(obs, nominal)), q.min(0), rtol=1e-6)
+    pi = np.asarray(jax.vmap(first.critic.safe_action)(obs))
+    assert not np.allclose(pi, np.asarray(jax.vmap(r.critic.safe_action)(obs)))
+    np.testing.assert_allclose(np.asarray(ens.policy(obs)), pi, rtol=1e-6)
+
+
 def test_ensemble_errors_name_the_bad_member(run):
     r, _ = run
     walker = replace(r.config, env="walker2d")
