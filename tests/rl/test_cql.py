@@ -224,7 +224,7 @@ def test_mc_lower_bound_raises_the_target_to_the_data_return_only_where_it_is_hi
         module.train(dict(line_data(jax.random.key(0)), mc_return=jnp.full(4096, jnp.nan)), on, jax.random.key(0))
 
 
-def test_avg_actor_is_the_running_mean_then_an_ema_and_the_actor_itself_when_off():
+def test_avg_actor_is_the_running_mean_then_an_ema_and_the_actor_itself_when_off(trained):
     data = {k: v[:64] for k, v in line_data(jax.random.key(0)).items()}
     cfg = replace(SMALL, actor_ema=0.25)
     update = eqx.filter_jit(cql.update)
@@ -240,5 +240,5 @@ def test_avg_actor_is_the_running_mean_then_an_ema_and_the_actor_itself_when_off
         want = 0.75 * (0.75 * e + 0.25 * actors[4][j]) + 0.25 * actors[5][j]
         np.testing.assert_allclose(got[j], want, rtol=1e-5, atol=1e-6)
     assert not all(np.allclose(g, a) for g, a in zip(got, actors[5]))
-    off = update(cql.init(jax.random.key(1), data, -1.0, 1.0, SMALL), data, jax.random.key(10), SMALL)[0]
+    off = trained["uniform"][1]  # SMALL (actor_ema 0) after 2,000 updates, both seeds: no extra compile
     assert all(np.array_equal(g, a) for g, a in zip(leaves(off.avg_actor), leaves(off.actor)))
