@@ -242,11 +242,17 @@ def test_cli_data_and_train(root, tmp_path, capsys):
     assert "filter passthrough" in capsys.readouterr().out
 
 
+def hopper_starts(n, seed):
+    """Hopper's gym observations at reset seeds 0..n-1 and n uniform random actions: (obs, nominal), float32."""
+    env = barrax.make("hopper").make_gym()
+    obs = np.stack([env.reset(seed=s)[0] for s in range(n)]).astype(np.float32)
+    return obs, np.random.default_rng(seed).uniform(-1, 1, (n, 3)).astype(np.float32)
+
+
 def test_an_ensemble_filters_by_the_least_q_of_its_members(run):
     r, _ = run
     other = offline.SvfOfflineRun(None, r.config, offline._skeleton(r.config), 1)  # an untrained critic and actor
-    obs = np.stack([barrax.make("hopper").make_gym().reset(seed=s)[0] for s in range(32)]).astype(np.float32)
-    nominal = np.random.default_rng(0).uniform(-1, 1, (32, 3)).astype(np.float32)
+    obs, nominal = hopper_starts(32, 0)
     q = np.stack([np.asarray(jax.vmap(m.critic.q_value)(obs, nominal)) for m in (r, other)])
     frac = float(np.median(q.min(0))) / 100.0  # R inside the members' values (gamma 0.99: R = 100 frac)
     ens = offline.ensemble([r, other], threshold_fraction=frac)
@@ -273,8 +279,7 @@ def test_an_ensemble_may_mix_learners_and_falls_back_on_the_first_runs_actor(run
     first = offline.SvfOfflineRun(None, td3, offline._skeleton(td3), 1)
     ens = offline.ensemble([first, r], threshold_fraction=0.74)
     assert ens.config.algo == "td3bc" and ens.config.threshold == pytest.approx(74.0)
-    obs = np.stack([barrax.make("hopper").make_gym().reset(seed=s)[0] for s in range(16)]).astype(np.float32)
-    nominal = np.random.default_rng(1).uniform(-1, 1, (16, 3)).astype(np.float32)
+    obs, nominal = hopper_starts(16, 1)
     q = np.stack([np.asarray(jax.vmap(m.critic.q_value)(obs, nominal)) for m in (first, r)])
     assert not np.allclose(q[0], q[1])
     np.testing.assert_allclose(np.asarray(jax.vmap(ens.critic.q_value)(obs, nominal)), q.min(0), rtol=1e-6)
