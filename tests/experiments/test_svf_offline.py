@@ -29,8 +29,14 @@ def tiny(tmp_path_factory):
     mp.undo()
 
 
-def test_table1_report_runs_and_numbers(tiny, tmp_path):
-    out = svf_table1.run("quick", tmp_path / "t1", only=["hopper/random"])
+@pytest.fixture(scope="module")
+def table1(tiny, tmp_path_factory):
+    """Table I on hopper/random, seed 0, at the tiny budget (its report test and the resume test read it)."""
+    return svf_table1.run("quick", tmp_path_factory.mktemp("t1") / "t1", only=["hopper/random"])
+
+
+def test_table1_report_runs_and_numbers(table1):
+    out = table1
     data = json.loads((out / "results.json").read_text())
     cell = data["cells"]["hopper/random"]
     run = barrax.load(out / cell["runs"][0])
@@ -80,10 +86,10 @@ def test_unknown_cells_and_presets_are_errors(tmp_path):
         svf_fig4.run("huge", tmp_path / "y")
 
 
-def test_table1_resume_reuses_finished_runs_and_refuses_another_config(tiny, tmp_path, monkeypatch):
+def test_table1_resume_reuses_finished_runs_and_refuses_another_config(table1, tmp_path, monkeypatch):
     import shutil
 
-    first = svf_table1.run("quick", tmp_path / "t1", only=["hopper/random"])
+    first = table1
     out = tmp_path / "resumed"
     shutil.copytree(first / "runs", out / "runs")  # as if `barrax train svf-offline` had written the run there
     trained = []
