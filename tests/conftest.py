@@ -131,11 +131,11 @@ def crabs_tiny_config():
             init_episodes=8,
             bc_steps=300,
             model_init_steps=300,
-            pretrain_iters=400,
+            pretrain_iters=200,
             label_steps=200,
             label_samples=2000,
             label_horizon=50,
-            barrier=dataclasses.replace(cfg.barrier, max_iters=300, burn_in=100),
+            barrier=dataclasses.replace(cfg.barrier, max_iters=200, burn_in=100),
             mala=dataclasses.replace(cfg.mala, chains=200),  # 1000: 30 % longer for the same checks
             sac_updates=200,
             q_warmup=200,

@@ -65,24 +65,43 @@ def test_unknown_env_has_no_controller():
 
 
 class _Pessimistic:
-    """pendulum-upright with a second, pessimistic successor (pushed 0.02 rad away from upright), like an ensemble's
+    """pendulum-upright with a second, pessimistic successor (pushed `push` rad away from upright), like an ensemble's
     worst member: a certificate fitted on the true dynamics alone does not hold for it."""
 
-    def __init__(self):
+    def __init__(self, push=0.02):
         self.env = barrax.make("pendulum-upright")
         self.spec = self.env.spec
+        self.push = push
 
     def dynamics(self, s, a):
         return self.env.dynamics(s, a)
 
     def successors(self, s, a):
         nxt = self.env.dynamics(s, a)
-        return jnp.stack([nxt, nxt.at[0].add(0.02 * jnp.sign(nxt[0]))])
+        return jnp.stack([nxt, nxt.at[0].add(self.push * jnp.sign(nxt[0]))])
 
     def reset(self, key):
         return self.env.reset(key)
 
 
+def test_label_fit_asks_the_invariance_condition_of_a_second_successor():
+    """The fast version of the next test: a second successor at the box's corner, outside the safe set, for every
+    state. A fit that asks the condition of every successor certifies (almost) nothing; one that dropped the second
+    successor would certify what the true dynamics' fit certifies."""
+
+    class Catastrophic(_Pessimistic):
+        def successors(self, s, a):
+            return jnp.stack([self.env.dynamics(s, a), jnp.asarray(self.spec.box_high, jnp.float32)])
+
+    system = Catastrophic()
+    pi = safe_controller("pendulum-upright")
+    cfg = PretrainConfig(env="pendulum-upright", steps=1000)
+    states = system.spec.sample_box(jax.random.key(3), 50_000)
+    n_all, n_true = (int(jnp.sum(jax.vmap(fit(cfg, s, pi, jax.random.key(0))[0])(states) >= 0)) for s in (system, system.env))
+    assert n_true > 0.02 * states.shape[0] and n_all < 0.1 * n_true, (n_all, n_true)
+
+
+@pytest.mark.slow  # two fits of 6,000 steps (65-120 s); the fast version is above
 def test_label_fit_asks_the_one_step_condition_of_every_successor():
     system = _Pessimistic()
     pi = safe_controller("pendulum-upright")
