@@ -45,6 +45,7 @@ def test_cartpole_controller_is_the_documented_lqr_and_robust_near_the_start(env
     assert not bool(jax.jit(jax.vmap(violates))(starts).any())
 
 
+@pytest.mark.slow  # 50-66 s; CI proves the upright one (tests/test_cli_verify.py, tests/experiments/test_verify_table.py)
 def test_tilt_certificate_is_proved_and_contains_the_start_state():
     env = barrax.make("pendulum-tilt")
     pi = safe_controller("pendulum-tilt")
