@@ -45,7 +45,7 @@ def test_cartpole_controller_is_the_documented_lqr_and_robust_near_the_start(env
     assert not bool(jax.jit(jax.vmap(violates))(starts).any())
 
 
-@pytest.mark.slow  # 50-66 s; CI proves the upright one (tests/test_cli_verify.py, tests/experiments/test_verify_table.py)
+@pytest.mark.slow  # 41-66 s; CI proves the upright one (tests/test_cli_verify.py, tests/experiments/test_verify_table.py)
 def test_tilt_certificate_is_proved_and_contains_the_start_state():
     env = barrax.make("pendulum-tilt")
     pi = safe_controller("pendulum-tilt")
@@ -66,20 +66,19 @@ def test_unknown_env_has_no_controller():
 
 
 class _Pessimistic:
-    """pendulum-upright with a second, pessimistic successor (pushed `push` rad away from upright), like an ensemble's
+    """pendulum-upright with a second, pessimistic successor (pushed 0.02 rad away from upright), like an ensemble's
     worst member: a certificate fitted on the true dynamics alone does not hold for it."""
 
-    def __init__(self, push=0.02):
+    def __init__(self):
         self.env = barrax.make("pendulum-upright")
         self.spec = self.env.spec
-        self.push = push
 
     def dynamics(self, s, a):
         return self.env.dynamics(s, a)
 
     def successors(self, s, a):
         nxt = self.env.dynamics(s, a)
-        return jnp.stack([nxt, nxt.at[0].add(self.push * jnp.sign(nxt[0]))])
+        return jnp.stack([nxt, nxt.at[0].add(0.02 * jnp.sign(nxt[0]))])
 
     def reset(self, key):
         return self.env.reset(key)
@@ -102,7 +101,7 @@ def test_label_fit_asks_the_invariance_condition_of_a_second_successor():
     assert n_true > 0.02 * states.shape[0] and n_all < 0.1 * n_true, (n_all, n_true)
 
 
-@pytest.mark.slow  # two fits of 6,000 steps (65-120 s); the fast version is above
+@pytest.mark.slow  # two fits of 6,000 steps (59-121 s measured); the fast version is above
 def test_label_fit_asks_the_one_step_condition_of_every_successor():
     system = _Pessimistic()
     pi = safe_controller("pendulum-upright")
