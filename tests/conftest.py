@@ -136,7 +136,7 @@ def crabs_tiny_config():
             label_samples=2000,
             label_horizon=50,
             barrier=dataclasses.replace(cfg.barrier, max_iters=200, burn_in=100),
-            mala=dataclasses.replace(cfg.mala, chains=200),  # 1000: 30 % longer for the same checks
+            mala=dataclasses.replace(cfg.mala, chains=200),  # 1000: 133 s alone, not 96 s, for the same checks
             sac_updates=200,
             q_warmup=200,
             eval_episodes=2,
