@@ -14,10 +14,11 @@ if _OWN_CACHE:
 # 0.1-0.3 s each (275 of them in the tiny CRABS run), so with the default the other worker compiled them again.
 # Measured on tests/crabs with -n 2: 337 s -> 317 s; the whole suite (`.ci/run` on a fresh clone): 1,059 s -> 937 s.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-# XLA:CPU's older elemental emitters instead of its MLIR fusion emitters: the same programs, compiled faster. About
+# XLA:CPU's older elemental emitters instead of its MLIR fusion emitters: the same computations, compiled faster. About
 # half of the suite's time is XLA compiling. Measured alone on this 2-core machine, nothing else running:
 # tests/soft_barrier/test_seeds.py 90 s and 87 s -> 81 s and 80 s (compile 68 -> 59 s); tests/crabs/test_cotrain.py
-# 138 s -> 120 s (compile 63 -> 49 s, the rest unchanged). A caller's own setting of the flag is kept.
+# 138 s -> 120 s (compile 63 -> 49 s, the rest unchanged); the whole suite (`.ci/run` on a fresh clone): 1,313 s ->
+# 1,116 s. A caller's own setting of the flag is kept.
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
