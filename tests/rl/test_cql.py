@@ -242,3 +242,21 @@ def test_avg_actor_is_the_running_mean_then_an_ema_and_the_actor_itself_when_off
     assert not all(np.allclose(g, a) for g, a in zip(got, actors[5]))
     off = trained["uniform"][1]  # SMALL (actor_ema 0) after 2,000 updates, both seeds: no extra compile
     assert all(np.array_equal(g, a) for g, a in zip(leaves(off.avg_actor), leaves(off.actor)))
+
+
+def test_orthogonal_init_is_jaxs_bit_for_bit_without_a_qr_inside_the_program():
+    for shape, gain in [((256, 17), 2**0.5), ((6, 256), 1e-2), ((1, 64), 1e-2), ((64, 32), 2**0.5), ((3, 3), 1.0)]:
+        for seed in (0, 1):
+            key = jax.random.key(seed)
+            ours = np.asarray(_offline.orthogonal_matrix(key, shape, gain))
+            np.testing.assert_array_equal(ours, np.asarray(jax.nn.initializers.orthogonal(gain)(key, shape, jnp.float32)))
+    rows = ours @ ours.T  # the last one is square: orthogonal times its gain
+    np.testing.assert_allclose(rows, np.eye(3), atol=1e-6)
+    # a QR inside a jitted program can hang XLA:CPU when two run at once (seeds or layers): none may be left in
+    # the program that initialises a learner per seed (the QR runs in a host callback instead)
+    net = _offline.mlp(4, 2, (16, 16), "relu", True, key=jax.random.key(0))
+    keys = jnp.stack([jax.random.key(s) for s in range(3)])
+    text = str(jax.make_jaxpr(jax.vmap(lambda k: _offline.orthogonal(net, k)))(keys))
+    assert "pure_callback" in text and not re.search(r"= qr\[", text)
+    jax_init = jax.make_jaxpr(lambda k: jax.nn.initializers.orthogonal()(k, (4, 4), jnp.float32))(keys[0])
+    assert re.search(r"= qr\[", str(jax_init))  # the check does see a QR where there is one

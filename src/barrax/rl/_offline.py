@@ -18,6 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
 
 from .._errors import BarraxError
 from ..data import replay
@@ -206,6 +207,27 @@ def normalizer(data_or_stats, enabled: bool, eps: float) -> Normalizer:
     return Normalizer(mean, std)
 
 
+def _host_qr(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q, r = scipy.linalg.qr(np.asarray(z), mode="economic")
+    return q.astype(np.float32), r.astype(np.float32)
+
+
+def orthogonal_matrix(key: jax.Array, shape: tuple[int, int], gain: float) -> jax.Array:
+    """`jax.nn.initializers.orthogonal(gain)(key, shape)`, bit for bit, with the QR done by scipy on the host.
+
+    Inside a jitted program XLA:CPU (jaxlib 0.10) runs LAPACK's QR on its intra-op thread pool and splits it over
+    that same pool; two QRs at once (the layers of a learner, or a QR batched over 3 or more seeds) can leave every
+    thread waiting for a free one, and the program never finishes. scipy's LAPACK is the one jaxlib calls.
+    """
+    n, m = shape
+    k = min(n, m)
+    z = jax.random.normal(key, (max(n, m), k), jnp.float32)
+    out = (jax.ShapeDtypeStruct(z.shape, jnp.float32), jax.ShapeDtypeStruct((k, k), jnp.float32))
+    q, r = jax.pure_callback(_host_qr, out, z, vmap_method="sequential")
+    x = q * jnp.sign(jnp.diagonal(r))[None, :]
+    return jnp.array(gain, jnp.float32) * (x.T if n < m else x)
+
+
 def orthogonal(mlp: MLP, key: jax.Array, last_gain: float = 1e-2) -> MLP:
     """CORL's `init_module_weights(orthogonal_init=True)`: hidden weights orthogonal with gain sqrt(2), the last
     layer orthogonal with gain `last_gain`, all biases 0."""
@@ -213,7 +235,7 @@ def orthogonal(mlp: MLP, key: jax.Array, last_gain: float = 1e-2) -> MLP:
     layers = []
     for i, (layer, k) in enumerate(zip(mlp.layers, keys, strict=True)):
         gain = last_gain if i == len(mlp.layers) - 1 else math.sqrt(2.0)
-        w = jax.nn.initializers.orthogonal(gain)(k, layer.weight.shape, jnp.float32)
+        w = orthogonal_matrix(k, layer.weight.shape, gain)
         layers.append(eqx.tree_at(lambda lin: (lin.weight, lin.bias), layer, (w, jnp.zeros_like(layer.bias))))
     return eqx.tree_at(lambda m: m.layers, mlp, tuple(layers))
 
