@@ -723,7 +723,8 @@ class Experiment:
     """crabs-fig2/3 and svf-table1: keep the finished runs in `out` (same preset and epochs), train only the missing
     ones, writing each as soon as it finishes, and report over all of them."""
     reuse: Path | None = None
-    """svf-table3: take the CQL runs (same preset) of this svf-table1 report instead of training them again."""
+    """svf-fig3, svf-fig4, svf-table2 and svf-table3: take the CQL runs (same preset) of this earlier report (e.g.
+    svf-table1's) instead of training them again."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -742,7 +743,8 @@ def run_experiment(cmd: Experiment) -> None:
     if cmd.resume and "resume" not in inspect.signature(exp.run).parameters:
         raise BarraxError(f"--resume applies to crabs-fig2, crabs-fig3 and svf-table1, not to {cmd.name}")
     if cmd.reuse is not None and "reuse" not in inspect.signature(exp.run).parameters:
-        raise BarraxError(f"--reuse applies to svf-table3, not to {cmd.name}")
+        takes = sorted(n for n, e in EXPERIMENTS.items() if "reuse" in inspect.signature(e.run).parameters)
+        raise BarraxError(f"--reuse applies to {', '.join(takes)}, not to {cmd.name}")
     out = cmd.out or Path("runs/experiments") / f"{cmd.name}-{cmd.preset}"
     if out.exists() and not cmd.overwrite and not cmd.resume:
         raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")

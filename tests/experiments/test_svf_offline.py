@@ -62,16 +62,47 @@ def test_table3_compares_both_learners(tiny, tmp_path):
     assert {barrax.load(out / c["runs"][0]).config.algo for c in data["cells"].values()} == {"cql", "td3bc"}
 
 
-def test_fig3_and_fig4(tiny, tmp_path):
-    out = svf_fig4.run("quick", tmp_path / "f4", only=["hopper"])
-    sweep = json.loads((out / "results.json").read_text())["sweeps"]["hopper/mixed"][0]
+def test_fig3_and_fig4(tiny, tmp_path, monkeypatch):
+    trained = []
+    real = offline.train
+
+    def counted(cfg, seeds, *a, **k):
+        trained.append((cfg.dataset, list(seeds)))
+        return real(cfg, seeds, *a, **k)
+
+    monkeypatch.setattr(offline, "train", counted)
+    f4 = svf_fig4.run("quick", tmp_path / "f4", only=["hopper"])
+    sweep = json.loads((f4 / "results.json").read_text())["sweeps"]["hopper/mixed"][0]
     assert [r["fraction"] for r in sweep] == list(svf_fig4.FRACTIONS)
     assert sweep[0]["passthrough"] == 1.0 and sweep[-1]["passthrough"] == 0.0  # Q >= 0 always, Q < 1/(1-gamma) always
-    assert (out / "figures/fig4_threshold_sweep.png").exists()
+    assert (f4 / "figures/fig4_threshold_sweep.png").exists()
     out = svf_fig3.run("quick", tmp_path / "f3", only=["hopper"])
     points = json.loads((out / "results.json").read_text())["points"]["hopper/mixed"]
     assert [p["update"] for p in points] == [100, 200]  # every checkpoint (the tiny budget keeps 2)
     assert all(0 <= p["validity"] <= 1 for p in points)
+    assert trained == [("mixed", [0]), ("mixed", [0])]
+    # --reuse: Fig. 4's runs (same preset) are copied and their saved checkpoints give Fig. 3's points, untrained
+    again = svf_fig3.run("quick", tmp_path / "f3r", only=["hopper"], reuse=f4)
+    data = json.loads((again / "results.json").read_text())
+    assert len(trained) == 2 and data["points"]["hopper/mixed"] == points and data["reused"] == {"hopper/mixed": [0]}
+    assert barrax.load(again / "runs/hopper-mixed-cql-seed0").config.dataset == "mixed"
+    assert f"Reused, not trained here (runs from `{f4 / 'runs'}`): hopper/mixed (seeds [0])" in (again / "report.md").read_text()
+    t2 = svf_table2.run("quick", tmp_path / "t2", only=["hopper/ours"], reuse=again)
+    assert len(trained) == 2 and len(json.loads((t2 / "results.json").read_text())["results"]["hopper/ours"]["per_seed"]) == 1
+
+
+def test_reuse_refuses_runs_of_another_config(tiny, tmp_path, monkeypatch):
+    f4 = svf_fig4.run("quick", tmp_path / "f4", only=["hopper"])
+    tiny_config = common.cell_config
+
+    def other(*a, **k):
+        cfg = tiny_config(*a, **k)
+        return replace(cfg, cql=replace(cfg.cql, num_updates=400))
+
+    monkeypatch.setattr(common, "cell_config", other)
+    with pytest.raises(barrax.BarraxError, match="differs in cql.*--reuse takes runs of the same --preset"):
+        svf_fig3.run("quick", tmp_path / "f3", only=["hopper"], reuse=f4)
+    assert not (tmp_path / "f3").exists()
 
 
 def test_table2_baselines_use_the_same_number_of_real_steps(tiny, tmp_path):
@@ -143,10 +174,10 @@ def test_table3_reuses_table1s_cql_runs_and_trains_only_td3bc(table1, tmp_path, 
     run = barrax.load(out / cql["runs"][0])  # copied into this report's runs/, not linked to table1's
     assert run.config.algo == "cql" and run.run_dir.parent == out / "runs"
     assert "Reused, not trained here" in (out / "report.md").read_text()
-    with pytest.raises(barrax.BarraxError, match="is not a directory of svf-table1 runs"):
+    with pytest.raises(barrax.BarraxError, match="is not a directory of svf-offline runs"):
         svf_table3.run("quick", tmp_path / "t3b", only=["hopper/random"], reuse=tmp_path / "missing")
     from barrax.cli import main
 
-    assert main(["experiment", "svf-fig4", "--reuse", str(table1), "--out", str(tmp_path / "x")]) != 0
-    assert "--reuse applies to svf-table3, not to svf-fig4" in capsys.readouterr().err
+    assert main(["experiment", "svf-table1", "--reuse", str(table1), "--out", str(tmp_path / "x")]) != 0
+    assert "--reuse applies to svf-fig3, svf-fig4, svf-table2, svf-table3, not to svf-table1" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "t3b").exists()

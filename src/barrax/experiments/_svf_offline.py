@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -103,32 +104,102 @@ def run_name(label: str, seed: int) -> str:
     return f"{label.replace('/', '-')}-seed{seed}"
 
 
+def checked_run(run_dir: Path, seed: int, cfg: offline.OfflineConfig, hint: str) -> dict:
+    """The eval.json of `run_dir`, checked to be the svf-offline run of `seed` trained with exactly `cfg` (a field the
+    stored config lacks counts with its default, as `barrax.load` restores it); another run is a BarraxError naming
+    the fields that differ, followed by `hint`."""
+    record = read_record(run_dir)
+    if record.get("method") != "svf-offline" or record.get("seed") != seed:
+        raise BarraxError(f"{run_dir} is not an svf-offline run of seed {seed} (method {record.get('method')!r})")
+    diff = differing_fields(offline.OfflineConfig, record["config"], cfg, f"{run_dir}/config.json:config")
+    if diff:
+        raise BarraxError(f"{run_dir} was trained with another config than this preset's (differs in {', '.join(diff)}); {hint}")
+    try:
+        return json.loads((run_dir / "eval.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise BarraxError(f"{run_dir}/eval.json can't be read ({e}); delete the run to train it again") from None
+
+
 def saved_seeds(cfg: offline.OfflineConfig, seeds: list[int], runs_dir: Path, label: str) -> dict[int, dict]:
-    """{seed: the run's eval.json} of the cell's finished runs in `runs_dir` (by `run_name`), each checked to hold exactly
-    `cfg` (a field the stored config lacks counts with its default, as `barrax.load` restores it); a run trained
-    with another config is a BarraxError naming the fields that differ. Runs of `barrax train svf-offline` with the
-    preset's config count as well."""
+    """{seed: the run's eval.json} of the cell's finished runs in `runs_dir` (by `run_name`), each `checked_run`.
+    Runs of `barrax train svf-offline` with the preset's config count as well."""
     found = {}
     for seed in seeds:
         run_dir = runs_dir / run_name(label, seed)
         if not run_dir.is_dir():
             continue
-        record = read_record(run_dir)
-        if record.get("method") != "svf-offline" or record.get("seed") != seed:
-            raise BarraxError(f"{run_dir} is not an svf-offline run of seed {seed} (method {record.get('method')!r})")
-        diff = differing_fields(offline.OfflineConfig, record["config"], cfg, f"{run_dir}/config.json:config")
-        if diff:
-            raise BarraxError(
-                f"{run_dir} was trained with another config than this preset's (differs in {', '.join(diff)}); "
-                "resume with the same --preset or choose another --out"
-            )
-        try:
-            found[seed] = json.loads((run_dir / "eval.json").read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise BarraxError(f"{run_dir}/eval.json can't be read ({e}); delete the run to train it again") from None
+        found[seed] = checked_run(run_dir, seed, cfg, "resume with the same --preset or choose another --out")
         if "filtered" not in found[seed].get("evaluation", {}):
             raise BarraxError(f"{run_dir} holds no filtered evaluation; delete it to train it again")
     return found
+
+
+@dataclass
+class CellCritics:
+    """One cell's learners: `final[k]` and `checkpoints[k]` (update count, critic) are those of `seeds[k]`."""
+
+    seeds: list[int]
+    final: list[offline.OfflineCritic]
+    checkpoints: list[list[tuple[int, offline.OfflineCritic]]]
+    train_wall_time: float
+    data: dict
+    relabel: dict
+    reused_seeds: list[int]
+
+
+def cell_critics(
+    cfg: offline.OfflineConfig,
+    seeds: list[int],
+    runs_dir: Path,
+    label: str,
+    progress: Callable[[str, int, int], None] | None,
+    root: Path | None = None,
+    source: Path | None = None,
+) -> CellCritics:
+    """Every seed's run of the cell saved in `runs_dir`, and its critics: copied from `source` (an earlier report's
+    `runs/`; each run `checked_run` against `cfg`) for the seeds it has, trained here (vmapped) for the others."""
+    reused = []
+    for seed in seeds if source is not None else []:
+        name = run_name(label, seed)
+        if (source / name).is_dir():
+            checked_run(source / name, seed, cfg, f"--reuse takes runs of the same --preset, not those in {source}")
+            shutil.copytree(source / name, runs_dir / name)
+            reused.append(seed)
+    missing = [s for s in seeds if s not in reused]
+    by_seed, saved_times, first = {}, set(), {}
+    for seed in reused:
+        run_dir = runs_dir / run_name(label, seed)
+        record = json.loads((run_dir / "eval.json").read_text())
+        first = first or record
+        # seeds trained together (vmapped) each saved that one training's time: count it once
+        saved_times.add(record.get("evaluation", {}).get("train_wall_time", 0.0))
+        by_seed[seed] = (offline.restore(run_dir, read_record(run_dir)).critic, offline.load_checkpoints(run_dir, cfg))
+    fresh = None
+    if missing:
+        fresh = offline.train(cfg, missing, root, progress=(lambda i, n: progress(label, i, n)) if progress else None)
+        for j, seed in enumerate(missing):
+            offline.save(runs_dir / run_name(label, seed), cfg, fresh, j, {"train_wall_time": fresh.wall_time}, overwrite=True)
+            by_seed[seed] = (fresh.critic(j), [fresh.checkpoint(j, c) for c in range(len(fresh.checkpoints))])
+    return CellCritics(
+        seeds=list(seeds),
+        final=[by_seed[s][0] for s in seeds],
+        checkpoints=[by_seed[s][1] for s in seeds],
+        train_wall_time=sum(saved_times) + (fresh.wall_time if fresh else 0.0),
+        data=fresh.data_meta if fresh else first.get("data", {}),
+        relabel=fresh.relabel if fresh else first.get("relabel", {}),
+        reused_seeds=reused,
+    )
+
+
+def runs_source(reuse: Path | str | None) -> Path | None:
+    """The runs directory behind `--reuse`: an experiment report's `runs/`, or `reuse` itself if it has none."""
+    if reuse is None:
+        return None
+    reuse = Path(reuse)
+    runs = reuse / "runs" if (reuse / "runs").is_dir() else reuse
+    if not runs.is_dir():
+        raise BarraxError(f"reuse: {reuse} is not a directory of svf-offline runs (an svf-table1 report, say)")
+    return runs
 
 
 def resume_cell(
@@ -159,6 +230,14 @@ def resume_cell(
         "runs": [f"{runs_dir.name}/{run_name(label, s)}" for s in seeds],
         "reused_seeds": sorted(saved),
     }
+
+
+def reused_note(reused: dict[str, list[int]], source: Path | None, what: str = "runs") -> str:
+    """The report's line on the cells whose runs came from `source` (`{cell: seeds}`); empty if none did."""
+    if not reused:
+        return ""
+    cells = ", ".join(f"{c} (seeds {s})" for c, s in reused.items())
+    return f"\n\nReused, not trained here ({what} from `{source}`): {cells}."
 
 
 def lengths(cell: dict) -> list[float]:

@@ -35,23 +35,28 @@ def run(
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
     root: Path | None = None,
+    reuse: Path | str | None = None,
 ) -> Path:
-    """Train CQL on each system's mixed dataset, evaluate every checkpoint of every seed, plot and report."""
+    """Train CQL on each system's mixed dataset, evaluate every checkpoint of every seed, plot and report.
+
+    With `reuse` (an `svf-table1` or `svf-fig4` report of the same preset, or a directory of its runs), the mixed CQL
+    runs found there are copied into `out/runs/` and their checkpoints evaluated instead of being trained again."""
     p = common.check(preset, only, CELLS)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
+    source = common.runs_source(reuse)
     points: dict[str, list[dict]] = {}
-    cells = {}
+    cells, reused = {}, {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for cell in common.selected(CELLS, only):
             system, kind = cell.split("/")
             cfg = common.cell_config(p, system, kind, "cql")
-            res = offline.train(cfg, seed_list, root, progress=(lambda i, n, c=cell: progress(c, i, n)) if progress else None)
-            cells[cell] = {"train_wall_time": res.wall_time, "data": res.data_meta, "relabel": res.relabel}
+            cc = common.cell_critics(cfg, seed_list, w.path("runs"), f"{cell}/cql", progress, root, source)
+            cells[cell] = {"train_wall_time": cc.train_wall_time, "data": cc.data, "relabel": cc.relabel}
+            reused |= {cell: cc.reused_seeds} if cc.reused_seeds else {}
             points[cell] = []
-            for i, seed in enumerate(seed_list):
-                for j in range(len(res.checkpoints)):
-                    step, critic = res.checkpoint(i, j)
+            for seed, checkpoints in zip(seed_list, cc.checkpoints):
+                for j, (step, critic) in enumerate(checkpoints):
                     ev = offline.evaluate(cfg, critic, 30_000 + 100 * seed + j, episodes=EPISODES, validity_states=500)
                     points[cell].append(
                         {
@@ -63,11 +68,13 @@ def run(
                             "certified": ev["validity"]["certified"],
                         }
                     )
-                offline.save(w.path(f"runs/{system}-{kind}-cql-seed{seed}"), cfg, res, i, {}, overwrite=True)
         wall = time.perf_counter() - start
-        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "points": points, "cells": cells})
+        w.json(
+            "results.json",
+            {"preset": preset, "seeds": seed_list, "wall_time": wall, "points": points, "cells": cells, "reused": reused},
+        )
         figure(points, w.path("figures/fig3_validity_vs_length.png"))
-        w.text("report.md", report(preset, p, seed_list, points, wall))
+        w.text("report.md", report(preset, p, seed_list, points, wall, common.reused_note(reused, source)))
         return w.commit()
 
 
@@ -99,7 +106,7 @@ def table_rows(points: dict) -> list[list[str]]:
     return rows
 
 
-def report(preset: str, p, seeds: list[int], points: dict, wall: float) -> str:
+def report(preset: str, p, seeds: list[int], points: dict, wall: float, reused: str = "") -> str:
     cfg = common.cell_config(p, "hopper", "mixed", "cql")
     every = cfg.learner.num_updates // cfg.checkpoints
     return f"""# SVF Fig. 3: validity vs safety-filtered episode length over training (`{NAME}`, preset `{preset}`)
@@ -115,7 +122,8 @@ on 500 of their states. Wall time {wall:.0f} s.
 Validity bounds the sup over actions from below with 9 candidate actions simulated from the saved MuJoCo state of
 each filtered state, so it can only be too low. The paper plots the same two quantities for 10 checkpoints.
 
-Runs of the final critics are in `runs/` (their `checkpoints/` hold the 10 critics); raw points in `results.json`.
+Runs of the final critics are in `runs/` (their `checkpoints/` hold the {cfg.checkpoints} critics); raw points in
+`results.json`.{reused}
 """
 
 

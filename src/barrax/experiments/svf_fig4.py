@@ -46,20 +46,26 @@ def run(
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
     root: Path | None = None,
+    reuse: Path | str | None = None,
 ) -> Path:
-    """Train CQL on each system's mixed dataset, sweep the threshold of every seed's filter, plot and report."""
+    """Train CQL on each system's mixed dataset, sweep the threshold of every seed's filter, plot and report.
+
+    With `reuse` (an `svf-table1` or `svf-fig3` report of the same preset, or a directory of its runs), the mixed CQL
+    runs found there are copied into `out/runs/` and swept instead of being trained again."""
     p = common.check(preset, only, CELLS)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
+    source = common.runs_source(reuse)
     sweeps: dict[str, list[list[dict]]] = {}
+    reused: dict[str, list[int]] = {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for cell in common.selected(CELLS, only):
             system, kind = cell.split("/")
             cfg = common.cell_config(p, system, kind, "cql")
-            res = offline.train(cfg, seed_list, root, progress=(lambda i, n, c=cell: progress(c, i, n)) if progress else None)
+            cc = common.cell_critics(cfg, seed_list, w.path("runs"), f"{cell}/cql", progress, root, source)
+            reused |= {cell: cc.reused_seeds} if cc.reused_seeds else {}
             sweeps[cell] = []
-            for i, seed in enumerate(seed_list):
-                critic = res.critic(i)
+            for seed, critic in zip(seed_list, cc.final):
                 rows = []
                 for k, frac in enumerate(FRACTIONS):
                     ev = offline.evaluate(
@@ -70,11 +76,10 @@ def run(
                         {"fraction": frac, "length": f["length_mean"], "passthrough": f["passthrough"], "falls": f["violations"]}
                     )
                 sweeps[cell].append(rows)
-                offline.save(w.path(f"runs/{system}-{kind}-cql-seed{seed}"), cfg, res, i, {"sweep": rows}, overwrite=True)
         wall = time.perf_counter() - start
-        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "sweeps": sweeps})
+        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "sweeps": sweeps, "reused": reused})
         figure(sweeps, w.path("figures/fig4_threshold_sweep.png"))
-        w.text("report.md", report(preset, p, seed_list, sweeps, wall))
+        w.text("report.md", report(preset, p, seed_list, sweeps, wall, common.reused_note(reused, source)))
         return w.commit()
 
 
@@ -114,7 +119,7 @@ def table_rows(sweeps: dict) -> list[list[str]]:
     return rows
 
 
-def report(preset: str, p, seeds: list[int], sweeps: dict, wall: float) -> str:
+def report(preset: str, p, seeds: list[int], sweeps: dict, wall: float, reused: str = "") -> str:
     cfg = common.cell_config(p, "hopper", "mixed", "cql")
     return f"""# SVF Fig. 4: the safety threshold trade-off (`{NAME}`, preset `{preset}`)
 
@@ -127,7 +132,7 @@ brackets), mean over seeds of {EPISODES} episodes each on gymnasium's MuJoCo v5 
 
 The last row is rl-cbf-2's `plots/data/cql_safety_threshold.csv` (its system, seed and checkpoint are not recorded).
 
-Per-seed runs are in `runs/` (each `eval.json` holds its sweep); raw numbers in `results.json`.
+Per-seed runs are in `runs/`; the sweeps are in `results.json`.{reused}
 """
 
 

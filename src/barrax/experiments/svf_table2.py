@@ -15,7 +15,7 @@ from ..envs import make
 from ..report import tables
 from ..rl import ppo, sac_gym
 from ..runs import RunWriter
-from ..svf import datasets, offline
+from ..svf import datasets
 from ..svf.behaviour import BehaviourConfig
 from . import _svf_offline as common
 
@@ -52,11 +52,17 @@ def run(
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
     root: Path | None = None,
+    reuse: Path | str | None = None,
 ) -> Path:
-    """Per system: the offline CQL actor's return, and PPO and SAC trained online on the same number of real steps."""
+    """Per system: the offline CQL actor's return, and PPO and SAC trained online on the same number of real steps.
+
+    With `reuse` (an `svf-table1`, `svf-fig3` or `svf-fig4` report of the same preset, or a directory of its runs), the
+    mixed CQL runs found there are copied into `out/runs/` and their actors evaluated instead of being trained again."""
     p = common.check(preset, only, CELLS)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
+    source = common.runs_source(reuse)
     results: dict[str, dict] = {}
+    reused: dict[str, list[int]] = {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for cell in common.selected(CELLS, only):
@@ -66,12 +72,9 @@ def run(
             t0 = time.perf_counter()
             if method == "ours":
                 cfg = common.cell_config(p, system, "mixed", "cql")
-                res = offline.train(cfg, seed_list, root, progress=cb)
-                evs = [_returns(system, res.critic(i).safe_action, EPISODES, 50_000 + s) for i, s in enumerate(seed_list)]
-                for i, s in enumerate(seed_list):
-                    offline.save(
-                        w.path(f"runs/{system}-mixed-cql-seed{s}"), cfg, res, i, {"actor_returns": evs[i]}, overwrite=True
-                    )
+                cc = common.cell_critics(cfg, seed_list, w.path("runs"), f"{system}/mixed/cql", progress, root, source)
+                reused |= {cell: cc.reused_seeds} if cc.reused_seeds else {}
+                evs = [_returns(system, c.safe_action, EPISODES, 50_000 + s) for c, s in zip(cc.final, seed_list)]
                 steps = {"dataset_transitions": n, "online_steps": 0}
             elif method == "ppo":
                 evs, counts = [], []
@@ -91,8 +94,8 @@ def run(
                 steps = {"online_steps": n, "per_seed": counts}
             results[cell] = {"per_seed": evs, "steps": steps, "wall_time": time.perf_counter() - t0}
         wall = time.perf_counter() - start
-        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results})
-        w.text("report.md", report(preset, p, seed_list, results, wall))
+        w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results, "reused": reused})
+        w.text("report.md", report(preset, p, seed_list, results, wall, common.reused_note(reused, source)))
         return w.commit()
 
 
@@ -109,7 +112,7 @@ def table_rows(results: dict) -> list[list[str]]:
     return rows
 
 
-def report(preset: str, p, seeds: list[int], results: dict, wall: float) -> str:
+def report(preset: str, p, seeds: list[int], results: dict, wall: float, reused: str = "") -> str:
     n = 3 * datasets.DATA_PRESETS[p.offline].size
     return f"""# SVF Table II: task return of the offline-learned policy vs online PPO and SAC (`{NAME}`, preset `{preset}`)
 
@@ -125,7 +128,7 @@ online on the real system for {n:,} steps each. All returns are gymnasium's task
   are not in this table yet (a later issue).
 - The behaviour data behind *ours* comes from barrax's own SAC (see `svf-table1`), not D4RL.
 
-Raw numbers in `results.json`; the offline runs are in `runs/`.
+Raw numbers in `results.json`; the offline runs are in `runs/`.{reused}
 """
 
 

@@ -9,7 +9,6 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from .._errors import BarraxError
 from ..report import tables
 from ..runs import RunWriter
 from ..svf import datasets
@@ -58,7 +57,7 @@ def run(
     there of another config is a BarraxError naming what differs."""
     p = common.check(preset, only, CELLS)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
-    source = None if reuse is None else _runs_dir(Path(reuse))
+    source = common.runs_source(reuse)
     cells: dict[str, dict] = {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
@@ -79,14 +78,6 @@ def run(
         w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "cells": cells, "reused": reused})
         w.text("report.md", report(preset, p, seed_list, cells, wall, source))
         return w.commit()
-
-
-def _runs_dir(reuse: Path) -> Path:
-    """The runs of an `svf-table1` report (its `runs/`), or `reuse` itself if it has none."""
-    runs = reuse / "runs" if (reuse / "runs").is_dir() else reuse
-    if not runs.is_dir():
-        raise BarraxError(f"reuse: {reuse} is not a directory of svf-table1 runs")
-    return runs
 
 
 def table_rows(cells: dict) -> list[list[str]]:
@@ -112,8 +103,8 @@ def table_rows(cells: dict) -> list[list[str]]:
 def report(preset: str, p, seeds: list[int], cells: dict, wall: float, source: Path | None = None) -> str:
     cfg = common.cell_config(p, "hopper", "mixed", "cql")
     n_td3bc = common.cell_config(p, "hopper", "mixed", "td3bc").learner.num_updates
-    reused = [f"{c} (seeds {v['reused_seeds']})" for c, v in cells.items() if v.get("reused_seeds")]
-    note = f"\n\nReused, not trained here (runs and saved evaluations from `{source}`): {', '.join(reused)}." if reused else ""
+    reused = {c: v["reused_seeds"] for c, v in cells.items() if v.get("reused_seeds")}
+    note = common.reused_note(reused, source, "runs and saved evaluations")
     return f"""# SVF Table III: CQL vs TD3+BC safety filters (`{NAME}`, preset `{preset}`)
 
 Both learners train bounded critics (Q in [0, 1/(1 - gamma)]) on the same zero-one relabelled datasets, CQL for
