@@ -551,7 +551,24 @@ class Eval:
     threshold_fraction: float | None = None
     """svf-offline runs: evaluate at R = this / (1 - gamma) instead of the run's own."""
     ensemble: tuple[Path, ...] = ()
-    """svf-offline runs: more runs of the system whose critics join RUN_DIR's (Q = the least of all; RUN_DIR's actor)."""
+    """svf-offline runs: more runs of the system whose critics join RUN_DIR's (Q = the least of all; RUN_DIR's actor);
+    DIR@N is run DIR's checkpoint after N updates."""
+
+
+def _ensemble_member(path: Path):
+    """An --ensemble entry: a run directory, or DIR@N for run DIR's checkpoint after N updates."""
+    from .runs import load
+    from .svf import offline
+
+    if path.is_dir() or "@" not in path.name:
+        return load(path)
+    base, _, updates = str(path).rpartition("@")
+    if not updates.isdigit():
+        raise BarraxError(f"--ensemble {path}: after '@' comes an update count (DIR@N, e.g. runs/x@16000), got {updates!r}")
+    run = load(base)
+    if not isinstance(run, offline.SvfOfflineRun):
+        raise BarraxError(f"--ensemble {path}: checkpoints are of svf-offline runs; {base} is a {run.method} run")
+    return offline.at_checkpoint(run, int(updates))
 
 
 def run_eval(cmd: Eval) -> None:
@@ -575,12 +592,12 @@ def run_eval(cmd: Eval) -> None:
     if run.method == "svf-offline":  # a black-box MuJoCo system: filtered episodes on gymnasium's
         from .svf import offline
 
-        run = offline.ensemble([run, *map(load, cmd.ensemble)], cmd.threshold_fraction)
+        run = offline.ensemble([run, *map(_ensemble_member, cmd.ensemble)], cmd.threshold_fraction)
         ev = offline.evaluate(replace(run.config, eval_episodes=cmd.episodes), run.critic, cmd.seed)
         title = f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes"
         rows = [("threshold R", f"{run.config.threshold:g}")]
         if cmd.ensemble:
-            rows.append(("critic", f"the least Q of {1 + len(cmd.ensemble)} runs"))
+            rows.append(("critic", f"the least Q of {1 + len(cmd.ensemble)} critics"))
         tables.show(title, ["metric", "value"], rows + offline.metric_rows(ev), _out())
         return
     if run.method != "svf":

@@ -301,7 +301,29 @@ def test_cli_eval_of_an_ensemble_at_another_threshold(run, capsys):
     args = ["eval", str(r.run_dir), "--episodes", "2", "--ensemble", str(r.run_dir)]
     assert main(args + ["--threshold-fraction", "1.0"]) == 0
     out = capsys.readouterr().out
-    assert "100" in out.split("threshold R")[1].splitlines()[0] and "least Q of 2 runs" in out
+    assert "100" in out.split("threshold R")[1].splitlines()[0] and "least Q of 2 critics" in out
     assert "0.000" in out.split("filter passthrough")[1].splitlines()[0]  # nothing reaches Q >= 1/(1 - gamma)
     assert main(args + ["--threshold-fraction", "1.5"]) == 2
     assert "threshold_fraction=1.5" in capsys.readouterr().err
+
+
+def test_ensemble_members_may_be_checkpoints(run, capsys):
+    r, _ = run
+    obs, nominal = hopper_starts(16, 2)
+    saved = dict(offline.load_checkpoints(r.run_dir, r.config))
+    early = offline.at_checkpoint(r, 100)
+    q = lambda m: np.asarray(jax.vmap(m.critic.q_value)(obs, nominal))  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(jax.vmap(saved[100].q_value)(obs, nominal)), q(early))
+    assert not np.allclose(q(early), q(r))  # after 100 of the 200 updates: another critic
+    ens = offline.ensemble([r, early])
+    np.testing.assert_allclose(np.asarray(jax.vmap(ens.critic.q_value)(obs, nominal)), np.minimum(q(r), q(early)), rtol=1e-6)
+    with pytest.raises(BarraxError, match=r"no checkpoint after 150 updates; saved: \[100, 200\]"):
+        offline.at_checkpoint(r, 150)
+    args = ["eval", str(r.run_dir), "--episodes", "2", "--ensemble"]
+    assert main(args + [f"{r.run_dir}@100", f"{r.run_dir}@200"]) == 0
+    assert "least Q of 3 critics" in capsys.readouterr().out
+    assert main(args + [f"{r.run_dir}@x"]) == 2
+    err = capsys.readouterr().err
+    assert "an update count" in err and "'x'" in err
+    assert main(args + [f"{r.run_dir}@150"]) == 2
+    assert "no checkpoint after 150 updates" in capsys.readouterr().err

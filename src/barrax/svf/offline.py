@@ -361,6 +361,15 @@ def ensemble(runs, threshold_fraction: float | None = None) -> SvfOfflineRun:
     return SvfOfflineRun(None, config, critic, runs[0].seed)
 
 
+def at_checkpoint(run: SvfOfflineRun, updates: int) -> SvfOfflineRun:
+    """`run` with the critic and actor it had after `updates` updates (one of its saved `checkpoints/`), e.g. as an
+    `ensemble` member."""
+    saved = dict(load_checkpoints(run.run_dir, run.config)) if run.run_dir else {}
+    if updates not in saved:
+        raise BarraxError(f"{run.run_dir} has no checkpoint after {updates} updates; saved: {sorted(saved) or 'none'}")
+    return SvfOfflineRun(run.run_dir, run.config, saved[updates], run.seed)
+
+
 def _skeleton(config: OfflineConfig) -> OfflineCritic:
     system = make(config.env)
     high = np.full(system.action_dim, system.action_high, np.float32)
