@@ -158,22 +158,19 @@ def cell_critics(
 ) -> CellCritics:
     """Every seed's run of the cell saved in `runs_dir`, and its critics: copied from `source` (an earlier report's
     `runs/`; each run `checked_run` against `cfg`) for the seeds it has, trained here (vmapped) for the others."""
-    reused = []
+    by_seed, saved_times, first = {}, set(), {}
     for seed in seeds if source is not None else []:
         name = run_name(label, seed)
-        if (source / name).is_dir():
-            checked_run(source / name, seed, cfg, f"--reuse takes runs of the same --preset, not those in {source}")
-            shutil.copytree(source / name, runs_dir / name)
-            reused.append(seed)
-    missing = [s for s in seeds if s not in reused]
-    by_seed, saved_times, first = {}, set(), {}
-    for seed in reused:
-        run_dir = runs_dir / run_name(label, seed)
-        record = json.loads((run_dir / "eval.json").read_text())
+        if not (source / name).is_dir():
+            continue
+        record = checked_run(source / name, seed, cfg, f"--reuse takes runs of the same --preset, not those in {source}")
+        run_dir = Path(shutil.copytree(source / name, runs_dir / name))
         first = first or record
         # seeds trained together (vmapped) each saved that one training's time: count it once
         saved_times.add(record.get("evaluation", {}).get("train_wall_time", 0.0))
         by_seed[seed] = (offline.restore(run_dir, read_record(run_dir)).critic, offline.load_checkpoints(run_dir, cfg))
+    reused = list(by_seed)
+    missing = [s for s in seeds if s not in by_seed]
     fresh = None
     if missing:
         fresh = offline.train(cfg, missing, root, progress=(lambda i, n: progress(label, i, n)) if progress else None)
