@@ -55,7 +55,7 @@ def test_filter_interventions_are_counted():
             return jnp.int32(1)
 
     env = barrax.make("cartpole-balance")
-    flt = ValueThresholdFilter(Critic(), 5.0)
+    flt = ValueThresholdFilter(Critic(), 5.0, env.action_space)
     eps = rollout(env, BangBang(period=1000), jax.random.key(0), 8, flt)  # nominal is always 0: always replaced
     np.testing.assert_array_equal(np.asarray(eps.interventions), np.asarray(eps.length))
     assert summarize(eps, 500)["passthrough"] == 0.0
@@ -91,12 +91,12 @@ class _CountingUniform(eqx.Module):
 def test_rollout_compiles_once_for_new_policy_and_filter_objects():
     env = barrax.make("cartpole-balance")
     q = barrax.rl.QNetwork(4, 2, barrax.rl.DQNConfig(), key=jax.random.key(0))
-    rollout(env, _CountingUniform(env.action_space), jax.random.key(0), 64, ValueThresholdFilter(q, 50.0))
+    rollout(env, _CountingUniform(env.action_space), jax.random.key(0), 64, ValueThresholdFilter(q, 50.0, env.action_space))
     traced = len(_TRACES)
     assert traced >= 1
     for seed in range(1, 4):  # new policy objects, new network weights, same structure: no retrace
         q = barrax.rl.QNetwork(4, 2, barrax.rl.DQNConfig(), key=jax.random.key(seed))
-        rollout(env, _CountingUniform(env.action_space), jax.random.key(seed), 64, ValueThresholdFilter(q, 50.0))
+        rollout(env, _CountingUniform(env.action_space), jax.random.key(seed), 64, ValueThresholdFilter(q, 50.0, env.action_space))
     assert len(_TRACES) == traced
 
 
@@ -110,7 +110,7 @@ def test_rollout_gym_on_gymnasium_cartpole_with_shield():
 
     env = ShieldWrapper(
         SafetyWrapper(gymnasium.make("CartPole-v1"), barrax.make("cartpole-balance").spec.is_unsafe),
-        ValueThresholdFilter(Critic(), 1.0),
+        ValueThresholdFilter(Critic(), 1.0, barrax.make("cartpole-balance").action_space),
     )
     eps = rollout_gym(env, Uniform(barrax.make("cartpole-balance").action_space), 3, seed=0)
     s = summarize(eps, 500)

@@ -1,7 +1,6 @@
 """Apply a per-state function to arrays of states with any leading batch axes."""
 
 import jax
-import jax.numpy as jnp
 
 
 def over_leading_axes(fn):
@@ -9,6 +8,7 @@ def over_leading_axes(fn):
 
     def call(obs):
         flat = obs.reshape(-1, obs.shape[-1])
-        return jax.vmap(fn)(flat).reshape(obs.shape[:-1] + jnp.shape(jax.eval_shape(fn, flat[0])))
+        out = jax.eval_shape(fn, jax.ShapeDtypeStruct(flat.shape[1:], flat.dtype))  # also for an empty batch
+        return jax.vmap(fn)(flat).reshape(obs.shape[:-1] + out.shape)
 
     return call

@@ -1,7 +1,15 @@
 """Safety filters (shields) for any policy: `filter(key, obs, nominal_action) -> (action, info)`.
 
-`info["intervened"]` is True when the nominal action was replaced. Filters are Equinox modules, so they can be
-jitted, vmapped over seeds and passed to `barrax.evaluate.rollout`; `ShieldWrapper` puts one on a gymnasium env.
+Every filter **fails closed**: the nominal action is kept only if the observation is finite, the action is finite and
+inside the action space, and the certificate's value of that very action is finite and passes; anything else is an
+intervention, and the fallback acts. `info` holds `"intervened"`, `"value"` (NaN where nothing was judged), `"reason"`
+(one of `REASONS`, by index) and `"fallback_failed"`: the fallback had no finite in-space action either, so the
+filter returned the action space's documented `default()` (jitted code cannot raise; the Python entry points,
+`ShieldedRun.filter` and `ShieldWrapper`, raise `BarraxError` instead). The action returned is always the action judged
+(or the fallback's), cast to what the env executes: an out-of-range index is never clamped into a judged one.
+
+Filters are Equinox modules, so they can be jitted, vmapped over seeds and passed to `barrax.evaluate.rollout`;
+`ShieldWrapper` puts one on a gymnasium env.
 """
 
 from __future__ import annotations
@@ -16,6 +24,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import BarraxError
+from .envs import Box, Discrete
+
+PASSED, REJECTED, BAD_OBSERVATION, BAD_ACTION, BAD_VALUE = range(5)
+REASONS = (
+    "passed",  # the nominal action was judged safe and is returned
+    "rejected",  # judged unsafe: its value is below the threshold (a predicted next state is not certified)
+    "observation not finite",  # NaN or inf in the observation: nothing can be judged
+    "nominal action invalid",  # NaN, inf, or outside the action space
+    "value not finite",  # the certificate gave NaN or inf for the nominal action
+)
 
 
 class Critic(Protocol):
@@ -26,18 +44,57 @@ class Critic(Protocol):
     def safe_action(self, obs: jax.Array) -> jax.Array: ...
 
 
+def fail_closed(space: Discrete | Box, obs, nominal, value_of: Callable, threshold, fallback: Callable):
+    """The shared decision of every filter: keep `nominal` only if it is valid and `value_of(obs, nominal) >= threshold`.
+
+    Arguments:
+        space: the action space; `nominal` must have its shape.
+        obs: one observation.
+        nominal: the nominal action (any dtype).
+        value_of: `(obs, action) -> scalar` for a valid action.
+        threshold: the value at or above which an action passes.
+        fallback: `obs -> action`, taken on any intervention.
+
+    Returns:
+        `(action, info)` as the module docstring says.
+
+    Raises:
+        BarraxError: at trace time, if `nominal` or the fallback's action does not have the space's shape.
+    """
+    obs_ok = jnp.all(jnp.isfinite(obs))
+    action_ok = space.contains(nominal)
+    judged = jnp.where(action_ok, space.cast(nominal), space.default())
+    value = jnp.where(action_ok, value_of(obs, judged), jnp.nan)
+    reason = jnp.select(
+        [~obs_ok, ~action_ok, ~jnp.isfinite(value), ~(value >= threshold)],
+        [BAD_OBSERVATION, BAD_ACTION, BAD_VALUE, REJECTED],
+        PASSED,
+    )
+    intervene = reason != PASSED
+    proposed = jnp.asarray(fallback(obs))
+    if proposed.shape != space.shape:
+        raise BarraxError(f"the fallback's action has shape {proposed.shape}; {space.describe()} needs {space.shape}")
+    # a finite continuous fallback is clipped into the box (as the actuator would); a discrete one must be an index
+    usable = jnp.all(jnp.isfinite(proposed)) & (space.contains(proposed) if isinstance(space, Discrete) else True)
+    safe = jnp.where(usable, space.cast(proposed), space.default())
+    action = jnp.where(intervene, safe, judged)
+    info = {"intervened": intervene, "value": value, "reason": reason, "fallback_failed": intervene & ~usable}
+    return action, info
+
+
 class ValueThresholdFilter(eqx.Module):
-    """The safe-value-function filter: keep the nominal action if Q(s, a_nominal) >= R, else take the safe action."""
+    """The safe-value-function filter: keep the nominal action if Q(s, a_nominal) >= R, else take the safe action.
+
+    Fails closed (see the module docstring): a NaN observation, value or action, or an action outside
+    `action_space`, is an intervention.
+    """
 
     critic: Critic
     threshold: float | jax.Array
+    action_space: Discrete | Box = eqx.field(static=True)
 
     def __call__(self, key, obs, nominal_action):
-        value = self.critic.q_value(obs, nominal_action)
-        intervene = value < self.threshold
-        safe = self.critic.safe_action(obs)
-        action = jnp.where(intervene, safe, nominal_action)
-        return action, {"intervened": intervene, "value": value}
+        return fail_closed(self.action_space, obs, nominal_action, self.critic.q_value, self.threshold, self.critic.safe_action)
 
 
 class MinCritic(eqx.Module):
@@ -63,9 +120,11 @@ class MinCritic(eqx.Module):
 
 
 class ShieldWrapper(gymnasium.ActionWrapper):
-    """A gymnasium wrapper that passes every action through a safety filter.
+    """A gymnasium wrapper that passes every action through a safety filter, failing closed like the filter.
 
-    `info["intervened"]` says whether the step's action was replaced; `interventions` and `steps` count them.
+    `info["intervened"]` says whether the step's action was replaced and `info["reason"]` why (one of `REASONS`);
+    `interventions` and `steps` count them. `step` raises `BarraxError` before `reset`, for an observation of the
+    wrong shape, and when the filter's fallback has no finite in-space action (nothing safe to send to the env).
     """
 
     def __init__(self, env: gymnasium.Env, safety_filter, seed: int = 0):
@@ -74,7 +133,7 @@ class ShieldWrapper(gymnasium.ActionWrapper):
         self._filter = eqx.filter_jit(safety_filter.__call__)
         self._key = jax.random.key(seed)
         self._obs = None
-        self._intervened = False
+        self._intervened, self._reason = False, REASONS[PASSED]
         self.interventions = 0
         self.steps = 0
 
@@ -83,17 +142,26 @@ class ShieldWrapper(gymnasium.ActionWrapper):
         return self._obs, info
 
     def action(self, action):
+        if self._obs is None:
+            raise BarraxError("ShieldWrapper.step before reset: the shield judges each action at the current observation")
+        obs = np.asarray(self._obs, np.float32)
+        want = self.observation_space.shape
+        if want is not None and obs.shape != tuple(want):
+            raise BarraxError(f"the env's observation has shape {obs.shape}; its observation space says {tuple(want)}")
         self._key, k = jax.random.split(self._key)
-        filtered, info = self._filter(k, jnp.asarray(self._obs, jnp.float32), jnp.asarray(action))
-        self._intervened = bool(info["intervened"])
-        return np.asarray(filtered).astype(np.asarray(action).dtype)
+        filtered, info = self._filter(k, jnp.asarray(obs), jnp.asarray(action))
+        if bool(info["fallback_failed"]):
+            raise BarraxError(f"the shield's fallback has no finite in-space action at observation {obs.tolist()}")
+        self._intervened, self._reason = bool(info["intervened"]), REASONS[int(info["reason"])]
+        dtype = getattr(self.env.action_space, "dtype", None) or np.asarray(action).dtype
+        return np.asarray(filtered).astype(dtype)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(self.action(action))
         self._obs = obs
         self.steps += 1
         self.interventions += int(self._intervened)
-        return obs, reward, terminated, truncated, dict(info, intervened=self._intervened)
+        return obs, reward, terminated, truncated, dict(info, intervened=self._intervened, reason=self._reason)
 
 
 class NextStateShield(eqx.Module):
@@ -101,38 +169,68 @@ class NextStateShield(eqx.Module):
 
     `predict(obs, action) -> (K, d)` next-state candidates (the true dynamics: K = 1; a model ensemble: its
     means). The nominal action is kept when min_k h(pred_k) >= 0, else the certified `fallback(obs)` is taken.
+    Fails closed (see the module docstring), and judges the action it returns: a torque outside `action_space` is
+    an intervention, not judged as its clipped value.
     """
 
     h: Callable
     predict: Callable
     fallback: Callable
+    action_space: Box | Discrete = eqx.field(static=True)
 
     def __call__(self, key, obs, nominal_action):
-        value = jnp.min(jax.vmap(self.h)(self.predict(obs, nominal_action)))
-        intervene = value < 0
-        action = jnp.where(intervene, self.fallback(obs), nominal_action)
-        return action, {"intervened": intervene, "value": value}
+        value_of = lambda o, a: jnp.min(jax.vmap(self.h)(self.predict(o, a)))  # noqa: E731
+        return fail_closed(self.action_space, obs, nominal_action, value_of, 0.0, self.fallback)
 
 
 class ShieldedRun:
-    """What a run with a continuous-action filter serves (CRABS, soft barriers, offline SVF): jitted, batched
-    `certificate` and `policy`, and its `filter`. Subclasses call `_serve` once their networks are loaded."""
+    """What a run serves: jitted, batched `certificate` and `policy`, and its fail-closed `filter`, each checking
+    the observation's shape against the system. Subclasses call `_serve` once their networks are loaded."""
 
-    def _serve(self, h, policy, safety_filter) -> None:
+    env_id: str
+
+    def _serve(self, h, policy, safety_filter, obs_dim: int) -> None:
         from ._batch import over_leading_axes
 
+        self.obs_dim = int(obs_dim)
         self._h = jax.jit(over_leading_axes(h))
         self._pi = jax.jit(over_leading_axes(policy))
         self._filter = eqx.filter_jit(safety_filter.__call__)
 
+    def _observations(self, obs, single: bool = False) -> jax.Array:
+        """`obs` as float32 of shape (obs_dim,) (`single`) or (..., obs_dim); a `BarraxError` naming both shapes."""
+        o = jnp.asarray(obs, jnp.float32)
+        d = self.obs_dim
+        if (o.shape != (d,)) if single else (o.ndim == 0 or o.shape[-1] != d):
+            want = f"({d},)" if single else f"({d},) or a batch (..., {d})"
+            raise BarraxError(f"{self.env_id} observations have shape {want}, got shape {o.shape}")
+        return o
+
     def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes."""
-        return self._h(jnp.asarray(obs, jnp.float32))
+        """h(obs) >= 0 means certified safe; batched over leading axes (an empty batch gives an empty result).
+
+        Raises:
+            BarraxError: if the last axis of `obs` is not the system's observation size.
+        """
+        return self._h(self._observations(obs))
 
     def policy(self, obs) -> jax.Array:
-        """The run's policy (its action); batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
+        """The run's policy (its action); batched over leading axes.
+
+        Raises:
+            BarraxError: if the last axis of `obs` is not the system's observation size.
+        """
+        return self._pi(self._observations(obs))
 
     def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action unless the run's filter rejects it (see its `safety_filter`)."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.float32))
+        """`(action, info)` for one observation: the nominal action unless the run's fail-closed filter rejects it
+        (see its `safety_filter` and `barrax.filters`).
+
+        Raises:
+            BarraxError: for an observation or action of the wrong shape, or when the fallback has no finite
+                in-space action (there is nothing safe to return).
+        """
+        action, info = self._filter(key, self._observations(obs, single=True), jnp.asarray(nominal_action))
+        if bool(info["fallback_failed"]):
+            raise BarraxError(f"{self.env_id}: the filter's fallback has no finite in-space action at observation {obs}")
+        return action, info

@@ -45,8 +45,8 @@ class PretrainRun(ShieldedRun):
         self.env_id = config.env
         self.env = make_jax(config.env)
         self.controller = safe_controller(config.env)
-        self.safety_filter = NextStateShield(barrier, lambda s, a: self.env.dynamics(s, a)[None], self.controller)
-        self._serve(barrier, self.controller, self.safety_filter)
+        self.safety_filter = _true_shield(self.env, barrier, self.controller)
+        self._serve(barrier, self.controller, self.safety_filter, self.env.spec.dim)
 
     def closed_loop(self, alpha: float = 1.0) -> ClosedLoop:
         """The proof obligation: h with the controller on the true dynamics (alpha = 1: h(s') >= 0)."""
@@ -70,6 +70,11 @@ class PretrainRun(ShieldedRun):
         return read_metrics(self.run_dir) if self.run_dir else []
 
 
+def _true_shield(env, barrier: Barrier, controller) -> NextStateShield:
+    """Algorithm 3 with the true dynamics as the predictor (K = 1) and the controller as the fallback."""
+    return NextStateShield(barrier, lambda s, a: env.dynamics(s, a)[None], controller, env.action_space)
+
+
 def evaluate(env, barrier: Barrier, controller, key: jax.Array, episodes: int = 100) -> dict:
     """Safety and coverage of the certificate and its shield, measured on the true dynamics."""
     k_box, k_shield, k_raw = jax.random.split(key, 3)
@@ -79,7 +84,7 @@ def evaluate(env, barrier: Barrier, controller, key: jax.Array, episodes: int = 
     loop = ClosedLoop(barrier, env.dynamics, env.spec.margin, env.spec.box_low, env.spec.box_high, 1.0, policy=controller)
     violated = jax.jit(jax.vmap(loop.violated))(states)
     own = summarize(rollout(env, Deterministic(controller), jax.random.key(0), 1), env.spec.horizon, env.id)
-    shield = NextStateShield(barrier, lambda s, a: env.dynamics(s, a)[None], controller)
+    shield = _true_shield(env, barrier, controller)
     nominal = Uniform(env.action_space)
     shielded = summarize(rollout(env, nominal, k_shield, episodes, safety_filter=shield), env.spec.horizon, env.id)
     raw = summarize(rollout(env, nominal, k_raw, episodes), env.spec.horizon, env.id)

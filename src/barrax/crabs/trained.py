@@ -46,8 +46,8 @@ class CrabsRun(ShieldedRun):
         self.history, self.trajectories = list(history), list(trajectories)
         self.env_id = config.env
         self.env = make_jax(twin(config.env))
-        self.safety_filter = NextStateShield(h, model.means, safeguard)
-        self._serve(h, actor, self.safety_filter)
+        self.safety_filter = NextStateShield(h, model.means, safeguard, self.env.action_space)
+        self._serve(h, actor, self.safety_filter, self.env.spec.dim)
 
     def closed_loop(self, alpha: float = 1.0) -> ClosedLoop:
         """h with the safeguard policy on the true dynamics (CRABS: h(s') >= 0)."""

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._errors import BarraxError
+
 
 @dataclass(frozen=True)
 class Discrete:
@@ -25,6 +27,28 @@ class Discrete:
 
     def to_gym(self) -> gymnasium.spaces.Discrete:
         return gymnasium.spaces.Discrete(self.n)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return ()
+
+    def contains(self, action: jax.Array) -> jax.Array:
+        """Whether `action` (a scalar of any dtype) is one of 0 .. n-1: finite, integral and in range; jittable.
+
+        Raises `BarraxError` (at trace time) if `action` is not a scalar."""
+        a = _checked(self, action)
+        whole = jnp.isfinite(a) & (a == jnp.round(a)) if jnp.issubdtype(a.dtype, jnp.inexact) else True
+        return whole & (a >= 0) & (a < self.n)
+
+    def cast(self, action: jax.Array) -> jax.Array:
+        """`action` as the int32 index the env executes (clamped into range: use it after `contains`)."""
+        a = jnp.asarray(action)
+        a = jnp.nan_to_num(a, nan=0.0) if jnp.issubdtype(a.dtype, jnp.inexact) else a
+        return jnp.clip(a, 0, self.n - 1).astype(jnp.int32)
+
+    def default(self) -> jax.Array:
+        """The action a fail-closed filter returns when its fallback has none: 0 (a safe one only if 0 is)."""
+        return jnp.int32(0)
 
     def describe(self) -> str:
         return f"Discrete({self.n})"
@@ -57,5 +81,31 @@ class Box:
     def to_gym(self) -> gymnasium.spaces.Box:
         return gymnasium.spaces.Box(np.asarray(self.low, np.float32), np.asarray(self.high, np.float32), dtype=np.float32)
 
+    def contains(self, action: jax.Array) -> jax.Array:
+        """Whether `action` is finite and inside the box (bounds included); jittable.
+
+        Raises `BarraxError` (at trace time) if its shape is not the box's."""
+        a = _checked(self, action).astype(jnp.float32)
+        low, high = jnp.asarray(self.low, jnp.float32), jnp.asarray(self.high, jnp.float32)
+        return jnp.all(jnp.isfinite(a) & (a >= low) & (a <= high))
+
+    def cast(self, action: jax.Array) -> jax.Array:
+        """`action` as float32, clipped into the box (NaN to the box's centre: use it after `contains`)."""
+        a = jnp.asarray(action, jnp.float32)
+        a = jnp.where(jnp.isnan(a), self.default(), a)
+        return jnp.clip(a, jnp.asarray(self.low, jnp.float32), jnp.asarray(self.high, jnp.float32))
+
+    def default(self) -> jax.Array:
+        """The action a fail-closed filter returns when its fallback has none: the box's centre (e.g. zero torque)."""
+        return (jnp.asarray(self.low, jnp.float32) + jnp.asarray(self.high, jnp.float32)) / 2
+
     def describe(self) -> str:
         return "Box(" + ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(self.low, self.high)) + ")"
+
+
+def _checked(space: Discrete | Box, action) -> jax.Array:
+    """`action` as an array of the space's shape; a `BarraxError` naming both shapes otherwise."""
+    a = jnp.asarray(action)
+    if a.shape != space.shape:
+        raise BarraxError(f"an action of {space.describe()} has shape {space.shape}, got shape {a.shape}")
+    return a

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._gym import SafetyWrapper
+from ._spaces import Box
 
 
 def _xp(obs):
@@ -55,6 +56,11 @@ class GymSystem:
     """Applied inside the `SafetyWrapper`, e.g. for a task's reward or to drop a termination `gym_kwargs` can't."""
     action_high: float = 1.0
     initial_set: str = "reset (noise 5e-3)"
+
+    @property
+    def action_space(self) -> Box:
+        """The actuators' box, [-action_high, action_high]^action_dim."""
+        return Box((-self.action_high,) * self.action_dim, (self.action_high,) * self.action_dim)
 
     def make_gym(self, **kwargs) -> gymnasium.Env:
         env = gymnasium.make(self.gym_id, max_episode_steps=self.horizon, **{**dict(self.gym_kwargs), **kwargs})

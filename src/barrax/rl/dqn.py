@@ -104,6 +104,10 @@ class QNetwork(eqx.Module):
     def __call__(self, obs: jax.Array) -> jax.Array:
         return jnp.min(self.head_values(obs), axis=0)
 
+    @property
+    def num_actions(self) -> int:
+        return self.mlps[0].layers[-1].weight.shape[0]
+
     def q_value(self, obs, action):
         return self(obs)[action]
 

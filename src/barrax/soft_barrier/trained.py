@@ -65,8 +65,8 @@ class SoftBarrierRun(ShieldedRun):
         self.env = make_jax(config.env)
         self.p = _level(self.evaluation["bound"]) if p is None else p
         self.h = certificate(bound_barrier, self.p)  # raises BarraxError for p outside (0, 1)
-        self.safety_filter = NextStateShield(self.h, _MeanNext(model), policy)
-        self._serve(self.h, policy, self.safety_filter)
+        self.safety_filter = NextStateShield(self.h, _MeanNext(model), policy, self.env.action_space)
+        self._serve(self.h, policy, self.safety_filter, self.env.spec.dim)
 
     def with_level(self, p: float) -> SoftBarrierRun:
         """The same run with the certificate's level p in (0, 1)."""

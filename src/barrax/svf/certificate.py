@@ -6,6 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..envs import Discrete
 from ..filters import ValueThresholdFilter
 from ..rl import QNetwork
 
@@ -20,8 +21,10 @@ class ValueCertificate(eqx.Module):
         return self.q.value(obs) - self.threshold
 
     def filter(self) -> ValueThresholdFilter:
-        """The paper's filter: take the nominal action unless Q(s, a_nominal) < R, then argmax_a Q."""
-        return ValueThresholdFilter(self.q, jnp.asarray(self.threshold, jnp.float32))  # an array: no recompile per R
+        """The paper's filter: take the nominal action unless Q(s, a_nominal) < R, then argmax_a Q (fail-closed: an
+        index outside 0 .. n-1, a NaN observation or value is an intervention)."""
+        space = Discrete(self.q.num_actions)
+        return ValueThresholdFilter(self.q, jnp.asarray(self.threshold, jnp.float32), space)  # an array: no recompile per R
 
 
 def default_threshold(gamma: float, fraction: float = 0.5) -> float:

@@ -325,9 +325,10 @@ class SvfOfflineRun(ShieldedRun):
     def __init__(self, run_dir: Path | None, config: OfflineConfig, critic: OfflineCritic | MinCritic, seed: int):
         self.run_dir, self.config, self.critic, self.seed = run_dir, config, critic, seed
         self.env_id = config.env
-        self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32))
+        system = make(config.env)
+        self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32), system.action_space)
         h = lambda o: critic.q_value(o, critic.safe_action(o)) - config.threshold  # noqa: E731
-        self._serve(h, critic.safe_action, self.safety_filter)
+        self._serve(h, critic.safe_action, self.safety_filter, system.obs_dim)
 
     @property
     def metrics(self) -> list[dict]:

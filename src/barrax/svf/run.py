@@ -9,13 +9,12 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 
 from .. import __version__
-from .._batch import over_leading_axes
 from .._config import from_dict, to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
+from ..filters import ShieldedRun
 from ..report import figures, tables
 from ..rl import QNetwork
 from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
@@ -24,8 +23,9 @@ from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
 
 
-class SvfRun:
-    """A restored SVF run: certificate h = max_a Q - R, greedy policy, and the value-threshold filter."""
+class SvfRun(ShieldedRun):
+    """A restored SVF run: certificate h = max_a Q - R, greedy policy (`policy`), and the value-threshold `filter`:
+    the nominal action unless Q(obs, nominal) < R, then the greedy one (fail-closed, see `barrax.filters`)."""
 
     method = "svf"
 
@@ -34,21 +34,7 @@ class SvfRun:
         self.env_id = config.env
         self.cert = ValueCertificate(q, config.threshold)
         self.safety_filter = self.cert.filter()
-        self._h = jax.jit(over_leading_axes(self.cert))
-        self._pi = jax.jit(over_leading_axes(q.safe_action))
-        self._filter = eqx.filter_jit(self.safety_filter.__call__)
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes of `obs`."""
-        return self._h(jnp.asarray(obs, jnp.float32))
-
-    def policy(self, obs) -> jax.Array:
-        """The certificate's safe (greedy) action; batched over leading axes."""
-        return self._pi(jnp.asarray(obs, jnp.float32))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)`: the nominal action unless Q(obs, nominal) < R, then the safe action."""
-        return self._filter(key, jnp.asarray(obs, jnp.float32), jnp.asarray(nominal_action, jnp.int32))
+        self._serve(self.cert, q.safe_action, self.safety_filter, make_jax(config.env).spec.dim)
 
     def closed_loop(self, alpha: float = 0.9):
         """The proof obligation: h = max_a Q - R with the greedy policy argmax_a Q on the true dynamics."""
