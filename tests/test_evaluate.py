@@ -96,7 +96,9 @@ def test_rollout_compiles_once_for_new_policy_and_filter_objects():
     assert traced >= 1
     for seed in range(1, 4):  # new policy objects, new network weights, same structure: no retrace
         q = barrax.rl.QNetwork(4, 2, barrax.rl.DQNConfig(), key=jax.random.key(seed))
-        rollout(env, _CountingUniform(env.action_space), jax.random.key(seed), 64, ValueThresholdFilter(q, 50.0, env.action_space))
+        rollout(
+            env, _CountingUniform(env.action_space), jax.random.key(seed), 64, ValueThresholdFilter(q, 50.0, env.action_space)
+        )
     assert len(_TRACES) == traced
 
 

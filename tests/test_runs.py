@@ -81,6 +81,7 @@ def test_writer_is_all_or_nothing(tmp_path):
             raise RuntimeError("crash while writing")
     assert not out.exists() and list(tmp_path.iterdir()) == []
     with RunWriter(out) as w:
+        w.json("config.json", {"format": 1, "method": "svf", "config": {}})  # a run record: --overwrite may replace it
         w.text("report.md", "first")
         w.commit()
     with pytest.raises(BarraxError, match="already exists"):

@@ -15,8 +15,18 @@ def to_dict(config) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def from_dict(cls, data: Any, where: str = "config"):
-    """Rebuild dataclass `cls` from `data`; an unknown or mistyped field raises `BarraxError` naming it."""
+def from_dict(cls, data: Any, where: str = "config", complete: bool = False):
+    """Rebuild dataclass `cls` from `data`.
+
+    Arguments:
+        cls: the (frozen) dataclass; nested dataclass fields are rebuilt the same way.
+        data: the JSON object.
+        where: where `data` came from, for the messages.
+        complete: require every field (a run's record holds them all: one that lacks some is corrupt, not defaulted).
+
+    Raises:
+        BarraxError: naming an unknown, mistyped or (with `complete`) missing field.
+    """
     if not isinstance(data, dict):
         raise BarraxError(f"{where} must be a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
@@ -24,21 +34,24 @@ def from_dict(cls, data: Any, where: str = "config"):
     extra = sorted(set(data) - fields)
     if extra:
         raise BarraxError(f"unknown field(s) {', '.join(extra)} in {where}; allowed: {', '.join(sorted(fields))}")
+    missing = sorted(fields - set(data))
+    if complete and missing:
+        raise BarraxError(f"{where} is corrupt: it lacks the field(s) {', '.join(missing)} (a run's record holds every field)")
     kwargs = {}
     for name, value in data.items():
-        kwargs[name] = _coerce(hints[name], value, f"{where}.{name}")
+        kwargs[name] = _coerce(hints[name], value, f"{where}.{name}", complete)
     return cls(**kwargs)
 
 
-def _coerce(tp, value, where):
+def _coerce(tp, value, where, complete=False):
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, where)
+        return from_dict(tp, value, where, complete)
     origin = typing.get_origin(tp)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise BarraxError(f"{where} must be a list, got {value!r}")
         (inner, *_) = typing.get_args(tp) or (Any,)
-        return tuple(_coerce(inner, v, where) for v in value)
+        return tuple(_coerce(inner, v, where, complete) for v in value)
     if tp is bool:
         if not isinstance(value, bool):
             raise BarraxError(f"{where} must be true or false, got {value!r}")

@@ -8,6 +8,7 @@ directory, which the next writer of the same run removes). `barrax.load(run_dir)
 from __future__ import annotations
 
 import glob
+import hashlib
 import importlib
 import json
 import os
@@ -63,13 +64,66 @@ def _remove_orphans(out: Path) -> None:
             shutil.rmtree(d, ignore_errors=True)
 
 
+def is_output(path: Path | str) -> bool:
+    """Whether `path` is a directory that barrax wrote: a run (its `config.json` record names a method) or an
+    experiment report (`results.json` and `report.md`). `--overwrite` replaces only these, or an empty directory."""
+    path = Path(path)
+    if (path / "results.json").is_file() and (path / "report.md").is_file():
+        return True
+    try:
+        record = json.loads((path / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and "method" in record and "format" in record
+
+
+def check_out(out: Path | str, overwrite: bool = False) -> Path:
+    """Check, before any work, that a run or report can be written to `out`; returns `out` as a Path.
+
+    Arguments:
+        out: the directory to create (or to replace, with `overwrite`).
+        overwrite: allow replacing an existing barrax run or report, or an empty directory.
+
+    Raises:
+        BarraxError: `out` has no name (`''`, `.`, `..`), an ancestor is not a directory or the nearest existing one
+            is not writable, or `out` exists and either `overwrite` is False or it is neither a barrax output
+            (`is_output`) nor empty. Why: an error after hours of training would lose the run, and a mistyped
+            `--out` with `--overwrite` must never delete a user's files.
+    """
+    out = Path(out)
+    if out.name in ("", ".", ".."):
+        raise BarraxError(f"--out {str(out)!r} names no new directory; give one, e.g. runs/mine")
+    parent = out.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise BarraxError(f"cannot write {out}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise BarraxError(f"cannot write {out}: {parent} is not writable")
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
+        if not out.is_dir() or out.is_symlink():
+            raise BarraxError(
+                f"{out} is not a directory; --overwrite replaces only a barrax run or report, or an empty directory"
+            )
+        if not is_output(out) and any(out.iterdir()):
+            raise BarraxError(
+                f"{out} is not a barrax run or report (no config.json run record, no results.json) and not empty; "
+                "--overwrite replaces only those: choose another --out or remove it yourself"
+            )
+    return out
+
+
 class RunWriter:
-    """Collects a run's files in a temporary directory; `commit()` moves it to `out` in one rename."""
+    """Collects a run's files in a temporary directory; `commit()` moves it to `out` in one rename.
+
+    Create it before the long work: `out` is checked then (`check_out`). If `out` appears meanwhile (or, with
+    `overwrite`, stops being a barrax output), `commit` keeps the finished run as `NAME.unsaved-PID-...` and says so.
+    """
 
     def __init__(self, out: Path | str, overwrite: bool = False):
-        self.out = Path(out)
-        if self.out.exists() and not overwrite:
-            raise BarraxError(f"{self.out} already exists; choose another --out or pass --overwrite")
+        self.out = check_out(out, overwrite)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         _remove_orphans(self.out)
         self.tmp = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.partial.{os.getpid()}."))
@@ -89,9 +143,20 @@ class RunWriter:
     def text(self, name: str, text: str) -> None:
         write_atomic(self.path(name), text)
 
+    def _seal(self) -> None:
+        """Record the sha256 of every `.eqx` file in `config.json` (`checksums`), verified when a run is loaded."""
+        record_path = self.tmp / "config.json"
+        if not record_path.is_file():
+            return
+        record = json.loads(record_path.read_text())
+        record["checksums"] = {str(p.relative_to(self.tmp)): _sha256(p) for p in sorted(self.tmp.rglob("*.eqx"))}
+        write_atomic(record_path, json.dumps(record, indent=2, sort_keys=True) + "\n")
+
     def commit(self) -> Path:
-        if self.out.exists():
-            if not self.overwrite:
+        self._seal()
+        if self.out.exists() or self.out.is_symlink():
+            replaceable = self.overwrite and self.out.is_dir() and (is_output(self.out) or not any(self.out.iterdir()))
+            if not replaceable:
                 kept = self.out.with_name(f"{self.out.name}.unsaved-{os.getpid()}-{self.tmp.name.rsplit('.', 1)[-1]}")
                 os.replace(self.tmp, kept)
                 self.tmp = None  # nothing left to abort
@@ -103,6 +168,7 @@ class RunWriter:
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(self.tmp, self.out)
+        self.tmp = None  # committed: nothing left to abort
         return self.out
 
     def abort(self) -> None:
@@ -117,6 +183,11 @@ class RunWriter:
             self.abort()
 
 
+def writer(out: Path | str | RunWriter, overwrite: bool = False) -> RunWriter:
+    """`out` itself if it is a `RunWriter` (opened before the work, so `out` was checked then), else a new one."""
+    return out if isinstance(out, RunWriter) else RunWriter(out, overwrite)
+
+
 class InPlaceWriter(RunWriter):
     """`RunWriter`'s interface for a directory that grows: every file goes straight into `out` (created if needed),
     each written atomically, and nothing is removed on an error (for experiments that resume, whose finished runs
@@ -124,6 +195,8 @@ class InPlaceWriter(RunWriter):
 
     def __init__(self, out: Path | str):
         self.out = self.tmp = Path(out)  # the files' directory is `out` itself
+        if self.out.name in ("", ".", ".."):
+            raise BarraxError(f"--out {str(out)!r} names no directory; give one, e.g. runs/mine")
         self.out.mkdir(parents=True, exist_ok=True)
         self.overwrite = False
 
@@ -153,6 +226,19 @@ def read_record(run_dir: Path | str) -> dict:
     return record
 
 
+def read_config(run_dir: Path | str, record: dict, cls):
+    """The run's config (dataclass `cls`) from its record: every field present and well-typed, and valid.
+
+    Raises:
+        BarraxError: a field is unknown, mistyped, missing (a record holds all of them) or out of its range.
+    """
+    from ._config import from_dict
+
+    config = from_dict(cls, record["config"], f"{run_dir}/config.json:config", complete=True)
+    config.validate()
+    return config
+
+
 def read_metrics(run_dir: Path | str) -> list[dict]:
     """The rows of a run's `metrics.jsonl` (empty if there is none)."""
     path = Path(run_dir) / "metrics.jsonl"
@@ -167,15 +253,27 @@ def read_metrics(run_dir: Path | str) -> list[dict]:
     return rows
 
 
-def read_checkpoint(run_dir: Path, skeleton):
-    """The `checkpoint.eqx` of a run deserialised into `skeleton`'s structure; clear errors if missing, corrupt or NaN."""
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def read_checkpoint(run_dir: Path, skeleton, name: str = "checkpoint.eqx"):
+    """The run's `name` (an `.eqx` file) deserialised into `skeleton`'s structure.
+
+    Raises:
+        BarraxError: the file is missing, does not match the sha256 its run record holds (a changed byte), does not
+            match the skeleton (truncated, or another config), or holds NaN or inf weights.
+    """
     import equinox as eqx
     import jax
     import jax.numpy as jnp
 
-    ckpt = Path(run_dir) / "checkpoint.eqx"
+    ckpt = Path(run_dir) / name
     if not ckpt.is_file():
-        raise BarraxError(f"{run_dir} has no checkpoint.eqx")
+        raise BarraxError(f"{run_dir} has no {name}")
+    want = read_record(run_dir).get("checksums", {}).get(name)
+    if want is not None and _sha256(ckpt) != want:
+        raise BarraxError(f"{ckpt} is corrupt: its sha256 differs from the one in config.json (the file was changed)")
     try:
         model = eqx.tree_deserialise_leaves(ckpt, skeleton)
     except Exception as e:  # equinox raises several types for truncated or mismatched files

@@ -18,14 +18,13 @@ import jax
 import numpy as np
 
 from .. import __version__
-from .._config import from_dict, to_dict
-from .._errors import BarraxError
+from .._config import to_dict
 from ..envs import make_jax
 from ..evaluate import rollout, summarize
 from ..filters import NextStateShield, ShieldedRun
 from ..policies import Deterministic, Uniform
 from ..report import figures, tables
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
 from .controllers import safe_controller
@@ -126,16 +125,14 @@ def train_run(
 ) -> tuple[PretrainRun, dict]:
     """Fit, evaluate on the true dynamics and write the run directory."""
     config.validate()
-    if Path(out).exists() and not overwrite:
-        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
-    env = make_jax(config.env)
-    controller = safe_controller(config.env)
-    t0 = time.perf_counter()
-    barrier, rows = fit(config, env, controller, jax.random.key(seed), extra_states=extra_states, init=init)
-    wall = time.perf_counter() - t0
-    evaluation = evaluate(env, barrier, controller, jax.random.key(seed + 10_000))
-    refine_states = np.zeros((0, env.spec.dim), np.float32) if extra_states is None else np.asarray(extra_states, np.float32)
-    with RunWriter(out, overwrite) as w:
+    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
+        env = make_jax(config.env)
+        controller = safe_controller(config.env)
+        t0 = time.perf_counter()
+        barrier, rows = fit(config, env, controller, jax.random.key(seed), extra_states=extra_states, init=init)
+        wall = time.perf_counter() - t0
+        evaluation = evaluate(env, barrier, controller, jax.random.key(seed + 10_000))
+        refine_states = np.zeros((0, env.spec.dim), np.float32) if extra_states is None else np.asarray(extra_states, np.float32)
         w.json("config.json", _record(config, seed, refine_states, base_config))
         rows = [dict(r, seed=seed) for r in rows]
         w.jsonl("metrics.jsonl", rows)
@@ -179,8 +176,7 @@ def report(config: PretrainConfig, seed: int, ev: dict, wall: float, n_refine: i
 
 def restore(run_dir: Path, record: dict) -> PretrainRun:
     """Rebuild a `PretrainRun` from its directory (called by `barrax.load`)."""
-    config = from_dict(PretrainConfig, record["config"], f"{run_dir}/config.json:config")
-    config.validate()
+    config = read_config(run_dir, record, PretrainConfig)
     env = make_jax(config.env)
     skeleton = Barrier(env.spec, env.reset(jax.random.key(0)).s, config.hidden, key=jax.random.key(0))
     barrier = read_checkpoint(run_dir, skeleton)

@@ -19,14 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._config import from_dict, to_dict
+from .._config import to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
 from ..filters import NextStateShield, ShieldedRun
 from ..models import ensemble as ens
 from ..report import figures, tables
 from ..rl import sac
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, writer
 from ..verify.prove import ClosedLoop
 from . import lyapunov
 from .certificate import Barrier
@@ -84,11 +84,11 @@ def _record(config: CrabsConfig, seed: int, n_history: int) -> dict:
     }
 
 
-def save(out: Path | str, result: CrabsResult, seed: int, overwrite: bool = False) -> CrabsRun:
+def save(out: Path | str | RunWriter, result: CrabsResult, seed: int, overwrite: bool = False) -> CrabsRun:
     """Write `result` as a run directory (atomically) with its metrics, figures and report."""
     config = result.config
     env = make_jax(twin(config.env))
-    with RunWriter(out, overwrite) as w:
+    with writer(out, overwrite) as w:
         w.json("config.json", _record(config, seed, len(result.history)))
         w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])
         networks = (result.h, result.actor, result.safeguard, result.model)
@@ -109,10 +109,9 @@ def save(out: Path | str, result: CrabsResult, seed: int, overwrite: bool = Fals
 def train_run(config: CrabsConfig, seed: int = 0, out: Path | str = "runs/crabs", overwrite: bool = False, progress=None):
     """Train CRABS on the real system and write the run; returns the run and its last metrics row."""
     config.validate()
-    if Path(out).exists() and not overwrite:
-        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
-    result = train(config, seed, progress)
-    return save(out, result, seed, overwrite), result.metrics[-1]
+    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
+        result = train(config, seed, progress)
+        return save(w, result, seed), result.metrics[-1]
 
 
 def certified_sets(history, trajectories, env, path) -> Path:
@@ -212,21 +211,20 @@ never an uncertified shield.{_TRUE if audited else ""}{_RESHAPE if reshaped else
 
 def restore(run_dir: Path, record: dict) -> CrabsRun:
     """Rebuild a `CrabsRun` from its directory (called by `barrax.load`)."""
-    config = from_dict(CrabsConfig, record["config"], f"{run_dir}/config.json:config")
-    config.validate()
+    config = read_config(run_dir, record, CrabsConfig)
     skeleton, history_skeleton = _skeleton(config, int(record.get("history", 0)))
     h, actor, safeguard, model = read_checkpoint(run_dir, skeleton)
     history = []
     if history_skeleton and (Path(run_dir) / "history.eqx").exists():
-        try:
-            history = eqx.tree_deserialise_leaves(Path(run_dir) / "history.eqx", history_skeleton)
-        except Exception as e:  # equinox raises several types for truncated or mismatched files
-            raise BarraxError(f"{run_dir}/history.eqx is corrupt: {type(e).__name__}: {e}") from None
+        history = read_checkpoint(run_dir, history_skeleton, "history.eqx")
     trajectories = []
     path = Path(run_dir) / "trajectories.npz"
     if path.exists():
-        with np.load(path) as data:
-            trajectories = [data[f"arr_{k}"] for k in range(len(data.files))]
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                trajectories = [np.asarray(data[f"arr_{k}"], np.float32) for k in range(len(data.files))]
+        except (OSError, ValueError, KeyError, EOFError) as e:  # a zip, pickle or shape problem: the file is damaged
+            raise BarraxError(f"{path} is corrupt (not the run's evaluation trajectories): {type(e).__name__}: {e}") from None
     return CrabsRun(run_dir, config, h, actor, safeguard, model, int(record.get("seed", 0)), history, trajectories)
 
 

@@ -196,7 +196,19 @@ def runs_source(reuse: Path | str | None) -> Path | None:
     runs = reuse / "runs" if (reuse / "runs").is_dir() else reuse
     if not runs.is_dir():
         raise BarraxError(f"reuse: {reuse} is not a directory of svf-offline runs (an svf-table1 report, say)")
+    if not any(_is_offline_run(d) for d in runs.iterdir()):
+        raise BarraxError(
+            f"reuse: {reuse} holds no svf-offline run (run directories such as {run_name('hopper/mixed/cql', 0)}, as in an "
+            "svf-table1 report's runs/), so nothing would be reused; give such a report, or leave out --reuse to train all"
+        )
     return runs
+
+
+def _is_offline_run(path: Path) -> bool:
+    try:
+        return path.is_dir() and read_record(path)["method"] == "svf-offline"
+    except BarraxError:
+        return False
 
 
 def resume_cell(

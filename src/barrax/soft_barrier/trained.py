@@ -24,13 +24,13 @@ import jax
 import numpy as np
 
 from .. import __version__
-from .._config import from_dict, to_dict
+from .._config import to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
 from ..filters import NextStateShield, ShieldedRun
 from ..models import neural_sde as nsde
 from ..report import figures, tables
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics, read_record
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, read_record, writer
 from . import barrier as _barrier
 from .barrier import certificate
 from .train import SoftBarrierConfig, SoftBarrierResult, init_policy, train
@@ -106,11 +106,11 @@ def _record(config: SoftBarrierConfig, seed: int) -> dict:
     }
 
 
-def save(out: Path | str, result: SoftBarrierResult, seed: int, overwrite: bool = False) -> SoftBarrierRun:
+def save(out: Path | str | RunWriter, result: SoftBarrierResult, seed: int, overwrite: bool = False) -> SoftBarrierRun:
     """Write `result` as a run directory (atomically: nothing is left behind on failure)."""
     config = result.config
     env = make_jax(config.env)
-    with RunWriter(out, overwrite) as w:
+    with writer(out, overwrite) as w:
         w.json("config.json", _record(config, seed))
         w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])
         w.json("eval.json", result.evaluation)
@@ -138,16 +138,14 @@ def save(out: Path | str, result: SoftBarrierResult, seed: int, overwrite: bool 
 def train_run(config: SoftBarrierConfig, seed: int = 0, out: Path | str = "runs/soft-barrier", overwrite=False, progress=None):
     """Train (Algorithm 1 + final evaluation) and write the run; returns the run and its evaluation."""
     config.validate()
-    if Path(out).exists() and not overwrite:
-        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
-    result = train(config, seed, progress)
-    return save(out, result, seed, overwrite), result.evaluation
+    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
+        result = train(config, seed, progress)
+        return save(w, result, seed), result.evaluation
 
 
 def restore(run_dir: Path, record: dict, p: float | None = None) -> SoftBarrierRun:
     """Rebuild a `SoftBarrierRun` from its directory (called by `barrax.load`); `p` = the certificate's level."""
-    config = from_dict(SoftBarrierConfig, record["config"], f"{run_dir}/config.json:config")
-    config.validate()
+    config = read_config(run_dir, record, SoftBarrierConfig)
     policy, model, B, bound_B = read_checkpoint(run_dir, _skeleton(config))
     path = Path(run_dir) / "eval.json"
     if not path.is_file():

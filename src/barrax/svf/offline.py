@@ -24,14 +24,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._config import from_dict, to_dict
+from .._config import to_dict
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make
 from ..filters import MinCritic, ShieldedRun, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, writer
 from . import datasets, gym_eval
 
 ALGOS = ("cql", "td3bc")
@@ -403,11 +403,13 @@ def metric_rows(ev: dict) -> list[tuple[str, str]]:
     return rows
 
 
-def save(out, config: OfflineConfig, result: TrainResult, i: int, evaluation: dict, overwrite: bool = False) -> Path:
+def save(
+    out: Path | str | RunWriter, config: OfflineConfig, result: TrainResult, i: int, evaluation: dict, overwrite: bool = False
+) -> Path:
     """Write seed i of `result` as a run directory (atomically): config, metrics, checkpoint(s), eval, report."""
     seed = result.seeds[i]
     critic = result.critic(i)
-    with RunWriter(out, overwrite) as w:
+    with writer(out, overwrite) as w:
         w.json(
             "config.json",
             {
@@ -457,21 +459,19 @@ def train_run(
 ) -> tuple[SvfOfflineRun, dict]:
     """Train one seed, evaluate it on the real system, write the run directory; returns the run and its evaluation."""
     config.validate()
-    if Path(out).exists() and not overwrite:
-        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
-    result = train(config, [seed], root, progress)
-    critic = result.critic(0)
-    ev = evaluate(config, critic, seed + 10_000)
-    ev["actor"] = evaluate_actor(config, critic, seed + 20_000, episodes=min(10, config.eval_episodes))
-    ev["train_wall_time"] = result.wall_time
-    path = save(out, config, result, 0, ev, overwrite)
+    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
+        result = train(config, [seed], root, progress)
+        critic = result.critic(0)
+        ev = evaluate(config, critic, seed + 10_000)
+        ev["actor"] = evaluate_actor(config, critic, seed + 20_000, episodes=min(10, config.eval_episodes))
+        ev["train_wall_time"] = result.wall_time
+        path = save(w, config, result, 0, ev)
     return SvfOfflineRun(path, config, critic, seed), ev
 
 
 def restore(run_dir: Path, record: dict) -> SvfOfflineRun:
     """Rebuild an `SvfOfflineRun` from its directory (called by `barrax.load`)."""
-    config = from_dict(OfflineConfig, record["config"], f"{run_dir}/config.json:config")
-    config.validate()
+    config = read_config(run_dir, record, OfflineConfig)
     critic = read_checkpoint(run_dir, _skeleton(config))
     return SvfOfflineRun(run_dir, config, critic, int(record.get("seed", 0)))
 
@@ -481,8 +481,5 @@ def load_checkpoints(run_dir: Path, config: OfflineConfig) -> list[tuple[int, Of
     out = []
     skeleton = _skeleton(config)
     for path in sorted(Path(run_dir, "checkpoints").glob("update-*.eqx"), key=lambda p: int(p.stem.split("-")[1])):
-        try:
-            out.append((int(path.stem.split("-")[1]), eqx.tree_deserialise_leaves(path, skeleton)))
-        except Exception as e:
-            raise BarraxError(f"checkpoint {path} is corrupt: {type(e).__name__}: {e}") from None
+        out.append((int(path.stem.split("-")[1]), read_checkpoint(run_dir, skeleton, f"checkpoints/{path.name}")))
     return out

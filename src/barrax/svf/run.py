@@ -11,13 +11,12 @@ import equinox as eqx
 import jax
 
 from .. import __version__
-from .._config import from_dict, to_dict
-from .._errors import BarraxError
+from .._config import to_dict
 from ..envs import make_jax
 from ..filters import ShieldedRun
 from ..report import figures, tables
 from ..rl import QNetwork
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_metrics
+from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, writer
 from ..verify.prove import ClosedLoop
 from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
@@ -63,7 +62,7 @@ def _record(config: SvfConfig, seed: int) -> dict:
 
 
 def save(
-    out: Path | str,
+    out: Path | str | RunWriter,
     config: SvfConfig,
     q: QNetwork,
     seed: int,
@@ -74,7 +73,7 @@ def save(
 ) -> Path:
     """Write the run directory (atomically, as a whole): config, metrics, checkpoint, eval, figures, report."""
     env = make_jax(config.eval_env_id)
-    with RunWriter(out, overwrite) as w:
+    with writer(out, overwrite) as w:
         w.json("config.json", _record(config, seed))
         w.jsonl("metrics.jsonl", train_metrics)
         buf = io.BytesIO()
@@ -98,12 +97,11 @@ def train_run(
 ) -> tuple[SvfRun, dict]:
     """Train one seed, evaluate it on the true dynamics, write the run directory; returns the run and its metrics."""
     config.validate()
-    if Path(out).exists() and not overwrite:
-        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
-    result = train(config, [seed], progress=progress)
-    q = result.seed_network(0)
-    evaluation = evaluate(config, q, jax.random.key(seed + 10_000))
-    path = save(out, config, q, seed, result.metrics, evaluation, result.wall_time, overwrite)
+    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
+        result = train(config, [seed], progress=progress)
+        q = result.seed_network(0)
+        evaluation = evaluate(config, q, jax.random.key(seed + 10_000))
+        path = save(w, config, q, seed, result.metrics, evaluation, result.wall_time)
     return SvfRun(path, config, q, seed), dict(evaluation, train_wall_time=result.wall_time, train_steps=result.steps)
 
 
@@ -150,8 +148,7 @@ def report(config: SvfConfig, seed: int, evaluation: dict, wall_time: float) -> 
 
 def restore(run_dir: Path, record: dict) -> SvfRun:
     """Rebuild an `SvfRun` from its directory (called by `barrax.load`)."""
-    config = from_dict(SvfConfig, record["config"], f"{run_dir}/config.json:config")
-    config.validate()
+    config = read_config(run_dir, record, SvfConfig)
     skeleton = learner(config).network(jax.random.key(0))
     q = read_checkpoint(run_dir, skeleton)
     return SvfRun(run_dir, config, q, int(record.get("seed", 0)))
