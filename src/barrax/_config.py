@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from typing import Any
 
@@ -75,3 +76,41 @@ def differing_fields(cls, stored: Any, want, where: str = "config") -> list[str]
     got = json.loads(json.dumps(to_dict(from_dict(cls, stored, where))))
     expected = json.loads(json.dumps(to_dict(want)))
     return sorted(k for k in expected.keys() | got.keys() if got.get(k) != expected.get(k))
+
+
+def check_fields(config, what: str, checks: dict[str, bool], allowed: dict[str, str], unbounded: tuple[str, ...] = ()) -> None:
+    """Validate a config: every float field finite, then each named check; the one helper every config's `validate` calls.
+
+    Arguments:
+        config: the dataclass config.
+        what: its name in messages (e.g. "DQN").
+        checks: field name -> whether its value is allowed (cross-field conditions included).
+        allowed: field name -> what is allowed (default: "a number > 0").
+        unbounded: float fields that may be +-inf (never NaN), e.g. a clip bound that is off at inf.
+
+    Raises:
+        BarraxError: `bad {what} config value {field}={value!r}; allowed: ...` for the first non-finite float field or
+            failed check. Why here: a NaN or inf rate would otherwise surface only as "training diverged", after training.
+    """
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        floats = value if isinstance(value, tuple) else (value,)
+        ok = math.isfinite if f.name not in unbounded else (lambda v: not math.isnan(v))
+        if hints[f.name] in (float, float | None, tuple[float, ...]) and not all(
+            v is None or (isinstance(v, (int, float)) and ok(v)) for v in floats
+        ):
+            raise BarraxError(f"bad {what} config value {f.name}={value!r}; allowed: a finite number")
+    for name, ok in checks.items():
+        if not ok:
+            raise BarraxError(f"bad {what} config value {name}={getattr(config, name)!r}; allowed: {allowed.get(name, '> 0')}")
+
+
+def integer(value, low: int = 1) -> bool:
+    """Whether `value` is an int (not a bool) >= `low`."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def widths(value, empty: bool = False) -> bool:
+    """Whether `value` is a tuple of layer widths, each an integer >= 1 (and non-empty unless `empty`)."""
+    return isinstance(value, tuple) and (empty or len(value) > 0) and all(integer(w) for w in value)

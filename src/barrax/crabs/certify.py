@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields, integer, widths
 from .._errors import BarraxError
 from .._tree import where
 from . import adversarial, mala
@@ -75,20 +76,20 @@ class BarrierConfig:
     `box_enlarge`, so off by default)."""
 
     def validate(self) -> None:
-        positive = ("lr", "max_counterexamples", "max_iters", "success_iters", "confirm_iters", "chunk", "audit_horizon")
-        for name in positive:
-            if getattr(self, name) <= 0:
-                raise BarraxError(f"barrier.{name} must be positive, got {getattr(self, name)}")
-        if self.box_enlarge != 0 and (self.box_enlarge < 1 or self.box_samples <= 0):
-            got = f"{self.box_enlarge}, {self.box_samples}"
-            raise BarraxError(f"barrier.box_enlarge must be 0 or >= 1 with box_samples > 0, got {got}")
-        if self.audit_box < 0 or self.audit_rollouts < 0 or self.audit_pool < 0:
-            audit = (self.audit_box, self.audit_rollouts, self.audit_pool)
-            raise BarraxError(f"barrier.audit_box, audit_rollouts and audit_pool must be >= 0, got {audit}")
-        if self.eps < 0 or self.reg_coef < 0 or self.weight_decay < 0 or self.burn_in < 0:
-            raise BarraxError("barrier.eps, reg_coef, weight_decay and burn_in must be >= 0")
-        if not self.hidden or min(self.hidden) <= 0:
-            raise BarraxError(f"barrier.hidden widths must be positive, got {self.hidden}")
+        positive = ("max_counterexamples", "max_iters", "success_iters", "confirm_iters", "chunk", "audit_horizon")
+        checks = {name: integer(getattr(self, name)) for name in positive}
+        checks |= {
+            "lr": self.lr > 0,
+            "box_enlarge": self.box_enlarge == 0 or (self.box_enlarge >= 1 and self.box_samples > 0),
+            "hidden": widths(self.hidden),
+        }
+        checks |= {name: getattr(self, name) >= 0 for name in ("audit_box", "audit_rollouts", "audit_pool")}
+        checks |= {name: getattr(self, name) >= 0 for name in ("eps", "reg_coef", "weight_decay", "burn_in")}
+        allowed = {name: "an integer >= 1" for name in positive}
+        allowed |= {"lr": "> 0", "box_enlarge": "0, or >= 1 with box_samples > 0", "hidden": "a non-empty tuple of widths >= 1"}
+        allowed |= {name: ">= 0" for name in ("audit_box", "audit_rollouts", "audit_pool", "eps", "reg_coef")}
+        allowed |= {name: ">= 0" for name in ("weight_decay", "burn_in")}
+        check_fields(self, "crabs barrier", checks, allowed)
 
 
 class BarrierResult(NamedTuple):

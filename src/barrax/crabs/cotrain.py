@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields, integer
 from .._errors import BarraxError, unknown
 from .._tree import where
 from ..envs import make, make_jax
@@ -169,14 +170,18 @@ class CrabsConfig:
             raise unknown("initial", self.initial, INITIAL)
         self.lyapunov.validate()
         self.grow.validate()
-        for name in ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every"):
-            if getattr(self, name) <= 0:
-                raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("candidates", "eval_episodes", "buffer_size", "label_steps", "label_samples", "label_horizon"):
-            if getattr(self, name) <= 0:
-                raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.explore_noisy < 0 or self.explore_uniform < 0 or (self.init_noise or 0) < 0 or self.noise_scale <= 0:
-            raise BarraxError("explore_noisy, explore_uniform and init_noise must be >= 0, noise_scale > 0")
+        positive = ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every")
+        positive += ("candidates", "eval_episodes", "buffer_size", "label_steps", "label_samples", "label_horizon")
+        checks = {name: integer(getattr(self, name)) for name in positive}
+        checks |= {
+            "explore_noisy": self.explore_noisy >= 0,
+            "explore_uniform": self.explore_uniform >= 0,
+            "init_noise": self.init_noise is None or self.init_noise >= 0,
+            "noise_scale": self.noise_scale > 0,
+        }
+        allowed = {name: "an integer >= 1" for name in positive}
+        allowed |= {"explore_noisy": ">= 0", "explore_uniform": ">= 0", "init_noise": "None or >= 0", "noise_scale": "> 0"}
+        check_fields(self, "crabs", checks, allowed)
         self.model.validate()
         self.barrier.validate()
         self.mala.validate()

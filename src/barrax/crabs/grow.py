@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import check_fields, integer
 from .._errors import BarraxError
 from . import adversarial
 from .certificate import Barrier
@@ -41,11 +42,14 @@ class GrowConfig:
     """Uniform states of the candidate's certified set's bounding box checked per scale."""
 
     def validate(self) -> None:
-        if not self.ratio > 1:
-            raise BarraxError(f"grow.ratio must be > 1, got {self.ratio}")
-        if self.levels <= 0 or self.samples <= 0 or self.select_eps < 0:
-            got = (self.levels, self.samples, self.select_eps)
-            raise BarraxError(f"grow.levels and grow.samples must be positive and select_eps >= 0, got {got}")
+        checks = {
+            "ratio": self.ratio > 1,
+            "levels": integer(self.levels),
+            "samples": integer(self.samples),
+            "select_eps": self.select_eps >= 0,
+        }
+        allowed = {"ratio": "> 1", "levels": "an integer >= 1", "samples": "an integer >= 1", "select_eps": ">= 0"}
+        check_fields(self, "crabs grow", checks, allowed)
 
 
 def scaled(h: Barrier, a: float) -> Barrier:

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import check_fields, integer
 from .._errors import BarraxError
 from ..envs import SafetySpec
 from .certificate import Barrier, constant_f
@@ -67,17 +68,23 @@ class LyapunovConfig:
     """States per candidate level (uniform in its ellipsoid)."""
 
     def validate(self) -> None:
-        if self.power < 1:
-            raise BarraxError(f"lyapunov.power must be >= 1, got {self.power}")
-        if not 0 < self.decay < 1:
-            raise BarraxError(f"lyapunov.decay must be in (0, 1), got {self.decay}")
-        if not self.ratio > 1:
-            raise BarraxError(f"lyapunov.ratio must be > 1, got {self.ratio}")
-        for name in ("levels", "samples"):
-            if getattr(self, name) <= 0:
-                raise BarraxError(f"lyapunov.{name} must be positive, got {getattr(self, name)}")
-        if self.disagreement is not None and self.disagreement <= 0:
-            raise BarraxError(f"lyapunov.disagreement must be positive or None, got {self.disagreement}")
+        checks = {
+            "power": self.power >= 1,
+            "decay": 0 < self.decay < 1,
+            "ratio": self.ratio > 1,
+            "levels": integer(self.levels),
+            "samples": integer(self.samples),
+            "disagreement": self.disagreement is None or self.disagreement > 0,
+        }
+        allowed = {
+            "power": ">= 1",
+            "decay": "in (0, 1)",
+            "ratio": "> 1",
+            "levels": "an integer >= 1",
+            "samples": "an integer >= 1",
+            "disagreement": "None or > 0",
+        }
+        check_fields(self, "crabs lyapunov", checks, allowed)
 
 
 class Quadratic(eqx.Module):

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import check_fields
 from .._errors import BarraxError
 
 
@@ -94,9 +95,7 @@ class MalaConfig:
             "min_step": "> 0",
             "max_step": ">= min_step and finite",
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise BarraxError(f"bad MALA config value {name}={getattr(self, name)!r}; allowed: {allowed[name]}")
+        check_fields(self, "MALA", checks, allowed)
 
 
 PRESETS: dict[str, MalaConfig] = {

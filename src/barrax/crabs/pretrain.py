@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields, integer, widths
 from .._errors import BarraxError
 from ..envs import SafeEnv
 from .certificate import Barrier
@@ -63,15 +64,25 @@ class PretrainConfig:
     """States drawn near `focus` states: Gaussian noise of this fraction of the box width (x 1/4 to 4, see `_near`)."""
 
     def validate(self) -> None:
-        for name in ("steps", "batch", "samples"):
-            if getattr(self, name) <= 0:
-                raise BarraxError(f"{name} must be positive, got {getattr(self, name)}")
-        if not self.hidden or any(w <= 0 for w in self.hidden):
-            raise BarraxError(f"hidden widths must be positive, got {self.hidden}")
-        if self.label_horizon is not None and self.label_horizon < self.reach_steps:
-            raise BarraxError(f"label_horizon must be >= reach_steps ({self.reach_steps}), got {self.label_horizon}")
-        if not 0 < self.label_margin <= 1:
-            raise BarraxError(f"label_margin must be in (0, 1], got {self.label_margin}")
+        checks = {
+            "steps": integer(self.steps),
+            "batch": integer(self.batch),
+            "samples": integer(self.samples),
+            "hidden": widths(self.hidden),
+            "lr": self.lr > 0,
+            "label_horizon": self.label_horizon is None or self.label_horizon >= self.reach_steps,
+            "label_margin": 0 < self.label_margin <= 1,
+        }
+        allowed = {
+            "steps": "an integer >= 1",
+            "batch": "an integer >= 1",
+            "samples": "an integer >= 1",
+            "hidden": "a non-empty tuple of widths >= 1",
+            "lr": "a finite number > 0",
+            "label_horizon": f"None or an integer >= reach_steps ({self.reach_steps})",
+            "label_margin": "in (0, 1]",
+        }
+        check_fields(self, "crabs-pretrain", checks, allowed)
 
 
 def viable_labels(

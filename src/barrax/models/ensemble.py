@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError
 from ..nn import MLP
 from ._data import transitions
@@ -80,9 +81,18 @@ class EnsembleConfig:
             "steps": self.steps >= 1,
             "nll_beta": 0 <= self.nll_beta <= 1,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise BarraxError(f"bad ensemble config value {name}={getattr(self, name)!r}")
+        allowed = {
+            "members": "an integer >= 1",
+            "hidden": "widths >= 1",
+            "gate_hidden": "widths >= 1",
+            "min_logstd_init": "< max_logstd_init",
+            "logstd_bound_coef": ">= 0",
+            "weight_decay": ">= 0",
+            "batch_size": "an integer >= 1",
+            "steps": "an integer >= 1",
+            "nll_beta": "in [0, 1]",
+        }
+        check_fields(self, "ensemble", checks, allowed)
 
 
 PRESETS: dict[str, EnsembleConfig] = {

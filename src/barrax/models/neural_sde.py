@@ -56,6 +56,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError
 from ..nn import ACTIVATIONS, MLP
 from ._data import transitions
@@ -119,9 +120,7 @@ class NeuralSDEConfig:
             "batch_size": "an integer >= 1",
             "steps": "an integer >= 1",
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise BarraxError(f"bad neural SDE config value {name}={getattr(self, name)!r}; allowed: {allowed[name]}")
+        check_fields(self, "neural SDE", checks, allowed)
 
 
 PRESETS: dict[str, NeuralSDEConfig] = {

@@ -32,13 +32,6 @@ Data = dict[str, jax.Array]
 # Config and data checks
 
 
-def check_config(name: str, cfg, checks: Mapping[str, bool], allowed: Mapping[str, str]) -> None:
-    """Raise `BarraxError` naming the first failing field of `cfg`, its value and what is allowed (default '> 0')."""
-    for field, ok in checks.items():
-        if not ok:
-            raise BarraxError(f"bad {name} config value {field}={getattr(cfg, field)!r}; allowed: {allowed.get(field, '> 0')}")
-
-
 def check_box(action_low, action_high, action_dim: int | None = None) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """The action box as two tuples of floats; scalars broadcast to `action_dim`."""
     low = np.asarray(action_low, np.float64)

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError
 from ..nn import ACTIVATIONS
 from . import _offline
@@ -143,7 +144,7 @@ class CQLConfig:
             "obs_std_eps": ">= 0",
             "actor_ema": "in [0, 1]",
         }
-        _offline.check_config("CQL", self, checks, allowed)
+        check_fields(self, "CQL", checks, allowed, unbounded=("clip_diff_min", "clip_diff_max"))
 
     def sac_config(self) -> SACConfig:
         """The `SACConfig` that builds the policy (`sac.TanhGaussianActor`) with these widths and clamps."""

@@ -16,11 +16,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from .._config import check_fields, integer, widths
 from .._errors import BarraxError
 from .._tree import where
 from ..data import replay
 from ..envs import Discrete, EnvState, SafeEnv
-from ..nn import MLP, bounded
+from ..nn import ACTIVATIONS, MLP, bounded
 
 
 @dataclass(frozen=True)
@@ -69,20 +70,43 @@ class DQNConfig:
         return max(1, min(self.chunk_steps, self.total_steps) // self.num_envs)
 
     def validate(self) -> None:
+        """Raise `BarraxError` naming the first field outside its range and what is allowed."""
+        envs = integer(self.num_envs)
         checks = {
-            "total_steps": self.total_steps > 0,
-            "num_envs": self.num_envs > 0,
-            "buffer_size": self.buffer_size > 0 and self.buffer_size % self.num_envs == 0,
-            "target_update_every": self.target_update_every >= self.num_envs,
+            "num_envs": envs,
+            "total_steps": integer(self.total_steps) and (not envs or self.total_steps >= self.num_envs),
+            "buffer_size": integer(self.buffer_size) and envs and self.buffer_size % self.num_envs == 0,
+            "target_update_every": integer(self.target_update_every) and envs and self.target_update_every >= self.num_envs,
             "gamma": 0 <= self.gamma < 1,
-            "batch_size": self.batch_size > 0,
-            "heads": self.heads >= 1,
+            "batch_size": integer(self.batch_size),
+            "heads": integer(self.heads),
             "learning_rate": self.learning_rate > 0,
-            "chunk_steps": self.chunk_steps >= self.num_envs,
+            "chunk_steps": integer(self.chunk_steps) and envs and self.chunk_steps >= self.num_envs,
+            "eps_start": 0 <= self.eps_start <= 1,
+            "eps_end": 0 <= self.eps_end <= 1,
+            "exploration_fraction": 0 <= self.exploration_fraction <= 1,
+            "learning_starts": integer(self.learning_starts, 0) and self.learning_starts < self.total_steps,
+            "hidden": widths(self.hidden),
+            "activation": self.activation in ACTIVATIONS,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise BarraxError(f"bad DQN config value {name}={getattr(self, name)!r} (num_envs={self.num_envs})")
+        allowed = {
+            "num_envs": "an integer >= 1",
+            "total_steps": f"an integer >= num_envs ({self.num_envs})",
+            "buffer_size": f"a positive multiple of num_envs ({self.num_envs})",
+            "target_update_every": f"an integer >= num_envs ({self.num_envs})",
+            "gamma": "in [0, 1)",
+            "batch_size": "an integer >= 1",
+            "heads": "an integer >= 1",
+            "learning_rate": "a finite number > 0",
+            "chunk_steps": f"an integer >= num_envs ({self.num_envs})",
+            "eps_start": "a probability in [0, 1]",
+            "eps_end": "a probability in [0, 1]",
+            "exploration_fraction": "in [0, 1]",
+            "learning_starts": f"an integer >= 0 below total_steps ({self.total_steps}), so that some update happens",
+            "hidden": "a non-empty tuple of widths >= 1",
+            "activation": ", ".join(sorted(ACTIVATIONS)),
+        }
+        check_fields(self, "DQN", checks, allowed)
 
 
 class QNetwork(eqx.Module):

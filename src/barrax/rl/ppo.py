@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError
 from ..nn import MLP
 
@@ -69,12 +70,15 @@ class PPOConfig:
             "gae_lambda": 0 <= self.gae_lambda <= 1,
             "clip": self.clip > 0,
         }
-        for name, good in ok.items():
-            if not good:
-                raise BarraxError(
-                    f"bad PPO config value {name}={getattr(self, name)!r}; need total_steps >= num_steps, minibatches "
-                    "dividing num_steps, gamma in [0, 1), gae_lambda in [0, 1], positive epochs, lr and clip"
-                )
+        allowed = {
+            "total_steps": f"an integer >= num_steps ({self.num_steps})",
+            "num_steps": "an integer >= 1",
+            "minibatches": f"an integer >= 1 dividing num_steps ({self.num_steps})",
+            "epochs": "an integer >= 1",
+            "gamma": "in [0, 1)",
+            "gae_lambda": "in [0, 1]",
+        }
+        check_fields(self, "PPO", ok, allowed)
 
 
 class ActorCritic(eqx.Module):

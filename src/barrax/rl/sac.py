@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError
 from .._tree import where
 from ..data import replay
@@ -135,23 +136,18 @@ class SACConfig:
             "chunk_steps": self.chunk_steps >= self.num_envs,
         }
         allowed = {
-            "total_steps": ">= num_envs",
+            "total_steps": f">= num_envs ({self.num_envs})",
             "num_envs": ">= 1",
             "learning_starts": ">= 0",
-            "buffer_size": "a positive multiple of num_envs",
+            "buffer_size": f"a positive multiple of num_envs ({self.num_envs})",
             "updates_per_step": "updates_per_step * num_envs a whole number >= 1",
             "gamma": "in [0, 1)",
             "tau": "in (0, 1]",
             "activation": ", ".join(sorted(ACTIVATIONS)),
             "log_std_min": "< log_std_max",
-            "chunk_steps": ">= num_envs",
+            "chunk_steps": f">= num_envs ({self.num_envs})",
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise BarraxError(
-                    f"bad SAC config value {name}={getattr(self, name)!r} (num_envs={self.num_envs}); "
-                    f"allowed: {allowed.get(name, '> 0')}"
-                )
+        check_fields(self, "SAC", checks, allowed)
 
 
 class TanhGaussianActor(eqx.Module):

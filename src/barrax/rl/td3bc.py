@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields
 from ..nn import ACTIVATIONS, MLP
 from . import _offline
 from ._offline import BoundedTwinCritic, Normalizer
@@ -109,7 +110,7 @@ class TD3BCConfig:
             "activation": ", ".join(sorted(ACTIVATIONS)),
             "obs_std_eps": ">= 0",
         }
-        _offline.check_config("TD3+BC", self, checks, allowed)
+        check_fields(self, "TD3+BC", checks, allowed)
 
 
 class DeterministicPolicy(eqx.Module):

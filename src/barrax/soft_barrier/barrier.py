@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError
 from ..envs import EnvState, SafeEnv, SafetySpec
 from ..models.neural_sde import GaussianTransition, NeuralSDE
@@ -181,10 +182,8 @@ class BarrierConfig:
             "learning_rate": "a finite number > 0",
             "horizon": "None or an integer >= 1",
         }
-        for name, ok in checks.items():
-            if not ok:
-                what = allowed.get(name, "a finite number >= 0" if name.endswith("_weight") else "an integer >= 1")
-                raise BarraxError(f"bad barrier config value {name}={getattr(self, name)!r}; allowed: {what}")
+        defaults = {n: "a finite number >= 0" if n.endswith("_weight") else "an integer >= 1" for n in checks}
+        check_fields(self, "barrier", checks, defaults | allowed)
 
 
 PRESETS: dict[str, BarrierConfig] = {

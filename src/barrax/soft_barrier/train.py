@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._config import check_fields
 from .._errors import BarraxError, unknown
 from ..envs import SafeEnv, make_jax
 from ..envs._rigid_body import dir_cosine
@@ -232,9 +233,7 @@ class SoftBarrierConfig:
             "bound_trajectories": (pos_int(self.bound_trajectories), "an integer >= 1"),
             "eval_episodes": (pos_int(self.eval_episodes), "an integer >= 1"),
         }
-        for name, (ok, allowed) in checks.items():
-            if not ok:
-                raise BarraxError(f"bad soft-barrier config value {name}={getattr(self, name)!r}; allowed: {allowed}")
+        check_fields(self, "soft-barrier", {n: ok for n, (ok, _) in checks.items()}, {n: a for n, (_, a) in checks.items()})
         self.model.validate()
         self.barrier.validate()
         self.bound_barrier.validate()

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
-from .._config import to_dict
+from .._config import check_fields, to_dict
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make
@@ -103,12 +103,14 @@ class OfflineConfig:
             "validity_states": self.validity_states >= 1,
             "checkpoints": 1 <= self.checkpoints and self.learner.num_updates % self.checkpoints == 0,
         }
-        for name, ok in checks.items():
-            if not ok:
-                raise BarraxError(
-                    f"bad offline SVF value {name}={getattr(self, name)!r}; allowed: threshold_fraction in [0, 1], "
-                    "alpha in (0, 1], checkpoints >= 1 dividing the learner's num_updates, the rest >= 1"
-                )
+        allowed = {
+            "threshold_fraction": "in [0, 1]",
+            "eval_episodes": "an integer >= 1",
+            "validity_alpha": "in (0, 1]",
+            "validity_states": "an integer >= 1",
+            "checkpoints": f"an integer >= 1 dividing the learner's num_updates ({self.learner.num_updates})",
+        }
+        check_fields(self, "offline SVF", checks, allowed)
 
 
 UPDATES = {

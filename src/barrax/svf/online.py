@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._config import check_fields, integer
 from .._errors import BarraxError, unknown
 from ..envs import Discrete, SafeEnv, SafetySpec, env_ids, make, make_jax
 from ..evaluate import rollout, summarize
@@ -71,10 +72,25 @@ class SvfConfig:
             raise unknown("starts", self.starts, STARTS)
         if self.starts == "diverse" and self.train_env_id not in env_ids():
             raise BarraxError(f"{self.env} has no diverse variant; use --starts default")
-        if not 0 < self.threshold_fraction < 1:
-            raise BarraxError(f"threshold_fraction must be in (0, 1), got {self.threshold_fraction}")
-        if self.eval_episodes < 1 or self.supervised_samples < 1 or self.coverage_samples < 1:
-            raise BarraxError("eval_episodes, supervised_samples and coverage_samples must be >= 1")
+        checks = {
+            "threshold_fraction": 0 < self.threshold_fraction < 1,
+            "supervised_coef": self.supervised_coef >= 0,
+            "supervised_samples": integer(self.supervised_samples),
+            "eval_episodes": integer(self.eval_episodes),
+            "coverage_samples": integer(self.coverage_samples),
+            "validity_alpha": 0 < self.validity_alpha <= 1,
+            "sweep_fractions": all(0 < f < 1 for f in self.sweep_fractions),
+        }
+        allowed = {
+            "threshold_fraction": "in (0, 1)",
+            "supervised_coef": "a finite number >= 0",
+            "supervised_samples": "an integer >= 1",
+            "eval_episodes": "an integer >= 1",
+            "coverage_samples": "an integer >= 1",
+            "validity_alpha": "in (0, 1]",
+            "sweep_fractions": "fractions in (0, 1), like threshold_fraction (R = fraction / (1 - gamma) below max Q)",
+        }
+        check_fields(self, "svf", checks, allowed)
         self.dqn.validate()
 
 
