@@ -143,3 +143,45 @@ def test_in_place_writer_adds_to_a_directory_and_keeps_it_on_a_crash(tmp_path):
     assert (out / "runs" / "a" / "report.md").read_text() == "a"
     assert json.loads((out / "results.json").read_text()) == {"n": 2}
     assert sorted(p.name for p in out.iterdir()) == ["results.json", "runs"]  # no temporary files left
+
+
+def test_a_trained_run_whose_out_appears_during_training_is_kept_not_lost(tiny_svf_run, tmp_path):
+    import os
+
+    from barrax import svf
+
+    cfg = tiny_svf_run[1]
+    out = tmp_path / "y"
+
+    def another_writer(i, n):  # between chunks: another process creates `out`
+        if i and not out.exists():
+            out.mkdir()
+            (out / "theirs.txt").write_text("theirs")
+
+    with pytest.raises(BarraxError, match=r"y appeared while the run was being written; the run is kept in .*y\.unsaved-"):
+        svf.train_run(cfg, 0, out, progress=another_writer)
+    assert sorted(p.name for p in out.iterdir()) == ["theirs.txt"]
+    (kept,) = tmp_path.glob(f"y.unsaved-{os.getpid()}-*")
+    run = barrax.load(kept)
+    assert run.method == "svf" and (kept / "eval.json").is_file()
+
+
+def test_checkpoints_carry_a_checksum_in_the_run_record(run_copy):
+    import hashlib
+
+    record = json.loads((run_copy / "config.json").read_text())
+    sha = hashlib.sha256((run_copy / "checkpoint.eqx").read_bytes()).hexdigest()
+    assert record["checksums"] == {"checkpoint.eqx": sha}
+    data = bytearray((run_copy / "checkpoint.eqx").read_bytes())
+    data[-5] ^= 0x01  # one bit inside the last weights: the structure still deserialises
+    (run_copy / "checkpoint.eqx").write_bytes(bytes(data))
+    with pytest.raises(BarraxError, match="checkpoint.eqx is corrupt: its sha256 differs"):
+        barrax.load(run_copy)
+
+
+def test_a_record_whose_config_lacks_fields_is_corrupt_not_defaulted(run_copy):
+    record = json.loads((run_copy / "config.json").read_text())
+    del record["config"]["dqn"]["gamma"]
+    (run_copy / "config.json").write_text(json.dumps(record))
+    with pytest.raises(BarraxError, match=r"config.dqn is corrupt: it lacks the field\(s\) gamma"):
+        barrax.load(run_copy)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import io
+import math
 import os
 import re
 import sys
@@ -22,6 +23,7 @@ from .crabs.cotrain import PRESETS as CRABS_PRESETS
 from .crabs.cotrain import CrabsConfig
 from .crabs.cotrain import preset as crabs_preset
 from .crabs.pretrain import PretrainConfig
+from .runs import check_out
 from .soft_barrier.train import PRESET_NAMES as SOFT_BARRIER_PRESETS
 from .soft_barrier.train import SoftBarrierConfig
 from .svf import PRESETS as SVF_PRESETS
@@ -207,8 +209,7 @@ def run_train_soft_barrier(args: list[str]) -> None:
     default = TrainSoftBarrier(config=soft_barrier_preset(name, env), preset=name)
     cmd = _parse(TrainSoftBarrier, args, "barrax train soft-barrier", default=default)
     cmd.config.validate()
-    if cmd.out.exists() and not cmd.overwrite:
-        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    check_out(cmd.out, cmd.overwrite)
     with _progress() as bar:
         task = bar.add_task(f"soft-barrier {cmd.config.env} seed {cmd.seed}", total=cmd.config.iterations)
         run, ev = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, lambda i, n, row: bar.update(task, completed=i))
@@ -252,8 +253,7 @@ def run_train_svf_offline(args: list[str]) -> None:
         TrainSvfOffline, args, "barrax train svf-offline", default=TrainSvfOffline(config=offline.preset(name), preset=name)
     )
     cmd.config.validate()
-    if cmd.out.exists() and not cmd.overwrite:
-        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    check_out(cmd.out, cmd.overwrite)
     with _progress() as bar:
         task = bar.add_task(f"svf-offline {cmd.config.env}-{cmd.config.dataset} {cmd.config.algo} seed {cmd.seed}", total=None)
         run, ev = offline.train_run(
@@ -296,8 +296,7 @@ def run_train_svf(args: list[str]) -> None:
     cmd = _parse(TrainSvf, args, "barrax train svf", default=TrainSvf(config=SVF_PRESETS[name], preset=name))
     cfg = cmd.config
     cfg.validate()  # before the progress bar, so that a bad value is the only line printed
-    if cmd.out.exists() and not cmd.overwrite:
-        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    check_out(cmd.out, cmd.overwrite)
     with _progress() as bar:
         task = bar.add_task(f"svf {cfg.train_env_id} seed {cmd.seed}", total=None)
         run, evaluation = train_run(cfg, cmd.seed, cmd.out, cmd.overwrite, lambda i, n: bar.update(task, completed=i, total=n))
@@ -315,8 +314,7 @@ def run_train_crabs(args: list[str]) -> None:
     config = crabs_preset(name, _flag_arg(args, "--env"))
     cmd = _parse(TrainCrabs, args, "barrax train crabs", default=TrainCrabs(config=config, preset=name))
     cmd.config.validate()
-    if cmd.out.exists() and not cmd.overwrite:
-        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    check_out(cmd.out, cmd.overwrite)
     with _progress() as bar:
         name = f"crabs {cmd.config.env} seed {cmd.seed}"
         task = bar.add_task(f"{name} epoch", total=cmd.config.epochs)
@@ -343,8 +341,7 @@ def run_train_pretrain(args: list[str]) -> None:
 
     cmd = _parse(TrainPretrain, args, "barrax train crabs-pretrain", default=TrainPretrain(config=PretrainConfig()))
     cmd.config.validate()
-    if cmd.out.exists() and not cmd.overwrite:
-        raise BarraxError(f"{cmd.out} already exists; choose another --out or pass --overwrite")
+    check_out(cmd.out, cmd.overwrite)
     from .crabs import safe_controller
 
     safe_controller(cmd.config.env)  # an unknown env fails here, before any work
@@ -368,7 +365,9 @@ def run_train_pretrain(args: list[str]) -> None:
 
 @dataclass(frozen=True)
 class VerifySampled:
-    """Coverage and validity(alpha) on uniform box states and on the filtered policy's states, with 95 % intervals."""
+    """Coverage and validity(alpha) on uniform box states and on the filtered policy's states, with 95 % intervals.
+
+    Writes the result into the run directory, as RUN_DIR/verify/sampled-alphaALPHA.json (nothing else is changed)."""
 
     run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory."""
@@ -400,7 +399,10 @@ class VerifyKernel:
 
 @dataclass(frozen=True)
 class VerifyProve:
-    """Prove the run's certificate over the whole state box (PROVED, REFUTED with counterexamples, or UNKNOWN)."""
+    """Prove the run's certificate over the whole state box (PROVED, REFUTED with counterexamples, or UNKNOWN).
+
+    Writes the proof record into the run directory, as RUN_DIR/verify/proof.json (nothing else is changed); with
+    --refine, the refined run goes to --out."""
 
     run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run directory."""
@@ -510,14 +512,14 @@ def run_verify_prove(cmd: VerifyProve) -> None:
     from .runs import load, write_atomic
     from .verify.prove import prove_run
 
-    if cmd.budget <= 0:
-        raise BarraxError(f"--budget must be positive, got {cmd.budget}")
+    if not math.isfinite(cmd.budget) or cmd.budget <= 0:
+        raise BarraxError(f"--budget must be a finite number of seconds > 0, got {cmd.budget}")
     if cmd.alpha is not None and not 0 < cmd.alpha <= 1:
         raise BarraxError(f"--alpha must be in (0, 1], got {cmd.alpha}")
     run = load(cmd.run_dir)
     out = cmd.out or Path(f"{cmd.run_dir}-refined")
-    if cmd.refine and out.exists():
-        raise BarraxError(f"{out} already exists; choose another --out")
+    if cmd.refine:
+        check_out(out)
 
     def log(attempt, result):
         console.print(f"attempt {attempt}: {result.summary()}")
@@ -763,8 +765,8 @@ def run_experiment(cmd: Experiment) -> None:
         takes = sorted(n for n, e in EXPERIMENTS.items() if "reuse" in inspect.signature(e.run).parameters)
         raise BarraxError(f"--reuse applies to {', '.join(takes)}, not to {cmd.name}")
     out = cmd.out or Path("runs/experiments") / f"{cmd.name}-{cmd.preset}"
-    if out.exists() and not cmd.overwrite and not cmd.resume:
-        raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
+    if not cmd.resume:
+        check_out(out, cmd.overwrite)
     with _progress() as bar:
         tasks: dict[str, int] = {}
 
@@ -832,6 +834,9 @@ def main(argv: list[str] | None = None) -> int:
     except BarraxError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # stdout closed early (`barrax ... --help | head -1`): not an error of the command
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so that the exit flush does not raise again
+        return 0
     except KeyboardInterrupt:
         print("interrupted; nothing half-written was kept (with --resume, the runs that had finished are)", file=sys.stderr)
         return 130

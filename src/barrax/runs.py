@@ -92,7 +92,7 @@ def check_out(out: Path | str, overwrite: bool = False) -> Path:
     """
     out = Path(out)
     if out.name in ("", ".", ".."):
-        raise BarraxError(f"--out {str(out)!r} names no new directory; give one, e.g. runs/mine")
+        raise BarraxError(f"--out {str(out)!r} names no new directory ('' and . are the current one); give one, e.g. runs/mine")
     parent = out.parent
     while not parent.exists():
         parent = parent.parent
