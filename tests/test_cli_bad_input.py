@@ -94,6 +94,7 @@ CASES = [
     ("refine-out-exists", ("verify", "prove", "run", "--refine", "--out", "runs"), ["runs already exists", "--out"]),
     # missing and corrupt runs
     ("eval-missing", ("eval", "missing"), ["'missing' does not exist"]),
+    ("eval-a-file", ("eval", "afile"), ["'afile' is a file", "not a run directory"]),
     ("eval-no-config-fields", ("eval", "bad/cfg_noconfig"), ["cfg_noconfig/config.json:config is corrupt", "lacks the field"]),
     ("eval-config-truncated", ("eval", "bad/cfg_trunc"), ["cfg_trunc/config.json is corrupt"]),
     ("eval-format-2", ("eval", "bad/cfg_format2"), ["format 2", "reads format 1"]),

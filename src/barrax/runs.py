@@ -210,6 +210,8 @@ class InPlaceWriter(RunWriter):
 def read_record(run_dir: Path | str) -> dict:
     """The parsed `config.json` of a run directory, with clear errors for a missing or corrupt run."""
     run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise BarraxError(f"{str(run_dir)!r} is a file, not a run directory")
     if not run_dir.is_dir():
         raise BarraxError(f"run directory {str(run_dir)!r} does not exist")
     cfg = run_dir / "config.json"

@@ -102,7 +102,7 @@ def test_bad_crabs_config_is_named():
         dataclasses.replace(preset("quick"), env="cartpole-balance").validate()
     with pytest.raises(barrax.BarraxError, match="epochs"):
         dataclasses.replace(preset("quick"), epochs=0).validate()
-    with pytest.raises(barrax.BarraxError, match="barrier.max_iters"):
+    with pytest.raises(barrax.BarraxError, match=r"bad crabs barrier config value max_iters=0; allowed: an integer >= 1"):
         BarrierConfig(max_iters=0).validate()
     with pytest.raises(barrax.BarraxError, match="fast"):
         preset("fast")

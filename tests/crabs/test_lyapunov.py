@@ -97,7 +97,7 @@ def test_an_unstable_closed_loop_or_bad_config_is_refused():
     unstable = dataclasses.replace(system, a=jnp.array([[1.02, 0.0], [0.0, 0.5]]))
     with pytest.raises(BarraxError, match=r"not stable under the model \(spectral radius 1.0200"):
         lyapunov.shape(CFG, spec, unstable, policy, s0, jax.random.key(0))
-    with pytest.raises(BarraxError, match="lyapunov.decay must be in"):
+    with pytest.raises(BarraxError, match=r"bad crabs lyapunov config value decay=.*; allowed: in \(0, 1\)"):
         lyapunov.LyapunovConfig(decay=1.0).validate()
 
 
