@@ -234,6 +234,8 @@ def test_shield_wrapper_rejects_out_of_space_actions_and_steps_before_reset():
     greedy = int(run.policy(obs))
     for bad in (5, -1, 2):
         assert int(env.action(bad)) == greedy  # what reaches the env: the fallback's action, not a clamped index
+    sent = env.action(np.float32(1.0))  # a float nominal of a valid index: the env gets its own dtype
+    assert sent.dtype == env.action_space.dtype and sent.shape == ()
     _, _, _, _, info = env.step(5)
     assert info["intervened"] and info["reason"] == "nominal action invalid" and env.interventions == 1
 

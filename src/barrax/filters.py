@@ -153,8 +153,8 @@ class ShieldWrapper(gymnasium.ActionWrapper):
         if bool(info["fallback_failed"]):
             raise BarraxError(f"the shield's fallback has no finite in-space action at observation {obs.tolist()}")
         self._intervened, self._reason = bool(info["intervened"]), REASONS[int(info["reason"])]
-        dtype = getattr(self.env.action_space, "dtype", None) or np.asarray(action).dtype
-        return np.asarray(filtered).astype(dtype)
+        dtype = getattr(self.env.action_space, "dtype", None)  # what the env takes, whatever the nominal was
+        return np.asarray(filtered).astype(np.asarray(action).dtype if dtype is None else dtype)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(self.action(action))
