@@ -1,13 +1,13 @@
 # Two commands do everything on a fresh machine with Python 3.11 and make:
 #   make demo   set up .venv, install barrax, train the quick safe value function on CartPole and report
-#   make test   set up .venv, install barrax, lint and run the test suite (CI; the `slow` tests excluded)
+#   make test   set up .venv, install barrax, lint, build the docs strictly and run the test suite (CI; the `slow` tests excluded)
 # and `make test-slow` runs the `slow` tests: each trains a preset end to end and checks its stated quality.
 PY ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow install lint bench clean
+.PHONY: demo test test-slow install lint docs bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,6 +22,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 	rm -f .pytest-report.xml
 	@# a test whose worker crashed (an intermittent native fault in XLA) is rerun once, only if nothing else failed
 	$(BIN)/python -m pytest -n 2 --dist loadgroup --durations=30 --junitxml=.pytest-report.xml -m "not slow" tests \
@@ -34,8 +35,11 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/rollout_throughput.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .pytest-report.xml
+	rm -rf $(VENV) runs .site .pytest_cache .pytest-report.xml

@@ -44,7 +44,14 @@ class Critic(Protocol):
     def safe_action(self, obs: jax.Array) -> jax.Array: ...
 
 
-def fail_closed(space: Discrete | Box, obs, nominal, value_of: Callable, threshold, fallback: Callable):
+def fail_closed(
+    space: Discrete | Box,
+    obs: jax.Array,
+    nominal: jax.Array,
+    value_of: Callable,
+    threshold: float | jax.Array,
+    fallback: Callable,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The shared decision of every filter: keep `nominal` only if it is valid and `value_of(obs, nominal) >= threshold`.
 
     Arguments:

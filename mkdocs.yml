@@ -1,0 +1,44 @@
+site_name: barrax
+site_description: Learn, use and verify barrier certificates for safe reinforcement learning, in JAX
+docs_dir: docs
+site_dir: .site
+strict: true
+theme:
+  name: material
+  features: [navigation.sections, content.code.copy]
+markdown_extensions:
+  - admonition
+  - tables
+  - pymdownx.superfences
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [src]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            heading_level: 3
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Methods:
+      - Safe value functions: methods/svf.md
+      - CRABS: methods/crabs.md
+      - Soft barriers: methods/soft-barriers.md
+      - Verification: methods/verification.md
+  - Safety filters: filters.md
+  - Systems: systems.md
+  - API reference: api.md
+  - Development: development.md
+  - Notes:
+      - Status: notes/status.md
+      - SVF online: notes/svf-online-results.md
+      - SVF offline: notes/svf-offline-results.md
+      - Offline SVF notes: notes/svf-offline.md
+      - CRABS: notes/crabs-results.md
+      - Soft barriers: notes/soft-barrier-results.md
+      - Verification: notes/verification-results.md
+      - Speed: notes/speed.md
