@@ -268,7 +268,7 @@ def test_an_ensemble_filters_by_the_least_q_of_its_members(run):
 
 
 def test_an_ensemble_may_mix_learners_and_falls_back_on_the_first_runs_actor(run):
-    # docs/svf-offline.md, walker2d expert: TD3+BC's actor behind the least Q of a TD3+BC and a CQL critic
+    # docs/notes/svf-offline.md, walker2d expert: TD3+BC's actor behind the least Q of a TD3+BC and a CQL critic
     r, _ = run
     td3 = replace(r.config, algo="td3bc")
     first = offline.SvfOfflineRun(None, td3, offline._skeleton(td3), 1)

@@ -341,7 +341,7 @@ def ensemble(runs, threshold_fraction: float | None = None) -> SvfOfflineRun:
     """Offline SVF runs of one system as one filter: Q = the least of all their critics (`filters.MinCritic`), the
     first run's actor as the fallback, and R = threshold_fraction / (1 - gamma) (default: the first run's).
 
-    It admits a random action only where every member does: a subset of what each one admits (README: seed 1's
+    It admits a random action only where every member does: a subset of what each one admits (docs/notes/svf-offline.md: seed 1's
     checkpoints as members).
     """
     runs = list(runs)
