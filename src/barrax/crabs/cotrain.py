@@ -193,7 +193,7 @@ TASK_SAC: dict[str, dict] = {"cartpole-swing": {"reward_scale": 100.0}}
 """SAC settings that every preset applies on a task (and on its black-box twin). cartpole-swing: the critics' reward
 scaled 100 times. Its theta^2 reward is O(0.01) per step, so at scale 1 the entropy term outweighed it (standard
 preset, seed 0: Q of the batch -0.67 -> 0.03, return 0.003 -> 0.02, 0.58 over the last 10 epochs); at scale 100 Q rose
-to 36 and the return to 4.96 ± 0.37 over 3 seeds (see docs/notes/crabs-results.md). Use `preset(name, env)` for a task's settings: a
+to 36 and the return to 4.96 ± 0.37 over 3 seeds (docs/notes/crabs-results.md). Use `preset(name, env)` for a task's settings: a
 config made for another task and given a new `env` keeps that task's."""
 
 
