@@ -64,6 +64,38 @@ def _remove_orphans(out: Path) -> None:
             shutil.rmtree(d, ignore_errors=True)
 
 
+EVAL_OFFSET = 10_000
+
+
+def eval_seed(seed: int, stream: int = 0) -> int:
+    """The seed of a run's official evaluation: training `seed` + 10,000 (+ 10,000 x `stream` for a second, independent
+    evaluation such as the offline actor alone). The CLI, `train_run` and the experiments all use it, so a run has
+    one evaluation whoever made it."""
+    return seed + EVAL_OFFSET * (1 + stream)
+
+
+def record(method: str, config, seed: int, **extra: Any) -> dict:
+    """A run's `config.json` record: format, method, seed, the whole config (every field) and the versions it was made
+    with, plus `extra` (a method's own fields); `RunWriter.commit` adds the checkpoints' checksums."""
+    import platform
+
+    import jax
+
+    from . import __version__
+    from ._config import to_dict
+
+    return {
+        "format": FORMAT_VERSION,
+        "method": method,
+        "seed": seed,
+        "config": to_dict(config),
+        **extra,
+        "barrax_version": __version__,
+        "jax_version": jax.__version__,
+        "python": platform.python_version(),
+    }
+
+
 def is_output(path: Path | str) -> bool:
     """Whether `path` is a directory that barrax wrote: a run (its `config.json` record names a method) or an
     experiment report (`results.json` and `report.md`). `--overwrite` replaces only these, or an empty directory."""

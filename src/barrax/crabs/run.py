@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import platform
 import time
 from pathlib import Path
 
@@ -17,14 +16,12 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from .. import __version__
-from .._config import to_dict
 from ..envs import make_jax
 from ..evaluate import rollout, summarize
 from ..filters import NextStateShield, ShieldedRun
 from ..policies import Deterministic, Uniform
 from ..report import figures, tables
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics
+from ..runs import RunWriter, eval_seed, read_checkpoint, read_config, read_metrics, record
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
 from .controllers import safe_controller
@@ -101,19 +98,6 @@ def evaluate(env, barrier: Barrier, controller, key: jax.Array, episodes: int = 
     }
 
 
-def _record(config: PretrainConfig, seed: int, refine_states: np.ndarray, base: PretrainConfig | None) -> dict:
-    return {
-        "format": FORMAT_VERSION,
-        "method": METHOD,
-        "seed": seed,
-        "config": to_dict(base or config),
-        "refine_states": np.asarray(refine_states, float).tolist(),
-        "barrax_version": __version__,
-        "jax_version": jax.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def train_run(
     config: PretrainConfig,
     seed: int = 0,
@@ -131,9 +115,11 @@ def train_run(
         t0 = time.perf_counter()
         barrier, rows = fit(config, env, controller, jax.random.key(seed), extra_states=extra_states, init=init)
         wall = time.perf_counter() - t0
-        evaluation = evaluate(env, barrier, controller, jax.random.key(seed + 10_000))
+        evaluation = evaluate(env, barrier, controller, jax.random.key(eval_seed(seed)))
         refine_states = np.zeros((0, env.spec.dim), np.float32) if extra_states is None else np.asarray(extra_states, np.float32)
-        w.json("config.json", _record(config, seed, refine_states, base_config))
+        w.json(
+            "config.json", record(METHOD, base_config or config, seed, refine_states=np.asarray(refine_states, float).tolist())
+        )
         rows = [dict(r, seed=seed) for r in rows]
         w.jsonl("metrics.jsonl", rows)
         buf = io.BytesIO()

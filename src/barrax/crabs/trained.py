@@ -10,7 +10,6 @@ the safeguard, alpha = 1 (`barrax verify prove`).
 from __future__ import annotations
 
 import io
-import platform
 from pathlib import Path
 
 import equinox as eqx
@@ -18,15 +17,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import __version__
-from .._config import to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
 from ..filters import NextStateShield, ShieldedRun
 from ..models import ensemble as ens
 from ..report import figures, tables
 from ..rl import sac
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, writer
+from ..runs import RunWriter, read_checkpoint, read_config, read_metrics, record, writer
 from ..verify.prove import ClosedLoop
 from . import lyapunov
 from .certificate import Barrier
@@ -71,25 +68,12 @@ def _skeleton(config: CrabsConfig, n_history: int = 0):
     return (h, actor, actor, model), [h] * n_history
 
 
-def _record(config: CrabsConfig, seed: int, n_history: int) -> dict:
-    return {
-        "format": FORMAT_VERSION,
-        "method": METHOD,
-        "seed": seed,
-        "config": to_dict(config),
-        "history": n_history,
-        "barrax_version": __version__,
-        "jax_version": jax.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def save(out: Path | str | RunWriter, result: CrabsResult, seed: int, overwrite: bool = False) -> CrabsRun:
     """Write `result` as a run directory (atomically) with its metrics, figures and report."""
     config = result.config
     env = make_jax(twin(config.env))
     with writer(out, overwrite) as w:
-        w.json("config.json", _record(config, seed, len(result.history)))
+        w.json("config.json", record(METHOD, config, seed, history=len(result.history)))
         w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])
         networks = (result.h, result.actor, result.safeguard, result.model)
         for name, tree in (("checkpoint.eqx", networks), ("history.eqx", result.history)):

@@ -13,7 +13,7 @@ from pathlib import Path
 from .._config import differing_fields
 from .._errors import BarraxError, unknown
 from ..report import tables
-from ..runs import read_record
+from ..runs import eval_seed, read_record
 from ..svf import datasets, offline
 
 SYSTEMS = ("walker2d", "hopper")
@@ -81,9 +81,9 @@ def train_cell(
     per_seed, runs = [], []
     for j, seed in enumerate(seeds):
         critic = res.critic(j)
-        ev = offline.evaluate(cfg, critic, 10_000 + seed) if evaluate else {}
+        ev = offline.evaluate(cfg, critic, eval_seed(seed)) if evaluate else {}
         if evaluate:
-            ev["actor"] = offline.evaluate_actor(cfg, critic, 20_000 + seed, episodes=min(10, cfg.eval_episodes))
+            ev["actor"] = offline.evaluate_actor(cfg, critic, eval_seed(seed, 1), episodes=min(10, cfg.eval_episodes))
         ev["train_wall_time"] = res.wall_time
         name = run_name(label, seed)
         offline.save(runs_dir / name, cfg, res, j, ev, overwrite=True)

@@ -14,7 +14,7 @@ from .. import svf
 from .._errors import unknown
 from ..envs import make_jax
 from ..report import figures, tables
-from ..runs import RunWriter
+from ..runs import RunWriter, eval_seed
 from ..svf.certificate import ValueCertificate
 from ..svf.run import save as save_run
 from . import _kernel_scores
@@ -83,7 +83,7 @@ def run(
             per_seed = []
             for j, seed in enumerate(seed_list):
                 q = res.seed_network(j)
-                ev = svf.evaluate(cfg, q, jax.random.key(1000 + seed), record=(j == 0))
+                ev = svf.evaluate(cfg, q, jax.random.key(eval_seed(seed)), record=(j == 0))
                 all_certs[f"{label}-seed{seed}"] = jax.jit(jax.vmap(ValueCertificate(q, cfg.threshold)))
                 if j == 0:
                     episodes[label] = ev.pop("_episodes")

@@ -16,21 +16,18 @@ from __future__ import annotations
 
 import io
 import json
-import platform
 from pathlib import Path
 
 import equinox as eqx
 import jax
 import numpy as np
 
-from .. import __version__
-from .._config import to_dict
 from .._errors import BarraxError
 from ..envs import make_jax
 from ..filters import NextStateShield, ShieldedRun
 from ..models import neural_sde as nsde
 from ..report import figures, tables
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, read_record, writer
+from ..runs import RunWriter, read_checkpoint, read_config, read_metrics, read_record, record, writer
 from . import barrier as _barrier
 from .barrier import certificate
 from .train import SoftBarrierConfig, SoftBarrierResult, init_policy, train
@@ -94,24 +91,12 @@ def _skeleton(config: SoftBarrierConfig):
     )
 
 
-def _record(config: SoftBarrierConfig, seed: int) -> dict:
-    return {
-        "format": FORMAT_VERSION,
-        "method": METHOD,
-        "seed": seed,
-        "config": to_dict(config),
-        "barrax_version": __version__,
-        "jax_version": jax.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def save(out: Path | str | RunWriter, result: SoftBarrierResult, seed: int, overwrite: bool = False) -> SoftBarrierRun:
     """Write `result` as a run directory (atomically: nothing is left behind on failure)."""
     config = result.config
     env = make_jax(config.env)
     with writer(out, overwrite) as w:
-        w.json("config.json", _record(config, seed))
+        w.json("config.json", record(METHOD, config, seed))
         w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])
         w.json("eval.json", result.evaluation)
         buf = io.BytesIO()

@@ -11,7 +11,6 @@ Every evaluation number comes from gymnasium's MuJoCo system (`svf.gym_eval`), n
 from __future__ import annotations
 
 import io
-import platform
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -23,15 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import __version__
-from .._config import check_fields, to_dict
+from .._config import check_fields
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make
 from ..filters import MinCritic, ShieldedRun, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, writer
+from ..runs import RunWriter, eval_seed, read_checkpoint, read_config, read_metrics, record, writer
 from . import datasets, gym_eval
 
 ALGOS = ("cql", "td3bc")
@@ -412,18 +410,7 @@ def save(
     seed = result.seeds[i]
     critic = result.critic(i)
     with writer(out, overwrite) as w:
-        w.json(
-            "config.json",
-            {
-                "format": FORMAT_VERSION,
-                "method": "svf-offline",
-                "seed": seed,
-                "config": to_dict(config),
-                "barrax_version": __version__,
-                "jax_version": jax.__version__,
-                "python": platform.python_version(),
-            },
-        )
+        w.json("config.json", record("svf-offline", config, seed))
         w.jsonl("metrics.jsonl", _metric_rows(result.metrics, i))
         w.path("checkpoint.eqx").write_bytes(_serialise(critic))
         for j in range(len(result.checkpoints)):
@@ -464,8 +451,8 @@ def train_run(
     with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
         result = train(config, [seed], root, progress)
         critic = result.critic(0)
-        ev = evaluate(config, critic, seed + 10_000)
-        ev["actor"] = evaluate_actor(config, critic, seed + 20_000, episodes=min(10, config.eval_episodes))
+        ev = evaluate(config, critic, eval_seed(seed))
+        ev["actor"] = evaluate_actor(config, critic, eval_seed(seed, 1), episodes=min(10, config.eval_episodes))
         ev["train_wall_time"] = result.wall_time
         path = save(w, config, result, 0, ev)
     return SvfOfflineRun(path, config, critic, seed), ev

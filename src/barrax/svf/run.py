@@ -3,20 +3,17 @@
 from __future__ import annotations
 
 import io
-import platform
 from collections.abc import Callable
 from pathlib import Path
 
 import equinox as eqx
 import jax
 
-from .. import __version__
-from .._config import to_dict
 from ..envs import make_jax
 from ..filters import ShieldedRun
 from ..report import figures, tables
 from ..rl import QNetwork
-from ..runs import FORMAT_VERSION, RunWriter, read_checkpoint, read_config, read_metrics, writer
+from ..runs import RunWriter, eval_seed, read_checkpoint, read_config, read_metrics, record, writer
 from ..verify.prove import ClosedLoop
 from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
@@ -49,18 +46,6 @@ class SvfRun(ShieldedRun):
         return read_metrics(self.run_dir) if self.run_dir else []
 
 
-def _record(config: SvfConfig, seed: int) -> dict:
-    return {
-        "format": FORMAT_VERSION,
-        "method": "svf",
-        "seed": seed,
-        "config": to_dict(config),
-        "barrax_version": __version__,
-        "jax_version": jax.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def save(
     out: Path | str | RunWriter,
     config: SvfConfig,
@@ -74,7 +59,7 @@ def save(
     """Write the run directory (atomically, as a whole): config, metrics, checkpoint, eval, figures, report."""
     env = make_jax(config.eval_env_id)
     with writer(out, overwrite) as w:
-        w.json("config.json", _record(config, seed))
+        w.json("config.json", record("svf", config, seed))
         w.jsonl("metrics.jsonl", train_metrics)
         buf = io.BytesIO()
         eqx.tree_serialise_leaves(buf, q)
@@ -100,7 +85,7 @@ def train_run(
     with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
         result = train(config, [seed], progress=progress)
         q = result.seed_network(0)
-        evaluation = evaluate(config, q, jax.random.key(seed + 10_000))
+        evaluation = evaluate(config, q, jax.random.key(eval_seed(seed)))
         path = save(w, config, q, seed, result.metrics, evaluation, result.wall_time)
     return SvfRun(path, config, q, seed), dict(evaluation, train_wall_time=result.wall_time, train_steps=result.steps)
 
