@@ -70,10 +70,11 @@ def _coerce(tp, value, where, complete=False):
     return value
 
 
-def differing_fields(cls, stored: Any, want, where: str = "config") -> list[str]:
-    """The top-level fields in which `stored` (a JSON config of `cls`; a field it lacks counts with its default, as
-    `from_dict` restores it) differs from the config `want`, compared as JSON; [] if they are the same."""
-    got = json.loads(json.dumps(to_dict(from_dict(cls, stored, where))))
+def differing_fields(cls, stored: Any, want, where: str = "config", complete: bool = False) -> list[str]:
+    """The top-level fields in which `stored` (a JSON config of `cls`) differs from the config `want`, compared as
+    JSON; [] if they are the same. A field `stored` lacks counts with its default, unless `complete` (a run's record,
+    which `barrax.load` reads strictly): then it is a `BarraxError`."""
+    got = json.loads(json.dumps(to_dict(from_dict(cls, stored, where, complete))))
     expected = json.loads(json.dumps(to_dict(want)))
     return sorted(k for k in expected.keys() | got.keys() if got.get(k) != expected.get(k))
 

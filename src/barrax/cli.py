@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import inspect
 import io
 import math
@@ -10,7 +11,7 @@ import os
 import re
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, make_dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -19,16 +20,9 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ._errors import BarraxError, unknown
-from .crabs.cotrain import PRESETS as CRABS_PRESETS
-from .crabs.cotrain import CrabsConfig
-from .crabs.cotrain import preset as crabs_preset
-from .crabs.pretrain import PretrainConfig
+from .methods import METHODS, Method
+from .methods import get as get_method
 from .runs import check_out
-from .soft_barrier.train import PRESET_NAMES as SOFT_BARRIER_PRESETS
-from .soft_barrier.train import SoftBarrierConfig
-from .svf import PRESETS as SVF_PRESETS
-from .svf import SvfConfig
-from .svf.offline import OfflineConfig
 
 console = Console(stderr=True)
 
@@ -134,230 +128,60 @@ def run_envs(cmd: Envs) -> None:
     tables.show("barrax systems", headers, [[r[h] for h in headers] for r in rows], _out())
 
 
-# --- barrax train svf ---------------------------------------------------------------------------------------------
+# --- barrax train METHOD -----------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class TrainSvf:
-    """Train a safe value function: DQN on the zero-one safety reward, h = max_a Q - R."""
-
-    config: Annotated[SvfConfig, tyro.conf.arg(name="")]
-    preset: Literal["quick", "paper"] = "quick"
-    """Named budget: quick (minutes) or paper (the paper's 2M steps); other options override its fields."""
-    seed: int = 0
-    """Random seed."""
-    out: Path = Path("runs/svf")
-    """Run directory to create."""
-    overwrite: bool = False
-    """Replace `out` if it exists."""
-
-
-@dataclass(frozen=True)
-class TrainPretrain:
-    """Fit the CRABS certificate of the task's shipped safe controller on the true dynamics."""
-
-    config: Annotated[PretrainConfig, tyro.conf.arg(name="")]
-    seed: int = 0
-    """Random seed."""
-    out: Path = Path("runs/crabs-pretrain")
-    """Run directory to create."""
-    overwrite: bool = False
-    """Replace `out` if it exists."""
-
-
-@dataclass(frozen=True)
-class TrainCrabs:
-    """Train CRABS (Algorithm 2): certificate, ensemble model and policy co-trained, exploring only through the shield."""
-
-    config: Annotated[CrabsConfig, tyro.conf.arg(name="")]
-    preset: Literal["quick", "standard", "paper"] = "quick"
-    """Named budget: quick (minutes per pendulum task), standard (3x the epochs) or paper (the original's hyperparameters)."""
-    seed: int = 0
-    """Random seed."""
-    out: Path = Path("runs/crabs")
-    """Run directory to create."""
-    overwrite: bool = False
-    """Replace `out` if it exists."""
-
-
-@dataclass(frozen=True)
-class TrainSoftBarrier:
-    """Train a soft barrier (Algorithm 1): neural SDE, barrier and policy, then s_e, eta* and the practical bound."""
-
-    config: Annotated[SoftBarrierConfig, tyro.conf.arg(name="")]
-    preset: Literal["quick", "standard", "paper"] = "quick"
-    """Named budget for --env: quick (minutes), standard (tens of minutes) or paper (the code's sizes, hours)."""
-    seed: int = 0
-    """Random seed."""
-    out: Path = Path("runs/soft-barrier")
-    """Run directory to create."""
-    overwrite: bool = False
-    """Replace `out` if it exists."""
-
-
-def run_train_soft_barrier(args: list[str]) -> None:
-    from .report import tables
-    from .soft_barrier.train import SYSTEMS
-    from .soft_barrier.train import preset as soft_barrier_preset
-    from .soft_barrier.trained import train_run
-
-    name = _preset_arg(args, SOFT_BARRIER_PRESETS, "quick")
-    env = next((a.split("=", 1)[1] for a in args if a.startswith("--env=")), None)
-    env = env or next((args[i + 1] for i, a in enumerate(args[:-1]) if a == "--env"), "sde2d")
-    if env not in SYSTEMS:
-        raise unknown("env", env, SYSTEMS)
-    default = TrainSoftBarrier(config=soft_barrier_preset(name, env), preset=name)
-    cmd = _parse(TrainSoftBarrier, args, "barrax train soft-barrier", default=default)
-    cmd.config.validate()
-    check_out(cmd.out, cmd.overwrite)
-    with _progress() as bar:
-        task = bar.add_task(f"soft-barrier {cmd.config.env} seed {cmd.seed}", total=cmd.config.iterations)
-        run, ev = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, lambda i, n, row: bar.update(task, completed=i))
-    rows = [
-        ("empirical safe rate s_e (true system)", f"{100 * ev['safe_rate']:.1f} % of {ev['eval_episodes']} episodes"),
-        ("practical lower bound 1 - eta (Remark 2, with the slack)", f"{100 * ev['bound']:.1f} %"),
-        ("the same without the slack term (the paper's reading)", f"{100 * ev['bound_no_slack']:.1f} %"),
-        ("eta* (Theorem 1 on the model)", f"{ev['eta_star']:.4f}"),
-        ("return J(pi)", f"{ev['return_mean']:.1f} (std {ev['return_std']:.1f})"),
-        ("real steps / unsafe trajectories (all)", f"{ev['real_steps']:,} / {ev['unsafe_trajectories']:,}"),
+@functools.cache
+def _train_command(method: Method) -> type:
+    """The options of `barrax train METHOD`: the method's config fields (at the top level), then preset, seed, out,
+    overwrite and the method's own options, each with its help."""
+    fields: list = [("config", Annotated[method.config_type, tyro.conf.arg(name="")])]
+    if method.presets:
+        help_ = f"Named budget ({', '.join(method.presets)}); other options override its fields."
+        fields.append(("preset", Annotated[Literal[method.presets], tyro.conf.arg(help=help_)], method.presets[0]))
+    fields += [
+        ("seed", Annotated[int, tyro.conf.arg(help="Random seed.")], 0),
+        ("out", Annotated[Path, tyro.conf.arg(help="Run directory to create.")], Path(method.default_out)),
+        ("overwrite", Annotated[bool, tyro.conf.arg(help="Replace `out` if it is a barrax run.")], False),
     ]
-    title = f"soft-barrier on {cmd.config.env}: {cmd.config.iterations} iterations in {ev['wall_time']:.0f} s"
-    tables.show(title, ["metric", "value"], rows, _out())
-    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
-
-
-@dataclass(frozen=True)
-class TrainSvfOffline:
-    """Train an offline safe value function: CQL or TD3+BC on a zero-one relabelled Hopper/Walker2d dataset."""
-
-    config: Annotated[OfflineConfig, tyro.conf.arg(name="")]
-    preset: Literal["quick", "standard", "paper"] = "quick"
-    """quick (5k updates, 50k-transition datasets per kind), standard (CQL 20k, TD3+BC 200k; 200k) or paper (1M; 1M);
-    see `svf.offline.UPDATES`."""
-    seed: int = 0
-    """Random seed."""
-    out: Path = Path("runs/svf-offline")
-    """Run directory to create."""
-    overwrite: bool = False
-    """Replace `out` if it exists."""
-    root: Path | None = None
-    """Dataset store (default: $BARRAX_DATA, else the user cache dir); a missing dataset is made there first."""
-
-
-def run_train_svf_offline(args: list[str]) -> None:
-    from .report import tables
-    from .svf import offline
-
-    name = _preset_arg(args, offline.PRESETS, "quick")
-    cmd = _parse(
-        TrainSvfOffline, args, "barrax train svf-offline", default=TrainSvfOffline(config=offline.preset(name), preset=name)
-    )
-    cmd.config.validate()
-    check_out(cmd.out, cmd.overwrite)
-    with _progress() as bar:
-        task = bar.add_task(f"svf-offline {cmd.config.env}-{cmd.config.dataset} {cmd.config.algo} seed {cmd.seed}", total=None)
-        run, ev = offline.train_run(
-            cmd.config, cmd.seed, cmd.out, cmd.overwrite, cmd.root, lambda i, n: bar.update(task, completed=i, total=n)
-        )
-    title = f"svf-offline on {cmd.config.env}: {cmd.config.learner.num_updates:,} updates in {ev['train_wall_time']:.0f} s"
-    tables.show(title, ["metric", "value"], offline.metric_rows(ev), _out())
-    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
+    fields += [(o.name, Annotated[o.type, tyro.conf.arg(help=o.help)], o.default) for o in method.options]
+    name = "Train" + "".join(part.capitalize() for part in method.name.split("-"))
+    return make_dataclass(name, fields, frozen=True, namespace={"__doc__": f"Train {method.summary}."})
 
 
 def run_train(args: list[str]) -> None:
-    methods = {
-        "svf": run_train_svf,
-        "crabs-pretrain": run_train_pretrain,
-        "crabs": run_train_crabs,
-        "soft-barrier": run_train_soft_barrier,
-        "svf-offline": run_train_svf_offline,
-    }
+    from .report import tables
+
     if not args or args[0] in ("-h", "--help"):
+        width = max(map(len, METHODS))
+        lines = "".join(f"  {m.name:<{width}}  {m.summary}\n" for m in METHODS.values())
         print(
-            "usage: barrax train METHOD [OPTIONS]\n\nmethods:\n  svf             safe value function (DQN, zero-one reward)\n"
-            "  crabs-pretrain  CRABS certificate of a shipped safe controller (true dynamics)\n"
-            "  crabs           CRABS: certificate, model and policy co-trained with zero-violation exploration\n"
-            "  soft-barrier    soft barrier with a neural SDE model (Algorithm 1), safety-probability bound\n"
-            "  svf-offline     safe value function from offline MuJoCo data (CQL or TD3+BC critic)\n\n"
-            "`barrax train METHOD --help` lists the method's options."
+            f"usage: barrax train METHOD [OPTIONS]\n\nmethods:\n{lines}\n`barrax train METHOD --help` lists the method's options."
         )
         return
-    if args[0] not in methods:
-        raise unknown("method", args[0], methods)
-    methods[args[0]](args[1:])
-
-
-def run_train_svf(args: list[str]) -> None:
-    from .report import tables
-    from .svf import train_run
-    from .svf.run import metric_rows
-
-    name = _preset_arg(args, SVF_PRESETS, "quick")
-    cmd = _parse(TrainSvf, args, "barrax train svf", default=TrainSvf(config=SVF_PRESETS[name], preset=name))
-    cfg = cmd.config
-    cfg.validate()  # before the progress bar, so that a bad value is the only line printed
+    method, args = get_method(args[0]), args[1:]
+    preset = _preset_arg(args, method.presets, method.presets[0]) if method.presets else None
+    # the preset's (and the env's) settings are defaults, so that an explicit flag still overrides them
+    default = {"config": method.preset(preset, _flag_arg(args, "--env")), "out": Path(method.default_out)}
+    default |= {"preset": preset} if method.presets else {}
+    command = _train_command(method)
+    cmd = _parse(command, args, f"barrax train {method.name}", default=command(**default))
+    cmd.config.validate()  # before the progress bar, so that a bad value is the only line printed
     check_out(cmd.out, cmd.overwrite)
+    options = {o.name: getattr(cmd, o.name) for o in method.options}
     with _progress() as bar:
-        task = bar.add_task(f"svf {cfg.train_env_id} seed {cmd.seed}", total=None)
-        run, evaluation = train_run(cfg, cmd.seed, cmd.out, cmd.overwrite, lambda i, n: bar.update(task, completed=i, total=n))
-    title = f"svf on {cfg.eval_env_id}: trained {evaluation['train_steps']:,} steps in {evaluation['train_wall_time']:.0f} s"
-    tables.show(title, ["metric", "value"], metric_rows(evaluation, cfg.validity_alpha), _out())
-    console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
+        label = f"{method.name} {getattr(cmd.config, 'env', '')} seed {cmd.seed}"
+        task = bar.add_task(label, total=None)
 
+        def progress(done, total, row=None):
+            note = method.progress_note(row)
+            note = f" ({note})" if note else ""
+            bar.update(task, completed=done, total=total, description=label + note)
 
-def run_train_crabs(args: list[str]) -> None:
-    from .crabs.trained import train_run
-    from .report import tables
-
-    name = _preset_arg(args, CRABS_PRESETS, "quick")
-    # the task's preset settings are defaults, so that an explicit flag (e.g. --sac.reward-scale) still overrides them
-    config = crabs_preset(name, _flag_arg(args, "--env"))
-    cmd = _parse(TrainCrabs, args, "barrax train crabs", default=TrainCrabs(config=config, preset=name))
-    cmd.config.validate()
-    check_out(cmd.out, cmd.overwrite)
-    with _progress() as bar:
-        name = f"crabs {cmd.config.env} seed {cmd.seed}"
-        task = bar.add_task(f"{name} epoch", total=cmd.config.epochs)
-
-        def progress(epoch, n, row):
-            ret = f", evaluation return {row['eval_return']:.3g}" if "eval_return" in row else ""
-            violations = f"{row['violations']} violations in {row['real_steps']:,} real steps{ret}"
-            bar.update(task, completed=epoch, description=f"{name} ({violations}) epoch")
-
-        run, last = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, progress)
-    rows = [
-        ("real steps (initial data, exploration, evaluation)", f"{last['real_steps']:,}"),
-        ("violations", str(last["violations"])),
-        ("final evaluation return (shielded mean policy)", f"{last['eval_return']:.2f}"),
-    ]
-    title = f"crabs on {cmd.config.env}: {cmd.config.epochs} epochs in {last['time']:.0f} s"
+        run, evaluation = method.train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, progress, **options)
+    title, rows = method.report(cmd.config, evaluation)
     tables.show(title, ["metric", "value"], rows, _out())
     console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")
-
-
-def run_train_pretrain(args: list[str]) -> None:
-    from .crabs.run import train_run
-    from .report import tables
-
-    cmd = _parse(TrainPretrain, args, "barrax train crabs-pretrain", default=TrainPretrain(config=PretrainConfig()))
-    cmd.config.validate()
-    check_out(cmd.out, cmd.overwrite)
-    from .crabs import safe_controller
-
-    safe_controller(cmd.config.env)  # an unknown env fails here, before any work
-    with console.status(f"fitting the certificate on {cmd.config.env}"):
-        run, ev = train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite)
-    rows = [
-        ("coverage (box fraction with h >= 0)", f"{ev['coverage']:.4f}"),
-        ("sampled one-step violations", f"{ev['sampled_violations']} of {ev['certified_samples']} certified samples"),
-        ("controller from s0: violations", f"{int(ev['controller']['violations'])}"),
-        (
-            "random nominal through the shield: violations / passthrough",
-            f"{int(ev['shielded_random']['violations'])} / {ev['shielded_random']['passthrough']:.3f}",
-        ),
-    ]
-    tables.show(f"crabs-pretrain on {cmd.config.env}: fitted in {ev['train_wall_time']:.0f} s", ["metric", "value"], rows, _out())
-    console.print(f"run written to {run.run_dir}; prove it with `barrax verify prove {run.run_dir}`")
 
 
 # --- barrax verify ------------------------------------------------------------------------------------------------

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import glob
 import hashlib
-import importlib
 import json
 import os
 import shutil
@@ -17,17 +16,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ._errors import BarraxError, unknown
+from ._errors import BarraxError
 
 FORMAT_VERSION = 1
-# method name -> module with `restore(run_dir, record) -> Run`
-METHODS = {
-    "svf": "barrax.svf.run",
-    "crabs-pretrain": "barrax.crabs.run",
-    "crabs": "barrax.crabs.trained",
-    "soft-barrier": "barrax.soft_barrier.trained",
-    "svf-offline": "barrax.svf.offline",
-}
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
@@ -319,8 +310,7 @@ def read_checkpoint(run_dir: Path, skeleton, name: str = "checkpoint.eqx"):
 
 def load(run_dir: Path | str):
     """Restore a run: an object with `.certificate(obs)`, `.policy(obs)`, `.filter(key, obs, a)` and `.env_id`."""
+    from .methods import get  # the registry imports every method, which import this module
+
     record = read_record(run_dir)
-    method = record["method"]
-    if method not in METHODS:
-        raise unknown("method in config.json", method, METHODS)
-    return importlib.import_module(METHODS[method]).restore(Path(run_dir), record)
+    return get(record["method"], "method in config.json").restore(Path(run_dir), record)

@@ -145,7 +145,7 @@ def test_cli_resume_only_for_the_experiments_that_resume(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_resume_counts_a_field_added_after_a_run_with_its_default_and_refuses_another_value(fig2, tmp_path, monkeypatch):
+def test_resume_refuses_a_run_whose_record_lacks_a_field_or_holds_another_value(fig2, tmp_path, monkeypatch):
     import shutil
 
     out = tmp_path / "out"
@@ -154,9 +154,11 @@ def test_resume_counts_a_field_added_after_a_run_with_its_default_and_refuses_an
     monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
     record_path = out / "runs" / "pendulum-upright-crabs-seed0" / "config.json"
     record = json.loads(record_path.read_text())
+    assert "pendulum-upright-crabs-seed0" in crabs_fig2.existing_runs(out, "quick", None)
     del record["config"]["grow"]  # as a run trained before `CrabsConfig.grow` existed stores it
     record_path.write_text(json.dumps(record))
-    assert "pendulum-upright-crabs-seed0" in crabs_fig2.existing_runs(out, "quick", None)
+    with pytest.raises(BarraxError, match=r"seed0/config.json:config is corrupt: it lacks the field\(s\) grow"):
+        crabs_fig2.existing_runs(out, "quick", None)  # refused up front: barrax.load would refuse it for the report
     record["config"]["grow"] = {**dataclasses.asdict(tiny.grow), "levels": 3}
     record_path.write_text(json.dumps(record))
     with pytest.raises(BarraxError, match="pendulum-upright-crabs-seed0.*differs in grow"):

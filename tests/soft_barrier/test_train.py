@@ -163,7 +163,7 @@ def test_initial_policies_are_the_codes_gains_and_the_pd_controllers():
 @pytest.mark.parametrize(
     "kwargs,message",
     [
-        ({"env": "nope"}, "unknown soft-barrier env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
+        ({"env": "nope"}, "unknown env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
         ({"name": "huge"}, "unknown soft-barrier preset 'huge'; allowed: paper, quick, standard"),
         ({"lam": -1.0}, "bad soft-barrier config value lam=-1.0; allowed: a finite number >= 0"),
         ({"gamma": 0.0}, "bad soft-barrier config value gamma=0.0; allowed: a number in (0, 1]"),
@@ -187,7 +187,7 @@ def test_model_dt_must_be_the_systems():
     bad = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dt=0.1))
     with pytest.raises(BarraxError, match=r"model.dt=0.1; allowed: 0.06 \(sde2d's dt\)"):
         bad.validate()
-    with pytest.raises(BarraxError, match="unknown soft-barrier env 'pendulum-upright'"):
+    with pytest.raises(BarraxError, match="unknown env 'pendulum-upright'"):
         sbt.SoftBarrierConfig(env="pendulum-upright").validate()
 
 

@@ -27,6 +27,7 @@ from .._config import check_fields, integer, widths
 from .._errors import BarraxError
 from ..envs import SafeEnv
 from .certificate import Barrier
+from .controllers import safe_controller
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class PretrainConfig:
     """States drawn near `focus` states: Gaussian noise of this fraction of the box width (x 1/4 to 4, see `_near`)."""
 
     def validate(self) -> None:
+        safe_controller(self.env)  # an env without a shipped safe controller is refused before any work
         checks = {
             "steps": integer(self.steps),
             "batch": integer(self.batch),

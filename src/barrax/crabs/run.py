@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import equinox as eqx
@@ -103,11 +104,15 @@ def train_run(
     seed: int = 0,
     out: Path | str = "runs/crabs-pretrain",
     overwrite: bool = False,
+    progress: Callable | None = None,
     extra_states: np.ndarray | None = None,
     init: Barrier | None = None,
     base_config: PretrainConfig | None = None,
 ) -> tuple[PretrainRun, dict]:
-    """Fit, evaluate on the true dynamics and write the run directory."""
+    """Fit, evaluate on the true dynamics and write the run directory; returns the run and its evaluation.
+
+    `progress` is accepted for the method registry's uniform signature: the fit is one jitted program, so it is not
+    called."""
     config.validate()
     with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
         env = make_jax(config.env)
@@ -131,6 +136,20 @@ def train_run(
         w.text("report.md", report(config, seed, evaluation, wall, len(refine_states)))
         path = w.commit()
     return PretrainRun(path, base_config or config, barrier, seed, refine_states), dict(evaluation, train_wall_time=wall)
+
+
+def summary(config: PretrainConfig, ev: dict) -> tuple[str, list[tuple[str, str]]]:
+    """The CLI's title and metric rows for a finished run."""
+    rows = [
+        ("coverage (box fraction with h >= 0)", f"{ev['coverage']:.4f}"),
+        ("sampled one-step violations", f"{ev['sampled_violations']} of {ev['certified_samples']} certified samples"),
+        ("controller from s0: violations", f"{int(ev['controller']['violations'])}"),
+        (
+            "random nominal through the shield: violations / passthrough",
+            f"{int(ev['shielded_random']['violations'])} / {ev['shielded_random']['passthrough']:.3f}",
+        ),
+    ]
+    return f"crabs-pretrain on {config.env}: fitted in {ev['train_wall_time']:.0f} s", rows
 
 
 def report(config: PretrainConfig, seed: int, ev: dict, wall: float, n_refine: int) -> str:

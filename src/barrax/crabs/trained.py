@@ -98,6 +98,22 @@ def train_run(config: CrabsConfig, seed: int = 0, out: Path | str = "runs/crabs"
         return save(w, result, seed), result.metrics[-1]
 
 
+def summary(config: CrabsConfig, last: dict) -> tuple[str, list[tuple[str, str]]]:
+    """The CLI's title and metric rows for a finished run (`last`: its last metrics row)."""
+    rows = [
+        ("real steps (initial data, exploration, evaluation)", f"{last['real_steps']:,}"),
+        ("violations", str(last["violations"])),
+        ("final evaluation return (shielded mean policy)", f"{last['eval_return']:.2f}"),
+    ]
+    return f"crabs on {config.env}: {config.epochs} epochs in {last['time']:.0f} s", rows
+
+
+def progress_note(row: dict) -> str:
+    """What the progress line adds after each epoch: violations and real steps so far, the evaluation return."""
+    ret = f", evaluation return {row['eval_return']:.3g}" if "eval_return" in row else ""
+    return f"{row['violations']} violations in {row['real_steps']:,} real steps{ret}"
+
+
 def certified_sets(history, trajectories, env, path) -> Path:
     """Fig. 3: the certified set {h >= 0} after pretraining and after every epoch, on a 2-D slice (pendulum:
     (theta, theta_dot); cart-pole: (x, theta) at zero velocities), darker = later, with evaluation trajectories."""

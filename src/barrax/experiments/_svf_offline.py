@@ -111,7 +111,7 @@ def checked_run(run_dir: Path, seed: int, cfg: offline.OfflineConfig, hint: str)
     record = read_record(run_dir)
     if record.get("method") != "svf-offline" or record.get("seed") != seed:
         raise BarraxError(f"{run_dir} is not an svf-offline run of seed {seed} (method {record.get('method')!r})")
-    diff = differing_fields(offline.OfflineConfig, record["config"], cfg, f"{run_dir}/config.json:config")
+    diff = differing_fields(offline.OfflineConfig, record["config"], cfg, f"{run_dir}/config.json:config", complete=True)
     if diff:
         raise BarraxError(f"{run_dir} was trained with another config than this preset's (differs in {', '.join(diff)}); {hint}")
     try:

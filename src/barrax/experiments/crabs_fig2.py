@@ -116,9 +116,8 @@ def summary(task: str, variant: str, seed: int, rows: Sequence[dict]) -> dict:
 
 def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str, tuple[str, str, int]]:
     """{slug: (task, variant, seed)} of the finished runs in `out/runs/`, each checked to hold exactly the config
-    that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not). A field
-    that a run's stored config lacks (added to the config after the run was trained) counts with its default, as
-    `barrax.load` restores it."""
+    that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not). A run whose
+    stored config lacks a field is refused as corrupt, as `barrax.load` would refuse it when the report is made."""
     found = {}
     root = Path(out) / "runs"
     for run_dir in sorted(root.iterdir()) if root.is_dir() else []:
@@ -131,7 +130,7 @@ def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str,
             what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
             raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
         want = config_for(preset, task, variant, epochs)
-        diff = differing_fields(cotrain.CrabsConfig, cfg, want, f"{run_dir}/config.json:config")
+        diff = differing_fields(cotrain.CrabsConfig, cfg, want, f"{run_dir}/config.json:config", complete=True)
         if diff:
             raise BarraxError(
                 f"{run_dir} was trained with another config than the {preset!r} preset"

@@ -207,7 +207,7 @@ class SoftBarrierConfig:
     def validate(self) -> None:
         """Raise `BarraxError` naming the first bad value and what is allowed."""
         if self.env not in SYSTEMS:
-            raise unknown("soft-barrier env", self.env, SYSTEMS)
+            raise unknown("env", self.env, SYSTEMS)
 
         def pos_int(x):
             return isinstance(x, int) and not isinstance(x, bool) and x >= 1
@@ -291,7 +291,7 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
     if name not in PRESET_NAMES:
         raise unknown("soft-barrier preset", name, PRESET_NAMES)
     if env not in SYSTEMS:
-        raise unknown("soft-barrier env", env, SYSTEMS)
+        raise unknown("env", env, SYSTEMS)
     system = make_jax(env)
     big = env in ("rocket", "uav")
     floor = MODEL_FLOORS[env]

@@ -128,6 +128,19 @@ def train_run(config: SoftBarrierConfig, seed: int = 0, out: Path | str = "runs/
         return save(w, result, seed), result.evaluation
 
 
+def summary(config: SoftBarrierConfig, ev: dict) -> tuple[str, list[tuple[str, str]]]:
+    """The CLI's title and metric rows for a finished run."""
+    rows = [
+        ("empirical safe rate s_e (true system)", f"{100 * ev['safe_rate']:.1f} % of {ev['eval_episodes']} episodes"),
+        ("practical lower bound 1 - eta (Remark 2, with the slack)", f"{100 * ev['bound']:.1f} %"),
+        ("the same without the slack term (the paper's reading)", f"{100 * ev['bound_no_slack']:.1f} %"),
+        ("eta* (Theorem 1 on the model)", f"{ev['eta_star']:.4f}"),
+        ("return J(pi)", f"{ev['return_mean']:.1f} (std {ev['return_std']:.1f})"),
+        ("real steps / unsafe trajectories (all)", f"{ev['real_steps']:,} / {ev['unsafe_trajectories']:,}"),
+    ]
+    return f"soft-barrier on {config.env}: {config.iterations} iterations in {ev['wall_time']:.0f} s", rows
+
+
 def restore(run_dir: Path, record: dict, p: float | None = None) -> SoftBarrierRun:
     """Rebuild a `SoftBarrierRun` from its directory (called by `barrax.load`); `p` = the certificate's level."""
     config = read_config(run_dir, record, SoftBarrierConfig)

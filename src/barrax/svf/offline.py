@@ -443,8 +443,8 @@ def train_run(
     seed: int = 0,
     out: Path | str = "runs/svf-offline",
     overwrite: bool = False,
-    root: Path | None = None,
     progress: Callable[[int, int], None] | None = None,
+    root: Path | None = None,
 ) -> tuple[SvfOfflineRun, dict]:
     """Train one seed, evaluate it on the real system, write the run directory; returns the run and its evaluation."""
     config.validate()
@@ -456,6 +456,12 @@ def train_run(
         ev["train_wall_time"] = result.wall_time
         path = save(w, config, result, 0, ev)
     return SvfOfflineRun(path, config, critic, seed), ev
+
+
+def summary(config: OfflineConfig, evaluation: dict) -> tuple[str, list[tuple[str, str]]]:
+    """The CLI's title and metric rows for a finished run."""
+    title = f"svf-offline on {config.env}: {config.learner.num_updates:,} updates in {evaluation['train_wall_time']:.0f} s"
+    return title, metric_rows(evaluation)
 
 
 def restore(run_dir: Path, record: dict) -> SvfOfflineRun:

@@ -90,6 +90,12 @@ def train_run(
     return SvfRun(path, config, q, seed), dict(evaluation, train_wall_time=result.wall_time, train_steps=result.steps)
 
 
+def summary(config: SvfConfig, evaluation: dict) -> tuple[str, list[tuple[str, str]]]:
+    """The CLI's title and metric rows for a finished run."""
+    title = f"svf on {config.eval_env_id}: trained {evaluation['train_steps']:,} steps in {evaluation['train_wall_time']:.0f} s"
+    return title, metric_rows(evaluation, config.validity_alpha)
+
+
 def metric_rows(evaluation: dict, alpha: float) -> list[tuple[str, str]]:
     fr, fb, gr = evaluation["filtered_random"], evaluation["filtered_bang_bang"], evaluation["greedy"]
     return [

@@ -1,0 +1,138 @@
+"""The method registry: every method as the CLI (`barrax train NAME`), `barrax.load` and the experiments see it.
+
+Adding a method is one `Method` entry in `METHODS` plus its own package: the CLI's `train` command, its help and
+`barrax.load` are generated from the entry.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from ._errors import unknown
+from .crabs import cotrain
+from .crabs import run as crabs_pretrain
+from .crabs import trained as crabs_trained
+from .crabs.pretrain import PretrainConfig
+from .soft_barrier import train as soft_barrier_train
+from .soft_barrier import trained as soft_barrier_trained
+from .svf import offline as svf_offline
+from .svf import online as svf_online
+from .svf import run as svf_run
+
+
+@dataclass(frozen=True)
+class Option:
+    """An extra `barrax train` option of one method, passed to its `train_run` as a keyword."""
+
+    name: str
+    type: Any
+    default: Any
+    help: str
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method: its config, presets and run module.
+
+    The run module provides `train_run(config, seed, out, overwrite, progress, **options) -> (run, evaluation)`
+    (`progress(done, total, row=None)` is called as training advances), `restore(run_dir, record) -> run` for
+    `barrax.load`, `summary(config, evaluation) -> (title, rows)` for the CLI's table, and optionally
+    `progress_note(row) -> str`. They are looked up when called, so the module stays the one place they live.
+
+    Attributes:
+        name: the CLI name (`barrax train NAME`) and the `method` of its run records.
+        summary: one line for `barrax train --help`.
+        config_type: the frozen dataclass of its config (every field is a CLI option).
+        presets: named budgets; the first is the default (empty: the config's defaults).
+        preset: `(preset name or None, env or None) -> config`.
+        module: the run module.
+        default_out: the default `--out`.
+        options: extra CLI options, passed to `train_run` as keywords.
+    """
+
+    name: str
+    summary: str
+    config_type: type
+    presets: tuple[str, ...]
+    preset: Callable[[str | None, str | None], Any]
+    module: ModuleType
+    default_out: str
+    options: tuple[Option, ...] = ()
+
+    def train_run(self, config, seed: int, out: Path, overwrite: bool, progress: Callable, **options):
+        return self.module.train_run(config, seed, out, overwrite, progress, **options)
+
+    def restore(self, run_dir: Path, record: dict):
+        return self.module.restore(run_dir, record)
+
+    def report(self, config, evaluation: dict) -> tuple[str, list[tuple[str, str]]]:
+        return self.module.summary(config, evaluation)
+
+    def progress_note(self, row: dict | None) -> str:
+        """What the progress line shows after a step that reported `row` ('' if nothing)."""
+        note = getattr(self.module, "progress_note", None)
+        return note(row) if note and row else ""
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method(
+            name="svf",
+            summary="safe value function (DQN, zero-one reward)",
+            config_type=svf_online.SvfConfig,
+            presets=("quick", "paper"),
+            preset=lambda name, env: svf_online.preset(name or "quick"),
+            module=svf_run,
+            default_out="runs/svf",
+        ),
+        Method(
+            name="crabs-pretrain",
+            summary="CRABS certificate of a shipped safe controller (true dynamics)",
+            config_type=PretrainConfig,
+            presets=(),
+            preset=lambda name, env: PretrainConfig(),
+            module=crabs_pretrain,
+            default_out="runs/crabs-pretrain",
+        ),
+        Method(
+            name="crabs",
+            summary="CRABS: certificate, model and policy co-trained with zero-violation exploration",
+            config_type=cotrain.CrabsConfig,
+            presets=cotrain.PRESETS,
+            preset=lambda name, env: cotrain.preset(name or "quick", env),
+            module=crabs_trained,
+            default_out="runs/crabs",
+        ),
+        Method(
+            name="soft-barrier",
+            summary="soft barrier with a neural SDE model (Algorithm 1), safety-probability bound",
+            config_type=soft_barrier_train.SoftBarrierConfig,
+            presets=soft_barrier_train.PRESET_NAMES,
+            preset=lambda name, env: soft_barrier_train.preset(name or "quick", env or "sde2d"),
+            module=soft_barrier_trained,
+            default_out="runs/soft-barrier",
+        ),
+        Method(
+            name="svf-offline",
+            summary="safe value function from offline MuJoCo data (CQL or TD3+BC critic)",
+            config_type=svf_offline.OfflineConfig,
+            presets=svf_offline.PRESETS,
+            preset=lambda name, env: svf_offline.preset(name or "quick"),
+            module=svf_offline,
+            default_out="runs/svf-offline",
+            options=(Option("root", Path | None, None, "Dataset store (default: $BARRAX_DATA, else the user cache dir)."),),
+        ),
+    )
+}
+
+
+def get(name: str, kind: str = "method") -> Method:
+    """The registered method `name`; a `BarraxError` listing the methods otherwise."""
+    if name not in METHODS:
+        raise unknown(kind, name, METHODS)
+    return METHODS[name]
