@@ -5,7 +5,7 @@ inside the action space, and the certificate's value of that very action is fini
 intervention, and the fallback acts. `info` holds `"intervened"`, `"value"` (NaN where nothing was judged), `"reason"`
 (one of `REASONS`, by index) and `"fallback_failed"`: the fallback had no finite in-space action either, so the
 filter returned the action space's documented `default()` (jitted code cannot raise; the Python entry points,
-`ShieldedRun.filter` and `ShieldWrapper`, raise `BarraxError` instead). The action returned is always the action judged
+`barrax.runs.Run.filter` and `ShieldWrapper`, raise `BarraxError` instead). The action returned is always the action judged
 (or the fallback's), cast to what the env executes: an out-of-range index is never clamped into a judged one.
 
 Filters are Equinox modules, so they can be jitted, vmapped over seeds and passed to `barrax.evaluate.rollout`;
@@ -188,56 +188,3 @@ class NextStateShield(eqx.Module):
     def __call__(self, key, obs, nominal_action):
         value_of = lambda o, a: jnp.min(jax.vmap(self.h)(self.predict(o, a)))  # noqa: E731
         return fail_closed(self.action_space, obs, nominal_action, value_of, 0.0, self.fallback)
-
-
-class ShieldedRun:
-    """What a run serves: jitted, batched `certificate` and `policy`, and its fail-closed `filter`, each checking
-    the observation's shape against the system. Subclasses call `_serve` once their networks are loaded."""
-
-    env_id: str
-
-    def _serve(self, h, policy, safety_filter, obs_dim: int) -> None:
-        from ._batch import over_leading_axes
-
-        self.obs_dim = int(obs_dim)
-        self._h = jax.jit(over_leading_axes(h))
-        self._pi = jax.jit(over_leading_axes(policy))
-        self._filter = eqx.filter_jit(safety_filter.__call__)
-
-    def _observations(self, obs, single: bool = False) -> jax.Array:
-        """`obs` as float32 of shape (obs_dim,) (`single`) or (..., obs_dim); a `BarraxError` naming both shapes."""
-        o = jnp.asarray(obs, jnp.float32)
-        d = self.obs_dim
-        if (o.shape != (d,)) if single else (o.ndim == 0 or o.shape[-1] != d):
-            want = f"({d},)" if single else f"({d},) or a batch (..., {d})"
-            raise BarraxError(f"{self.env_id} observations have shape {want}, got shape {o.shape}")
-        return o
-
-    def certificate(self, obs) -> jax.Array:
-        """h(obs) >= 0 means certified safe; batched over leading axes (an empty batch gives an empty result).
-
-        Raises:
-            BarraxError: if the last axis of `obs` is not the system's observation size.
-        """
-        return self._h(self._observations(obs))
-
-    def policy(self, obs) -> jax.Array:
-        """The run's policy (its action); batched over leading axes.
-
-        Raises:
-            BarraxError: if the last axis of `obs` is not the system's observation size.
-        """
-        return self._pi(self._observations(obs))
-
-    def filter(self, key, obs, nominal_action):
-        """`(action, info)` for one observation: the nominal action unless the run's fail-closed filter rejects it
-        (see its `safety_filter` and `barrax.filters`).
-
-        Raises:
-            BarraxError: for an observation or action of the wrong shape, or when the fallback has no finite
-                in-space action (there is nothing safe to return).
-        """
-        action, info = self._filter(key, self._observations(obs, single=True), jnp.asarray(nominal_action))
-        if bool(info["fallback_failed"]):
-            raise BarraxError(f"{self.env_id}: the filter's fallback has no finite in-space action at observation {obs}")
-        return action, info

@@ -1,4 +1,5 @@
-"""Run directories: `config.json`, `metrics.jsonl`, `checkpoint.eqx`, `eval.json`, figures and `report.md`.
+"""Runs: the `Run` base every method's run type extends, and run directories (`config.json`, `metrics.jsonl`,
+`checkpoint.eqx`, `eval.json`, figures and `report.md`).
 
 A run is written into a temporary sibling directory and renamed into place when complete, so a crash never
 leaves a half-written run and never touches an existing one (a writer killed by a signal leaves its temporary
@@ -16,6 +17,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._batch import over_leading_axes
 from ._errors import BarraxError
 
 FORMAT_VERSION = 1
@@ -69,8 +75,6 @@ def record(method: str, config, seed: int, **extra: Any) -> dict:
     """A run's `config.json` record: format, method, seed, the whole config (every field) and the versions it was made
     with, plus `extra` (a method's own fields); `RunWriter.commit` adds the checkpoints' checksums."""
     import platform
-
-    import jax
 
     from . import __version__
     from ._config import to_dict
@@ -289,10 +293,6 @@ def read_checkpoint(run_dir: Path, skeleton, name: str = "checkpoint.eqx"):
         BarraxError: the file is missing, does not match the sha256 its run record holds (a changed byte), does not
             match the skeleton (truncated, or another config), or holds NaN or inf weights.
     """
-    import equinox as eqx
-    import jax
-    import jax.numpy as jnp
-
     ckpt = Path(run_dir) / name
     if not ckpt.is_file():
         raise BarraxError(f"{run_dir} has no {name}")
@@ -314,3 +314,61 @@ def load(run_dir: Path | str):
 
     record = read_record(run_dir)
     return get(record["method"], "method in config.json").restore(Path(run_dir), record)
+
+
+class Run:
+    """The base of every method's run: its directory (`run_dir`, None for one made in memory), `metrics`, and what it
+    serves: jitted, batched `certificate` and `policy`, and its fail-closed `filter` (`barrax.filters`), each checking
+    the observation's shape against the system. Subclasses call `_serve` once their networks are loaded."""
+
+    env_id: str
+    run_dir: Path | None
+
+    @property
+    def metrics(self) -> list[dict]:
+        """The rows of the run's `metrics.jsonl` ([] for a run made in memory)."""
+        return read_metrics(self.run_dir) if self.run_dir else []
+
+    def _serve(self, h, policy, safety_filter, obs_dim: int) -> None:
+        self.obs_dim = int(obs_dim)
+        self._h = jax.jit(over_leading_axes(h))
+        self._pi = jax.jit(over_leading_axes(policy))
+        self._filter = eqx.filter_jit(safety_filter.__call__)
+
+    def _observations(self, obs, single: bool = False) -> jax.Array:
+        """`obs` as float32 of shape (obs_dim,) (`single`) or (..., obs_dim); a `BarraxError` naming both shapes."""
+        o = jnp.asarray(obs, jnp.float32)
+        d = self.obs_dim
+        if (o.shape != (d,)) if single else (o.ndim == 0 or o.shape[-1] != d):
+            want = f"({d},)" if single else f"({d},) or a batch (..., {d})"
+            raise BarraxError(f"{self.env_id} observations have shape {want}, got shape {o.shape}")
+        return o
+
+    def certificate(self, obs) -> jax.Array:
+        """h(obs) >= 0 means certified safe; batched over leading axes (an empty batch gives an empty result).
+
+        Raises:
+            BarraxError: if the last axis of `obs` is not the system's observation size.
+        """
+        return self._h(self._observations(obs))
+
+    def policy(self, obs) -> jax.Array:
+        """The run's policy (its action); batched over leading axes.
+
+        Raises:
+            BarraxError: if the last axis of `obs` is not the system's observation size.
+        """
+        return self._pi(self._observations(obs))
+
+    def filter(self, key, obs, nominal_action):
+        """`(action, info)` for one observation: the nominal action unless the run's fail-closed filter rejects it
+        (see its `safety_filter` and `barrax.filters`).
+
+        Raises:
+            BarraxError: for an observation or action of the wrong shape, or when the fallback has no finite
+                in-space action (there is nothing safe to return).
+        """
+        action, info = self._filter(key, self._observations(obs, single=True), jnp.asarray(nominal_action))
+        if bool(info["fallback_failed"]):
+            raise BarraxError(f"{self.env_id}: the filter's fallback has no finite in-space action at observation {obs}")
+        return action, info

@@ -19,10 +19,10 @@ import numpy as np
 
 from ..envs import make_jax
 from ..evaluate import rollout, summarize
-from ..filters import NextStateShield, ShieldedRun
+from ..filters import NextStateShield
 from ..policies import Deterministic, Uniform
 from ..report import figures, tables
-from ..runs import RunWriter, eval_seed, read_checkpoint, read_config, read_metrics, record
+from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record
 from ..verify.prove import ClosedLoop
 from .certificate import Barrier
 from .controllers import safe_controller
@@ -31,7 +31,7 @@ from .pretrain import PretrainConfig, fit
 METHOD = "crabs-pretrain"
 
 
-class PretrainRun(ShieldedRun):
+class PretrainRun(Run):
     """A restored `crabs-pretrain` run."""
 
     method = METHOD
@@ -61,10 +61,6 @@ class PretrainRun(ShieldedRun):
         seed = self.seed + len(states) if seed is None else seed
         run, _ = train_run(cfg, seed, out, overwrite, extra_states=states, init=self.barrier, base_config=self.config)
         return run
-
-    @property
-    def metrics(self) -> list[dict]:
-        return read_metrics(self.run_dir) if self.run_dir else []
 
 
 def _true_shield(env, barrier: Barrier, controller) -> NextStateShield:

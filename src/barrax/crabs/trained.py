@@ -19,11 +19,11 @@ import numpy as np
 
 from .._errors import BarraxError
 from ..envs import make_jax
-from ..filters import NextStateShield, ShieldedRun
+from ..filters import NextStateShield
 from ..models import ensemble as ens
 from ..report import figures, tables
 from ..rl import sac
-from ..runs import RunWriter, read_checkpoint, read_config, read_metrics, record, writer
+from ..runs import Run, RunWriter, read_checkpoint, read_config, record, writer
 from ..verify.prove import ClosedLoop
 from . import lyapunov
 from .certificate import Barrier
@@ -32,7 +32,7 @@ from .cotrain import CrabsConfig, CrabsResult, initial_fit, train, twin
 METHOD = "crabs"
 
 
-class CrabsRun(ShieldedRun):
+class CrabsRun(Run):
     """A restored `crabs` run."""
 
     method = METHOD
@@ -50,10 +50,6 @@ class CrabsRun(ShieldedRun):
         """h with the safeguard policy on the true dynamics (CRABS: h(s') >= 0)."""
         spec = self.env.spec
         return ClosedLoop(self.h, self.env.dynamics, spec.margin, spec.box_low, spec.box_high, alpha, policy=self.safeguard)
-
-    @property
-    def metrics(self) -> list[dict]:
-        return read_metrics(self.run_dir) if self.run_dir else []
 
 
 def _skeleton(config: CrabsConfig, n_history: int = 0):

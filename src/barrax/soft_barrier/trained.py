@@ -24,10 +24,10 @@ import numpy as np
 
 from .._errors import BarraxError
 from ..envs import make_jax
-from ..filters import NextStateShield, ShieldedRun
+from ..filters import NextStateShield
 from ..models import neural_sde as nsde
 from ..report import figures, tables
-from ..runs import RunWriter, read_checkpoint, read_config, read_metrics, read_record, record, writer
+from ..runs import Run, RunWriter, read_checkpoint, read_config, read_record, record, writer
 from . import barrier as _barrier
 from .barrier import certificate
 from .train import SoftBarrierConfig, SoftBarrierResult, init_policy, train
@@ -50,7 +50,7 @@ class _MeanNext(eqx.Module):
         return self.model.predict(obs, action)[0][None]
 
 
-class SoftBarrierRun(ShieldedRun):
+class SoftBarrierRun(Run):
     """A restored `soft-barrier` run (see the module docstring); its certificate is h(obs) = (1 - B(obs)) - p."""
 
     method = METHOD
@@ -71,10 +71,6 @@ class SoftBarrierRun(ShieldedRun):
             self.run_dir, self.config, self.policy_net, self.model, self.barrier, self.bound_barrier, self.seed,
             self.evaluation, p,
         )  # fmt: skip
-
-    @property
-    def metrics(self) -> list[dict]:
-        return read_metrics(self.run_dir) if self.run_dir else []
 
 
 def _skeleton(config: SoftBarrierConfig):

@@ -26,10 +26,10 @@ from .._config import check_fields
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make
-from ..filters import MinCritic, ShieldedRun, ValueThresholdFilter
+from ..filters import MinCritic, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
-from ..runs import RunWriter, eval_seed, read_checkpoint, read_config, read_metrics, record, writer
+from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
 from . import datasets, gym_eval
 
 ALGOS = ("cql", "td3bc")
@@ -316,7 +316,7 @@ def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, epis
 # Runs
 
 
-class SvfOfflineRun(ShieldedRun):
+class SvfOfflineRun(Run):
     """A restored offline SVF run: certificate h(obs) = Q(obs, pi(obs)) - R, the actor as `policy`, and the
     value-threshold `filter` (the nominal action unless Q(obs, nominal) < R, then the actor's), on gymnasium obs."""
 
@@ -329,10 +329,6 @@ class SvfOfflineRun(ShieldedRun):
         self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32), system.action_space)
         h = lambda o: critic.q_value(o, critic.safe_action(o)) - config.threshold  # noqa: E731
         self._serve(h, critic.safe_action, self.safety_filter, system.obs_dim)
-
-    @property
-    def metrics(self) -> list[dict]:
-        return read_metrics(self.run_dir) if self.run_dir else []
 
 
 def ensemble(runs, threshold_fraction: float | None = None) -> SvfOfflineRun:

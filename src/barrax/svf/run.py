@@ -10,16 +10,15 @@ import equinox as eqx
 import jax
 
 from ..envs import make_jax
-from ..filters import ShieldedRun
 from ..report import figures, tables
 from ..rl import QNetwork
-from ..runs import RunWriter, eval_seed, read_checkpoint, read_config, read_metrics, record, writer
+from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
 from ..verify.prove import ClosedLoop
 from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
 
 
-class SvfRun(ShieldedRun):
+class SvfRun(Run):
     """A restored SVF run: certificate h = max_a Q - R, greedy policy (`policy`), and the value-threshold `filter`:
     the nominal action unless Q(obs, nominal) < R, then the greedy one (fail-closed, see `barrax.filters`)."""
 
@@ -40,10 +39,6 @@ class SvfRun(ShieldedRun):
         return ClosedLoop(
             self.cert, env.dynamics, spec.margin, spec.box_low, spec.box_high, alpha, scores=self.q, actions=actions
         )
-
-    @property
-    def metrics(self) -> list[dict]:
-        return read_metrics(self.run_dir) if self.run_dir else []
 
 
 def save(
