@@ -32,6 +32,7 @@ nav:
   - Safety filters: filters.md
   - Systems: systems.md
   - API reference: api.md
+  - Design decisions: design-decisions.md
   - Development: development.md
   - Notes:
       - Status: notes/status.md

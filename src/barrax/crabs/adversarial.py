@@ -77,9 +77,8 @@ def barrier_loss(
     Lagrange weight lambda_i held constant (stop_gradient). `lagrange="states"` (default): lambda = ||grad_s U|| /
     ||grad_s h||, the multiplier of the KKT condition grad_s U = -lambda grad_s h at a maximiser of U on the
     boundary of C_h, which the envelope theorem puts in front of grad_phi h; the original code uses this.
-    `lagrange="params"`: ||grad_phi U|| / ||grad_phi h||, Equation (4) as printed. Measured on pendulum-upright
-    (20,000 fixed box states, the initial certificate of a learned model, Adam 3e-4): "states" removed all 20
-    counterexamples within 100 steps; "params" went from 20 to 43-78 with max U from 0.05 to 22 in 500 steps.
+    `lagrange="params"`: ||grad_phi U|| / ||grad_phi h||, Equation (4) as printed. "states" is the default
+    (docs/design-decisions.md).
     Per-state gradients cost memory, so only the `max_counterexamples` worst (largest U) enter this term.
     `active` (m,) bool, if given, leaves the inactive states out of both terms (padding of a fixed-size pool).
     """

@@ -57,9 +57,7 @@ class BarrierConfig:
     """If > 0 (the original's `StateBox` used 1.5): the chains search the bounding box of the certified set (among
     `box_samples` uniform states, the chains and s0), enlarged this many times about its centre and clipped to the
     state box, and are re-drawn from the certified set itself. 0 (default): the whole state box, uniform re-draws.
-    Measured at the quick preset: on Swing's pretraining it finds 17x more counterexamples (a small C_h, 0.4 % of the
-    box, holds almost none of the whole-box chains), but accepts Swing's certificate no more than the default does;
-    on cartpole-move neither setting accepted one in 10 epochs. Off until a run shows it helps acceptance."""
+    Off by default (docs/design-decisions.md)."""
     box_samples: int = 100_000
     """Uniform box states that locate the certified set for `box_enlarge`."""
     audit_box: int = 100_000

@@ -54,9 +54,7 @@ class CartPoleTube(eqx.Module):
     do not depend on x, so V(s) = min_t (s - t e_x)' P (s - t e_x) decreases along this closed loop as the LQR's
     quadratic does, and its sublevel sets, tubes around the segment, are invariant: the certified set can reach
     |x| = a + 0.07 where an ellipsoid about the origin reaches 0.13 m (`lyapunov.shape` with `tube_length`).
-    Measured on the true dynamics (seed 0): at c = 0.5, 200k states of the tube with a = 0.6 and no successor leaves
-    it (on its outer shell V shrinks by 0.88 per step at most); with the initial-data noise 0.2 the cart drifts
-    along the segment (the largest |x| of 50 episodes: 0.52 in the median, 0.68 at most) and never violates.
+    Its invariance is measured on the true dynamics in docs/design-decisions.md.
     """
 
     gains: tuple[float, ...] = CartPoleLQR().gains

@@ -100,9 +100,7 @@ class CrabsConfig:
     """The first fit of the initial certificate, before Algorithm 1: `labels` (`pretrain.fit` on model-rollout labels),
     `lyapunov` (`barrax.crabs.lyapunov`: h* = 1 - softplus(F_c (V/c)^p) - B_safe for a quadratic Lyapunov function V of
     the model's closed loop and the largest level c free of sampled counterexamples), or `auto`: `lyapunov` on the
-    cart-pole tasks, `labels` on the pendulum ones. Measured on cartpole-move's pretraining (seed 0, quick): the label
-    fit's certificate was never accepted in 6,000 iterations of Algorithm 1 (counterexamples in 21 of 28 windows
-    of 200), the Lyapunov one was (see docs/notes/crabs-results.md)."""
+    cart-pole tasks, `labels` on the pendulum ones. Why: docs/design-decisions.md."""
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
     """The Lyapunov-shaped first fit (`initial`) and the candidates of `reshape`."""
     reshape: bool = True

@@ -33,9 +33,7 @@ class GrowConfig:
     """Margin every sampled certified state's successors must keep (that of Algorithm 1's epochs, which then searches
     the candidate with its chains and audit)."""
     ratio: float = 2**0.125
-    """Ratio of consecutive candidate scales a = ratio^-k (> 1). Measured on pendulum-upright (seed 0, quick): at
-    2^(1/4) the largest candidate, a = 0.84, had counterexamples in 8 of 10 epochs, while a = 0.88 was free of them
-    for the certificates of 5 of those epochs under the final model."""
+    """Ratio of consecutive candidate scales a = ratio^-k (> 1). Why this default: docs/design-decisions.md."""
     levels: int = 32
     """Candidate scales, k = 1 .. levels (the smallest, 2^-4 at the default ratio, is tried first)."""
     samples: int = 20_000

@@ -57,9 +57,7 @@ class LyapunovConfig:
     """Margin a level must keep on every sampled state (above the pretraining eps: sampling can miss the worst state)."""
     disagreement: float | None = 0.004
     """A level is refused if a state of it has members' means spread (std) beyond this fraction of the box width
-    (None: no such check). Measured on cartpole-move's initial certificate (seed 0, quick): 0.002 gives half-extents
-    0.085 m and 0.109 rad, 0.004 gives 0.110 m and 0.142 rad, and both certificates are sound on the true dynamics
-    with the margin: no certified state among 33k sampled has a true successor with h < 0.01."""
+    (None: no such check). Why 0.004: docs/design-decisions.md."""
     levels: int = 64
     """Candidate levels c: c_box x ratio^(-k), k < levels, c_box the largest ellipsoid inside the state box."""
     ratio: float = 2**0.25

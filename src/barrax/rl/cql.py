@@ -88,9 +88,8 @@ class CQLConfig:
     """Bound each critic to [0, 1/(1 - gamma)] with a sigmoid (the SVF bounding)."""
     mc_lower_bound: bool = False
     """Raise each Bellman target to the data's discounted return `mc_return` (`_offline.lower_bounded`; not in
-    CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics. Measured on
-    hopper-mixed (quick data, 20k updates, seed 0): filter passthrough 0 -> 0.68, but filtered length 1000 -> 510
-    (28 of 30 episodes fell): it lifts Q of unsafe random actions over R too. Off in every preset."""
+    CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics. Off in every
+    preset (docs/design-decisions.md)."""
     actor_hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden widths of the Tanh-Gaussian policy MLP."""
     critic_hidden: tuple[int, ...] = (256, 256, 256)

@@ -244,39 +244,19 @@ class SoftBarrierConfig:
 
 PRESET_NAMES = ("quick", "standard", "paper")
 ETA_REDUCTIONS = ("max", "mean")
-# lambda per system (ours; the paper gives none): about 3x the magnitude of the initial policy's reward per step
-# (sde2d ~0.5, rocket ~3, UAV ~11), so that lambda eta^2 can outweigh J_hat / T where eta ~ 1. Measured (quick,
-# seed 0, eta the max over rollouts, the margins below): cart-pole lambda 3: bound 0.955, J -31.3; lambda 10: 0.919,
-# J -30.8. sde2d (diffusion floor 1e-3) lambda 1: 0.919, J -68.9; lambda 3: 0.938, J -70.3.
+# lambda per system (ours; the paper gives none): about 3x the initial policy's reward per step (docs/design-decisions.md).
 LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
-# loop_margin per system (ours), in the units of the unsafe coordinates, a few times the Delta measured without
-# it (sde2d ~0.03, cart-pole ~0.05, rocket and UAV ~0.45 m; the rocket's policies pass 1.7-4.5 m from the cylinder).
-# Cart-pole (quick, seed 0, eta the mean of the rollouts): bound without the slack term 0.39 at 0, 0.94 at 0.1,
-# 0.98 at 0.2. UAV at 0 (quick, seeds 0-2 vmapped): seed 0's policy passed 8 cm from the obstacle on the system
-# (s_e 100 %, but bound 0 with Delta 0.37 m). At 1 m it passes 1.44 m away; bounds 0.989 / 0.997 / 0.999 (seeds
-# 0-2), 0.987-0.9998 over 6 seeds vmapped.
+# loop_margin per system (ours): a few times the model deviation Delta measured without it (docs/design-decisions.md).
 LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 1.0}
-# eta_over per system (ours). The max over rollouts on the rocket (quick, seed 0, lambda 10): the policy fled the
-# obstacle at 11 m/s, J -323 against -138 with the mean (bounds 0.999 and 0.9998 without the slack term).
+# eta_over per system (ours): the mean over rollouts where the max made the policy flee (docs/design-decisions.md).
 ETA_OVER = {"sde2d": "max", "cartpole-sde": "max", "rocket": "mean", "uav": "mean"}
-# Barrier fits of every preset (ours, not Eq. 4's plain mean): a per-state supermartingale hinge, weighted so that
-# low B on S_0 propagates along the policy's model trajectories. Measured on sde2d (quick, one trained policy):
-# Remark 2's bound 0.29 with Eq. 4 as written (3000 steps), 0.56 / 0.95 / 0.97 with the hinge at weight 1 / 20 / 50.
-# S_0 and S_u terms weighted alike (10), so that B = 1 everywhere (a sigmoid's dead end) is never cheaper than B = 0.
+# Barrier fits (ours, not Eq. 4's plain mean): a per-state supermartingale hinge (docs/design-decisions.md).
 _HINGE_LOOP = {"decrease_form": "hinge", "decrease_weight": 20.0, "init_weight": 10.0, "unsafe_weight": 10.0, "unsafe_batch": 256}
-# The Remark 2 barrier is fitted fresh (not warm-started), with Eq. 4's unit S_0 and S_u weights: measured on sde2d
-# (quick), bound 0.986 fresh vs 0 warm-started from the loop barrier (high along the trajectories it was pushed off).
+# The Remark 2 barrier is fitted fresh (not warm-started), with Eq. 4's unit S_0 and S_u weights (docs/design-decisions.md).
 _HINGE_BOUND = {"decrease_form": "hinge", "decrease_weight": 100.0}
 
 
-# The neural SDE's diffusion floor per system (ours; the model's default is 1e-2). Every barrax SDE system has
-# coordinates without noise (sde2d's s1, the cart-pole's velocities, the 13-D bodies' attitude and rates); the
-# floor is spurious noise there, and on the 13-D systems attitude noise tilts the thrust and moves the body.
-# Measured (quick, `paired_deviation` over 500 pairs): rocket Delta 3.09 m at 1e-2, 0.48 m at 1e-3 (seed 0), but at
-# 1e-3 two of three seeds' models blew up under their policies (Delta 17 m and 55 m), at 3e-3 0.76 m and 0.97 m
-# (seeds 0, 1); UAV 1.47 m -> 0.42 m at 1e-3; cart-pole 0.080 -> 0.048. sde2d keeps 1e-2: at 1e-3 its model's
-# drift on s2 (the controlled coordinate) is worse and the policy did not become safe in 8 iterations on seeds 1
-# and 2 (training unsafe rate 1.0 until iteration 7; 0 from iteration 6 at 1e-2).
+# The neural SDE's diffusion floor per system (ours; the model's default is 1e-2): see docs/design-decisions.md.
 MODEL_FLOORS = {"sde2d": 1e-2, "cartpole-sde": 1e-3, "rocket": 3e-3, "uav": 1e-3}
 
 
@@ -298,27 +278,21 @@ def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBar
     if name == "quick":
         model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64), diffusion_floor=floor)
         barrier = dataclasses.replace(_barrier.PRESETS["quick"], steps=300, rollouts=32, **_HINGE_LOOP)
-        # sde2d and cart-pole (cheap steps): 6000 steps on 256 rollouts, 512 states per step. Measured on sde2d
-        # seeds 0 and 1 (two evaluation keys each): bound 0.959 / 0.981 and 0.951 / 0.984 with 3000 steps on 64
-        # rollouts, 128 states per step; 0.996 / 0.987 and 0.997 / 0.985 with these sizes.
+        # sde2d and cart-pole (cheap steps): larger bound-barrier fits (docs/design-decisions.md).
         fit = {"steps": 3000, "rollouts": 64} if big else {"steps": 6000, "rollouts": 256, "decrease_batch": 512}
         bound_b = dataclasses.replace(_barrier.PRESETS["quick"], **fit, **_HINGE_BOUND)
         cfg = SoftBarrierConfig(
             env=env,
-            # sde2d 12: on seed 2 the policy became safe only at iteration 8 of 8 and its bound was 0
+            # sde2d: 12 iterations (docs/design-decisions.md)
             iterations=12 if env == "sde2d" else 8,
             real_episodes=16,
             policy_steps=40,
             policy_rollouts=32 if big else 64,
-            # UAV at 3e-3: the MLP residual diverged on seeds 1 and 2 (J -2170); at 1e-3 J -938 (24) over 3 seeds.
-            # The rocket at 1e-3: J -222 (38) against -160 (27) at 3e-3, equally safe; it keeps 3e-3.
+            # UAV at 1e-3, the others at 3e-3 (docs/design-decisions.md)
             policy_lr=1e-3 if env == "uav" else 3e-3,
             model=model,
             barrier=barrier,
-            # The rocket at 1500 (as the UAV): the final model was underfit and Remark 2's Delta took the bound
-            # with it. Measured on the same 6 vmapped seeds' final policies (quick): Delta 0.53-2.26 m, bounds
-            # 0.9955 / 0 / 0.9982 / 0.9994 / 0.9998 / 0.9995 (final NLL -39 to -51); at 6000, Delta 0.59-0.96 m,
-            # bounds 0.9997 / 0.9999 / 0.9991 / 0.9998 / 0.9999 / 0.9998 (NLL -46 to -53).
+            # the rocket's final model fit is longer (docs/design-decisions.md)
             final_model_steps={"rocket": 6000, "uav": 1500}.get(env, 1000),
             bound_barrier=bound_b,
         )
