@@ -246,7 +246,7 @@ PRESET_NAMES = ("quick", "standard", "paper")
 ETA_REDUCTIONS = ("max", "mean")
 # lambda per system (ours; the paper gives none): about 3x the initial policy's reward per step (docs/design-decisions.md).
 LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
-# loop_margin per system (ours): a few times the model deviation Delta measured without it (docs/design-decisions.md).
+# loop_margin per system (ours): a few times the model deviation Delta seen without it (docs/design-decisions.md).
 LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 1.0}
 # eta_over per system (ours): the mean over rollouts where the max made the policy flee (docs/design-decisions.md).
 ETA_OVER = {"sde2d": "max", "cartpole-sde": "max", "rocket": "mean", "uav": "mean"}
