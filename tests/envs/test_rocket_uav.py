@@ -17,8 +17,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import barrax
-from barrax.envs import EnvState
-from barrax.envs._rigid_body import dir_cosine
+from barrax.envs import EnvState, dir_cosine
 
 ROCKET = barrax.make("rocket")
 UAV = barrax.make("uav")

@@ -119,7 +119,8 @@ def test_enlarged_box_contains_the_unsafe_set_and_every_point_within_delta_and_n
 
 def test_sampled_enlargement_of_an_unknown_spec_is_a_superset_at_most_a_cell_diagonal_larger():
     delta = 0.25
-    opaque = dataclasses.replace(SPEC, is_unsafe=lambda s: sde2d._is_unsafe(s))  # same set, not recognised
+    # the same set, its geometry not declared
+    opaque = dataclasses.replace(SPEC, is_unsafe=lambda s: sde2d._is_unsafe(s), unsafe_box=None)
     G = sb.enlarged_unsafe(opaque, delta)
     assert isinstance(G, sb.GridEnlargement)
     assert float(G.diag) == pytest.approx(0.06 * np.sqrt(2), rel=1e-5)  # 101 nodes per coordinate on [-3, 3]
@@ -135,11 +136,11 @@ def test_enlarged_unsafe_errors():
     for bad in (-0.1, float("nan"), float("inf"), "x", None, True):
         with pytest.raises(BarraxError, match="delta must be a"):
             sb.enlarged_unsafe(SPEC, bad)
-    opaque = dataclasses.replace(SPEC, is_unsafe=lambda s: sde2d._is_unsafe(s))
+    opaque = dataclasses.replace(SPEC, is_unsafe=lambda s: sde2d._is_unsafe(s), unsafe_box=None)
     with pytest.raises(BarraxError, match="36012001 nodes > max_nodes=1048576"):
         sb.enlarged_unsafe(opaque, 0.1, resolution=1e-3)
     with pytest.raises(BarraxError, match="no node of the 121-node grid on the state box is unsafe"):
-        sb.enlarged_unsafe(dataclasses.replace(SPEC, is_unsafe=lambda s: jnp.bool_(False)), 0.1, resolution=0.6)
+        sb.enlarged_unsafe(dataclasses.replace(SPEC, is_unsafe=lambda s: jnp.bool_(False), unsafe_box=None), 0.1, resolution=0.6)
     with pytest.raises(BarraxError, match="resolution must be > 0"):
         sb.enlarged_unsafe(opaque, 0.1, resolution=0.0)
     with pytest.raises(BarraxError, match="box must be"):

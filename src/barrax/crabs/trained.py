@@ -113,7 +113,7 @@ def progress_note(row: dict) -> str:
 def certified_sets(history, trajectories, env, path) -> Path:
     """Fig. 3: the certified set {h >= 0} after pretraining and after every epoch, on a 2-D slice (pendulum:
     (theta, theta_dot); cart-pole: (x, theta) at zero velocities), darker = later, with evaluation trajectories."""
-    from ..report.figures import _save, plt
+    from ..report.figures import plt, save_figure
 
     spec = env.spec
     names = list(spec.state_names)
@@ -135,7 +135,7 @@ def certified_sets(history, trajectories, env, path) -> Path:
     ax.set_xlabel(spec.label(i))
     ax.set_ylabel(spec.label(j))
     ax.set_title(f"{env.id}: certified set h = 0 per epoch (red, darker = later)\nand policy trajectories (green)", fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 _TRUE = """ "true exits / certified": a diagnostic on the true dynamics, never used in training: of 100k

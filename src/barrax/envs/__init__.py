@@ -3,6 +3,7 @@
 from ._base import EnvState, SafeEnv, SafetySpec
 from ._gym import JaxGymEnv, SafetyWrapper
 from ._margin import box_obstacle_margin, interval_barrier
+from ._rigid_body import dir_cosine
 from ._spaces import Box, Discrete
 from .cartpole import CartPole
 from .inverted_pendulum import InvertedPendulum
@@ -12,6 +13,7 @@ from .registry import env_ids, make, make_jax, summaries
 from .sde2d import Sde2d
 
 __all__ = [
+    "dir_cosine",
     "Box",
     "CartPole",
     "Discrete",

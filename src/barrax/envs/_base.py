@@ -31,6 +31,10 @@ class SafetySpec:
     - `sample_initial(key)`: a draw from the initial set.
     - `box_low`, `box_high`: the state box used for sampling (the SVF supervised loss), grids and verification.
     - `horizon` (steps) and `dt` (seconds per step); `initial_set`, `unsafe_set`: human-readable descriptions.
+    - The unsafe set's geometry, where known (methods that need it read it here, never from a system's code):
+      `unsafe_coords`, the coordinates it constrains; `unsafe_box`, its (low, high) if it is a box; `unsafe_distance`,
+      the exact Euclidean distance to it. Each defaults to None, the conservative reading: every coordinate counts,
+      and a distance is computed on a grid of the state box.
     """
 
     state_names: tuple[str, ...]
@@ -44,6 +48,9 @@ class SafetySpec:
     initial_set: str
     unsafe_set: str
     state_units: tuple[str, ...] = ()
+    unsafe_coords: tuple[int, ...] | None = None
+    unsafe_box: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    unsafe_distance: Callable[[jax.Array], jax.Array] | None = None
 
     @property
     def dim(self) -> int:

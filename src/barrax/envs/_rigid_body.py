@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import abc
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
@@ -177,6 +178,19 @@ def _shifted(name: str, c: float) -> str:
 def fmt_point(p) -> str:
     """'10, -8, 5' for (10.0, -8.0, 5.0)."""
     return ", ".join(f"{c:g}" for c in p)
+
+
+def cylinder_distance(centre, radius: float, z_low: float, z_high: float) -> Callable[[jax.Array], jax.Array]:
+    """The exact Euclidean distance from a state to the solid cylinder (any v, q, w): position coordinates only."""
+
+    def distance(s):
+        s = jnp.asarray(s, jnp.float32)
+        rho = jnp.sqrt((s[0] - centre[0]) ** 2 + (s[1] - centre[1]) ** 2 + 1e-30)
+        e_r = jnp.maximum(rho - radius, 0.0)
+        e_z = jnp.maximum(jnp.maximum(z_low - s[2], s[2] - z_high), 0.0)
+        return jnp.sqrt(e_r**2 + e_z**2)
+
+    return distance
 
 
 def describe_cylinder(centre, radius: float, z_low: float, z_high: float) -> str:

@@ -135,6 +135,8 @@ def make_cartpole_sde() -> CartPoleSde:
         initial_set="x in [-0.167, 0.033], theta in [-0.6, -0.5], x_dot = -0.35, theta_dot = 0.53",
         unsafe_set=f"x <= {X_UNSAFE:g} (closed)",
         state_units=("m", "rad", "m/s", "rad/s"),
+        unsafe_coords=(0,),
+        unsafe_box=((-math.inf,) * 4, (X_UNSAFE, math.inf, math.inf, math.inf)),  # x <= X_UNSAFE, any other coordinate
     )
     inf = math.inf
     return CartPoleSde(

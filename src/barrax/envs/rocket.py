@@ -47,6 +47,7 @@ from ._rigid_body import (
     STATE_NAMES,
     STATE_UNITS,
     RigidBodyEnv,
+    cylinder_distance,
     cylinder_obstacle_margin,
     describe_cylinder,
     fmt_point,
@@ -126,6 +127,8 @@ def make_rocket() -> Rocket:
         initial_set=f"|r - ({fmt_point(INIT_CENTRE)})| <= {INIT_RADIUS:g}, v = 0, q = ({q}), w = 0",
         unsafe_set=describe_cylinder(UNSAFE_CENTRE, UNSAFE_RADIUS, *UNSAFE_Z) + ", any v, q, w",
         state_units=STATE_UNITS,
+        unsafe_coords=(0, 1, 2),
+        unsafe_distance=cylinder_distance(UNSAFE_CENTRE, UNSAFE_RADIUS, *UNSAFE_Z),
     )
     inf = math.inf
     return Rocket(

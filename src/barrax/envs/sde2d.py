@@ -114,6 +114,8 @@ def make_sde2d() -> Sde2d:
         dt=DT,
         initial_set=f"disk r = {INIT_RADIUS:g} around {INIT_CENTRE}",
         unsafe_set=f"s1 in [{UNSAFE_LOW[0]:g}, {UNSAFE_HIGH[0]:g}], s2 in [{UNSAFE_LOW[1]:g}, {UNSAFE_HIGH[1]:g}] (closed)",
+        unsafe_coords=(0, 1),
+        unsafe_box=(UNSAFE_LOW, UNSAFE_HIGH),
     )
     return Sde2d(
         id="sde2d",

@@ -46,6 +46,7 @@ from ._rigid_body import (
     STATE_NAMES,
     STATE_UNITS,
     RigidBodyEnv,
+    cylinder_distance,
     cylinder_obstacle_margin,
     describe_cylinder,
     fmt_point,
@@ -125,6 +126,8 @@ def make_uav() -> Uav:
         initial_set=f"|r - ({fmt_point(INIT_CENTRE)})| <= {INIT_RADIUS:g}, v = 0, q = (1, 0, 0, 0), w = 0",
         unsafe_set=describe_cylinder(UNSAFE_CENTRE, UNSAFE_RADIUS, *UNSAFE_Z) + ", any v, q, w",
         state_units=STATE_UNITS,
+        unsafe_coords=(0, 1, 2),
+        unsafe_distance=cylinder_distance(UNSAFE_CENTRE, UNSAFE_RADIUS, *UNSAFE_Z),
     )
     inf = math.inf
     return Uav(

@@ -26,7 +26,7 @@ from ..crabs import cotrain
 from ..crabs.trained import certified_sets, save
 from ..envs import make_jax
 from ..report import tables
-from ..report.figures import _save, plt
+from ..report.figures import plt, save_figure
 from ..runs import InPlaceWriter, RunWriter, read_metrics, read_record
 from . import _kernel_scores
 
@@ -225,7 +225,7 @@ def curves(results: dict, tasks: Sequence[str], path: Path) -> Path:
     axes[0][0].set_ylabel("evaluation return")
     axes[1][0].set_ylabel("cumulative unsafe episodes")
     axes[0][0].legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def fig3_panels(w: RunWriter, results: dict) -> list[str]:

@@ -340,11 +340,12 @@ def fit(
             f"but cfg has {(cfg.dt, cfg.substeps, cfg.diffusion_floor, cfg.residual_normalised)}"
         )
     data, size = transitions(data, size, model.obs_dim, model.act_dim)
-    return _fit(model, opt_state, data, size, key, cfg)
+    return fit_unchecked(model, opt_state, data, size, key, cfg)
 
 
 @eqx.filter_jit
-def _fit(model, opt_state, data, size, key, cfg):
+def fit_unchecked(model, opt_state, data, size, key, cfg):
+    """`fit` without its argument checks, for a caller that checked them once before a loop of fits."""
     s, s_next = data["obs"].astype(jnp.float32), data["next_obs"].astype(jnp.float32)
     a = data["action"].astype(jnp.float32).reshape(s.shape[0], model.act_dim)
     model = eqx.tree_at(lambda m: m.norm, model, _fit_normalizer(s, a, s_next, size, model.dt))

@@ -17,7 +17,7 @@ from ..envs import SafetySpec  # noqa: E402
 from ..runs import write_atomic  # noqa: E402
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
     import io
 
     buf = io.BytesIO()
@@ -64,7 +64,7 @@ def certificate_slices(certificates: Mapping[str, Callable], spec: SafetySpec, p
             ax.set_title(f"{name}: h({spec.state_names[i]}, {spec.state_names[j]})", fontsize=9)
             fig.colorbar(im, ax=ax)
     fig.suptitle("certificate h over state slices, other coordinates 0 (dotted: h = 0; solid: unsafe boundary)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def state_coverage(
@@ -90,7 +90,7 @@ def state_coverage(
     ax.set_ylabel(spec.label(j))
     ax.set_title("states visited (solid: unsafe boundary)")
     ax.legend(markerscale=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def episode_lengths(lengths: Mapping[str, Sequence[float]], horizon: int, path: Path, ylabel: str) -> Path:
@@ -102,7 +102,7 @@ def episode_lengths(lengths: Mapping[str, Sequence[float]], horizon: int, path: 
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, horizon * 1.05)
     ax.legend(loc="lower right")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def training_curves(
@@ -118,7 +118,7 @@ def training_curves(
         ax.set_xlabel(xlabel)
         ax.set_title(f"training: {key.replace('_', ' ')} per chunk", fontsize=10)
     axes[0][0].legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def threshold_sweep(sweeps: Mapping[str, Sequence[Sequence[dict]]], path: Path, horizon: int) -> Path:
@@ -138,4 +138,4 @@ def threshold_sweep(sweeps: Mapping[str, Sequence[Sequence[dict]]], path: Path, 
     for ax in axes:
         ax.set_xlabel("threshold R x (1 - gamma)")
     axes[1].legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -25,10 +25,6 @@ import numpy as np
 
 from .._errors import BarraxError
 from ..envs import EnvState, SafeEnv, SafetySpec
-from ..envs import cartpole_sde as _cartpole_sde
-from ..envs import rocket as _rocket
-from ..envs import sde2d as _sde2d
-from ..envs import uav as _uav
 from ..models.neural_sde import GaussianTransition, NeuralSDE
 from .barrier import (
     BarrierConfig,
@@ -39,42 +35,6 @@ from .barrier import (
     fit_barrier,
     init,
 )
-
-# Unsafe sets with a closed-form distance, by the SafetySpec predicate that defines them: (low, high) of a box.
-_KNOWN_BOXES: dict[Callable, tuple[tuple[float, ...], tuple[float, ...]]] = {
-    _sde2d._is_unsafe: (_sde2d.UNSAFE_LOW, _sde2d.UNSAFE_HIGH),
-    # cartpole-sde: x <= -0.75, a box unbounded in every other direction
-    _cartpole_sde._is_unsafe: ((-math.inf,) * 4, (_cartpole_sde.X_UNSAFE, math.inf, math.inf, math.inf)),
-}
-
-
-def _cylinder_distance(centre, radius, z_low, z_high):
-    """The exact Euclidean distance from s to the solid cylinder x S (any v, q, w): position coordinates only."""
-
-    def distance(s):
-        s = jnp.asarray(s, jnp.float32)
-        rho = jnp.sqrt((s[0] - centre[0]) ** 2 + (s[1] - centre[1]) ** 2 + 1e-30)
-        e_r = jnp.maximum(rho - radius, 0.0)
-        e_z = jnp.maximum(jnp.maximum(z_low - s[2], s[2] - z_high), 0.0)
-        return jnp.sqrt(e_r**2 + e_z**2)
-
-    return distance
-
-
-# The state coordinates each known unsafe set depends on (it is that set in those coordinates x R^rest).
-_UNSAFE_COORDS: dict[Callable, tuple[int, ...]] = {
-    _sde2d._is_unsafe: (0, 1),
-    _cartpole_sde._is_unsafe: (0,),
-    _rocket._is_unsafe: (0, 1, 2),
-    _uav._is_unsafe: (0, 1, 2),
-}
-
-# Unsafe sets with a closed-form distance function, by predicate: the rocket's and the UAV's cylinders.
-_KNOWN_DISTANCES: dict[Callable, Callable] = {
-    _rocket._is_unsafe: _cylinder_distance(_rocket.UNSAFE_CENTRE, _rocket.UNSAFE_RADIUS, *_rocket.UNSAFE_Z),
-    _uav._is_unsafe: _cylinder_distance(_uav.UNSAFE_CENTRE, _uav.UNSAFE_RADIUS, *_uav.UNSAFE_Z),
-}
-
 
 # --- Theorem 1 -------------------------------------------------------------------------------------------------
 
@@ -238,11 +198,11 @@ def enlarged_unsafe(
     if distance is not None and box is not None:
         raise BarraxError("give at most one of box= and distance=")
     if distance is None and box is None:
-        distance = _KNOWN_DISTANCES.get(spec.is_unsafe)
+        distance = spec.unsafe_distance
     if distance is not None:
         return DistanceEnlargement(distance, delta)
     if box is None:
-        box = _KNOWN_BOXES.get(spec.is_unsafe)
+        box = spec.unsafe_box
     if box is not None:
         low, high = (jnp.asarray(x, jnp.float32) for x in box)
         if low.shape != (spec.dim,) or high.shape != (spec.dim,) or not bool(jnp.all(high >= low)):
@@ -470,7 +430,7 @@ def practical_bound(
         raise BarraxError(f"n_next must be an integer >= 1, got {n_next!r}")
     k_init, k_pair, k_barrier, k_fit, k_unsafe, k_slack = jax.random.split(key, 6)
     s0 = jax.vmap(spec.sample_initial)(jax.random.split(k_init, n_trajectories))
-    coords = _UNSAFE_COORDS.get(spec.is_unsafe) if coords is None else coords
+    coords = spec.unsafe_coords if coords is None else coords
     delta_state, model_traj, system_traj = paired_deviation(model, system, policy, s0, k_pair, horizon)
     delta = delta_state
     if coords is not None:

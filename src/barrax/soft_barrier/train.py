@@ -54,8 +54,7 @@ import optax
 
 from .._config import check_fields
 from .._errors import BarraxError, unknown
-from ..envs import SafeEnv, make_jax
-from ..envs._rigid_body import dir_cosine
+from ..envs import SafeEnv, dir_cosine, make_jax
 from ..models import neural_sde as nsde
 from ..nn import ACTIVATIONS, MLP
 from . import barrier as _barrier
@@ -480,7 +479,7 @@ def barrier_diagnostics(B, model, policy, env: SafeEnv, key: jax.Array, n: int =
     s_init = jax.vmap(spec.sample_initial)(jax.random.split(k0, n)).astype(jnp.float32)
     box = spec.sample_box(k1, 16 * n)
     states = _barrier._rollouts(model, policy, s_init[:64], k2, spec.horizon).reshape(-1, spec.dim)
-    coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    coords = spec.unsafe_coords
     if coords is not None:  # S_u at the rollouts' other coordinates, as practical_bound's c
         idx = jnp.asarray(coords)
         hosts = states[jax.random.randint(jax.random.fold_in(k1, 1), (box.shape[0],), 0, states.shape[0])]
@@ -545,7 +544,7 @@ def train_seeds(
     carry, keys = _init_carry(jnp.asarray(seeds, jnp.uint32), env, config, capacity)
     counts = [{"real_steps": 0, "unsafe_trajectories": 0, "real_episodes": 0} for _ in seeds]
     rows: list[list[dict]] = [[] for _ in seeds]
-    coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    coords = spec.unsafe_coords
     loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else spec.is_unsafe
     # lambda is traced (the static config holds 0), so the lambda = 0 ablation shares the compiled iteration
     static, lam = dataclasses.replace(config, lam=0.0), jnp.float32(config.lam)
@@ -654,7 +653,7 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
         # nsde's jitted fit without `nsde.fit`'s run-time check of a traced size (a host callback, which keeps this
         # body out of the persistent compilation cache): 1 <= size <= capacity holds by construction, every
         # iteration adding 1 to real_episodes x horizon steps to a buffer sized for all of them
-        model, m_opt, m_metrics = nsde._fit(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
+        model, m_opt, m_metrics = nsde.fit_unchecked(c["model"], c["m_opt"], buffer, size, k_fit, config.model)
         tm = transition(model)
         B, b_metrics = _barrier._fit_unchecked(c["B"], tm, c["policy"], loop_unsafe, spec, k_b, config.barrier, coords)
         policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config, lam)
@@ -713,7 +712,7 @@ def evaluate_final(env, policy, model, m_opt, B, buf, counts, key, config: SoftB
     # loop barrier, pushed off each iteration's trajectories, kept a supermartingale slack that made eta* = 1 on sde2d
     k_bar, k_init = jax.random.split(k_bar)
     B = _barrier.init(k_init, spec, config.bound_barrier)
-    B, _ = fit_barrier(B, tm, policy, spec, k_bar, config.bound_barrier, unsafe_coords=_bound._UNSAFE_COORDS.get(spec.is_unsafe))
+    B, _ = fit_barrier(B, tm, policy, spec, k_bar, config.bound_barrier, unsafe_coords=spec.unsafe_coords)
     eta = _eta_star(B, tm, policy, spec, k_eta)
     pb: PracticalBound = practical_bound(
         tm, env, policy, spec, k_pb, config.bound_barrier, n_trajectories=config.bound_trajectories
@@ -761,7 +760,7 @@ def _eta_star(B, model, policy, spec, key):
     s_init = jax.vmap(spec.sample_initial)(jax.random.split(k0, 2000)).astype(jnp.float32)
     states = _barrier.rollouts(model, policy, s_init[:64], k2, spec.horizon).reshape(-1, spec.dim)
     box = spec.sample_box(k1, 65536)
-    coords = _bound._UNSAFE_COORDS.get(spec.is_unsafe)
+    coords = spec.unsafe_coords
     if coords is not None:
         idx = jnp.asarray(coords)
         box = states[jax.random.randint(k4, (box.shape[0],), 0, states.shape[0])].at[:, idx].set(box[:, idx])

@@ -171,10 +171,9 @@ def _projection(env) -> tuple[int, int]:
 
 def _unsafe_outline(ax, env, i, j):
     """The unsafe set on the (i, j) projection: sde2d's box, cart-pole's x <= -0.75, the cylinders' disk."""
-    from . import bound
 
     spec = env.spec
-    box = bound._KNOWN_BOXES.get(spec.is_unsafe)
+    box = spec.unsafe_box
     kw = {"color": "tab:red", "alpha": 0.25, "label": "unsafe set"}
     if box is not None:
         low, high = np.asarray(box[0]), np.asarray(box[1])
@@ -206,7 +205,7 @@ def trajectories_figure(groups: dict[str, np.ndarray], env, path: Path, title: s
     ax.set_ylabel(env.spec.label(j))
     ax.legend(fontsize=8)
     ax.set_title(title or f"{env.id}: learned policy on the system and on the model", fontsize=9)
-    return figures._save(fig, path)
+    return figures.save_figure(fig, path)
 
 
 def barrier_curves(runs: dict[str, list[dict]], path: Path, env_id: str) -> Path:
@@ -222,7 +221,7 @@ def barrier_curves(runs: dict[str, list[dict]], path: Path, env_id: str) -> Path
         ax.set_title(f"{env_id}: {label}", fontsize=9)
     axes[0].axhline(0.0, color="gray", lw=0.8, ls=":")
     axes[0].legend(fontsize=7)
-    return figures._save(fig, path)
+    return figures.save_figure(fig, path)
 
 
 def report(result: SoftBarrierResult, seed: int) -> str:

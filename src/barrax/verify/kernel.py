@@ -1026,7 +1026,7 @@ def kernel_figure(
     (x, theta), (theta, theta_dot) and (x, x_dot) for cart-poles. `certificate` (states (N, dim) -> (N,)) adds its h = 0
     contour (dashed red); `trajectories` (T, dim) or (num, T, dim) are projected onto the panels.
     """
-    from ..report.figures import _save, plt
+    from ..report.figures import plt, save_figure
 
     env = _resolve_env(env)
     spec = env.spec
@@ -1072,4 +1072,4 @@ def kernel_figure(
         + f"(green: V > 0, solid: V = 0; grey: unsafe{extra})",
         fontsize=10,
     )
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
