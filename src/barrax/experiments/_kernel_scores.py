@@ -17,8 +17,7 @@ HEADERS = ["certificate", "kernel nodes", "certified nodes", "soundness", "cover
 
 def has_kernel(env_id: str) -> bool:
     """Whether barrax computes a viability kernel for `env_id` (JAX dynamics, 2 or 4 state coordinates)."""
-    from ..envs import make
-    from ..envs._base import SafeEnv
+    from ..envs import SafeEnv, make
 
     env = make(env_id)
     return isinstance(env, SafeEnv) and env.spec.dim in GRIDS["quick"]
