@@ -267,7 +267,7 @@ def test_the_jitted_fit_of_a_checked_size_holds_no_host_callback():
     opt_state = ns.init_optimizer(model, TINY)
     good = {k: np.asarray(v) for k, v in box_data(1, 16).items()}
     data, size = transitions(good, 16, 2, 1)
-    assert "callback" not in ns._fit.lower(model, opt_state, data, size, jax.random.key(2), TINY).as_text()
+    assert "callback" not in ns.fit_unchecked.lower(model, opt_state, data, size, jax.random.key(2), TINY).as_text()
     outer = jax.jit(lambda n: ns.fit(model, opt_state, good, n, jax.random.key(2), TINY)[2])
     assert "callback" in outer.lower(3).as_text()
 
