@@ -185,3 +185,43 @@ def test_a_record_whose_config_lacks_fields_is_corrupt_not_defaulted(run_copy):
     (run_copy / "config.json").write_text(json.dumps(record))
     with pytest.raises(BarraxError, match=r"config.dqn is corrupt: it lacks the field\(s\) gamma"):
         barrax.load(run_copy)
+
+
+def test_a_committed_report_records_its_provenance_and_a_run_does_not(tmp_path, monkeypatch):
+    import datetime
+    import sys
+
+    from barrax import runs
+
+    monkeypatch.setattr(sys, "argv", ["/venv/bin/barrax", "experiment", "verify-table", "--out", "a b"])
+    with RunWriter(tmp_path / "report") as w:
+        w.json("results.json", {"preset": "quick", "results": {"x": 1}})
+        w.text("report.md", "# r")
+        w.commit()
+    data = json.loads((tmp_path / "report" / "results.json").read_text())
+    assert data["preset"] == "quick" and data["results"] == {"x": 1}  # the experiment's own keys are untouched
+    p = data["provenance"]
+    keys = {"barrax_version", "jax_version", "python", "git", "command", "hardware", "started", "finished", "wall_time_s"}
+    assert set(p) == keys
+    assert p["barrax_version"] == barrax.__version__ and p["jax_version"] == jax.__version__
+    assert p["command"] == "barrax experiment verify-table --out 'a b'"
+    assert p["git"] is None or (len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool))
+    hw = p["hardware"]
+    assert set(hw) == {"machine", "cpu_model", "cpu_count", "cpus_usable", "memory_total_bytes", "jax_backend", "jax_devices"}
+    assert hw["cpu_count"] >= 1 and hw["jax_backend"] == jax.default_backend() and hw["jax_devices"]
+    started, finished = (datetime.datetime.fromisoformat(p[k]) for k in ("started", "finished"))
+    assert started.utcoffset() == datetime.timedelta(0) and started <= finished and p["wall_time_s"] >= 0
+
+    with InPlaceWriter(tmp_path / "resumed") as w:  # the resuming experiments' writer stamps its report too
+        w.json("results.json", {"n": 1})
+        w.commit()
+    assert json.loads((tmp_path / "resumed" / "results.json").read_text())["provenance"]["command"].startswith("barrax ")
+
+    with RunWriter(tmp_path / "run") as w:  # a run (no results.json) is not stamped
+        w.json("config.json", {"format": 1, "method": "svf", "config": {}})
+        w.commit()
+    assert "provenance" not in json.loads((tmp_path / "run" / "config.json").read_text())
+
+    monkeypatch.setattr(runs, "__file__", str(tmp_path / "runs.py"))  # a package outside any git checkout
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))
+    assert runs.provenance(0.0, 1.5)["git"] is None and runs.provenance(0.0, 1.5)["wall_time_s"] == 1.5
