@@ -34,6 +34,9 @@ nav:
   - API reference: api.md
   - Design decisions: design-decisions.md
   - Development: development.md
+  - Results:
+      - Overview: results/index.md
+      - verify-table (quick): results/verify-table-quick.md
   - Notes:
       - Status: notes/status.md
       - SVF online: notes/svf-online-results.md
