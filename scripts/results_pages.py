@@ -26,7 +26,6 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PRESETS = ("quick", "standard", "paper")
 LINK = re.compile(r"(!?)\[([^\]]*)\]\(([^)\s]+)((?:\s+\"[^\"]*\")?)\)")
 """A markdown link or image: `[text](target "title")`, `![alt](target)`."""
 
@@ -35,21 +34,21 @@ class ReportError(Exception):
     """A committed report that cannot be turned into a page (the message says which and why)."""
 
 
-def experiment_names() -> list[str]:
+def experiment_presets() -> dict[str, list[str]]:
+    """barrax's experiments (`barrax experiments`), each with its presets."""
     from barrax.experiments import EXPERIMENTS
 
-    return sorted(EXPERIMENTS)
+    return {name: sorted(EXPERIMENTS[name].PRESETS) for name in sorted(EXPERIMENTS)}
 
 
-def split_name(name: str, experiments: list[str]) -> tuple[str, str]:
-    """`verify-table-quick` -> (`verify-table`, `quick`), against barrax's experiment names and presets."""
+def split_name(name: str, experiments: dict[str, list[str]]) -> tuple[str, str]:
+    """`verify-table-quick` -> (`verify-table`, `quick`), against barrax's experiments and their presets."""
     for exp in sorted(experiments, key=len, reverse=True):
         preset = name[len(exp) + 1 :]
-        if name.startswith(exp + "-") and preset in PRESETS:
+        if name.startswith(exp + "-") and preset in experiments[exp]:
             return exp, preset
-    raise ReportError(
-        f"results/{name}: not <experiment>-<preset> (experiments: {', '.join(experiments)}; presets: {', '.join(PRESETS)})"
-    )
+    known = "; ".join(f"{e}: {', '.join(p)}" for e, p in experiments.items())
+    raise ReportError(f"results/{name}: not <experiment>-<preset> (the experiments and their presets: {known})")
 
 
 def _gib(n: int | None) -> str | None:
@@ -147,7 +146,7 @@ def read_report(d: Path) -> tuple[str, dict | None, list[Path]]:
     return (d / "report.md").read_text(), prov, figs
 
 
-def generate(root: Path, out: Path, experiments: list[str]) -> list[str]:
+def generate(root: Path, out: Path, experiments: dict[str, list[str]]) -> list[str]:
     """Write the pages for `root/results/*` into `out` (the future `docs/results/`); returns the page names."""
     results = root / "results"
     dirs = sorted(d for d in results.iterdir() if d.is_dir()) if results.is_dir() else []
@@ -212,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             fresh = Path(tmp) / "results"
-            names = generate(root, fresh, experiment_names())
+            names = generate(root, fresh, experiment_presets())
             if args.check:
                 diff = differences(fresh, docs)
                 nav = missing_from_nav(root, names)
