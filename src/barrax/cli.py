@@ -13,11 +13,11 @@ import sys
 import time
 from dataclasses import dataclass, make_dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TypeVar, cast
 
 import tyro
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from ._errors import BarraxError, unknown
 from .methods import METHODS, Method
@@ -25,6 +25,7 @@ from .methods import get as get_method
 from .runs import check_out
 
 console = Console(stderr=True)
+T = TypeVar("T")
 
 
 def _out() -> Console:
@@ -33,12 +34,13 @@ def _out() -> Console:
     return c if c.is_terminal else Console(width=200)
 
 
-def _parse(cls, args: list[str], prog: str, default=None):
+def _parse(cls: type[T], args: list[str], prog: str, default: T | None = None) -> T:
     """tyro.cli with its error boxes folded into one `error:` line (exit 2)."""
     buf = io.StringIO()
     try:
         with contextlib.redirect_stderr(buf):
-            return tyro.cli(cls, args=args, prog=prog, default=default)
+            # tyro returns a `cls`; its stubs take default=None (no defaults) as the output type's own `| None`
+            return cast(T, tyro.cli(cls, args=args, prog=prog, default=default))
     except SystemExit as e:
         text = buf.getvalue()
         if e.code in (0, None):
@@ -82,9 +84,9 @@ class _Lines:
     def __exit__(self, *exc) -> None:
         return None
 
-    def add_task(self, description: str, total: float | None = None, **_) -> int:
+    def add_task(self, description: str, total: float | None = None, **_) -> TaskID:
         self.tasks.append({"description": description, "total": total, "completed": None, "printed": -float("inf")})
-        return len(self.tasks) - 1
+        return TaskID(len(self.tasks) - 1)
 
     def update(self, task: int, completed=None, total=None, description=None, **_) -> None:
         t = self.tasks[task]
@@ -402,7 +404,7 @@ def run_eval(cmd: Eval) -> None:
     import jax
 
     from . import gym, svf
-    from .envs import SafetyWrapper, make
+    from .envs import SafetyWrapper, make_jax
     from .evaluate import rollout_gym, summarize
     from .filters import ShieldWrapper
     from .policies import Uniform
@@ -432,7 +434,7 @@ def run_eval(cmd: Eval) -> None:
     evaluation = svf.evaluate(cfg, run.q, jax.random.key(cmd.seed))
     rows = metric_rows(evaluation, cfg.validity_alpha)
     if cmd.gym_episodes:
-        system = make(run.env_id)
+        system = make_jax(run.env_id)  # an svf run's system has JAX dynamics
         gym_id = system.reference_gym_id or run.env_id
         base = SafetyWrapper(gymnasium.make(gym_id), system.spec.is_unsafe) if system.reference_gym_id else gym.make(gym_id)
         eps = rollout_gym(
@@ -592,7 +594,7 @@ def run_experiment(cmd: Experiment) -> None:
     if not cmd.resume:
         check_out(out, cmd.overwrite)
     with _progress() as bar:
-        tasks: dict[str, int] = {}
+        tasks: dict[str, TaskID] = {}
 
         def progress(label, i, n):
             if label not in tasks:

@@ -21,6 +21,7 @@ import tempfile
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -180,11 +181,12 @@ def _spaces(arrays, env_id, where):
             raise BarraxError(
                 f"{where}: {env_id}'s observation/action shapes are {shapes}; the arrays have ({obs_dim},), ({act_dim},)"
             )
-        # the env's bounds, with the arrays' float32 dtype (what is stored)
-        bounds = [np.asarray(b, np.float32) for b in (env.observation_space.low, env.observation_space.high)]
-        obs_space = gymnasium.spaces.Box(*bounds, (obs_dim,), np.float32)
-        bounds = [np.asarray(b, np.float32) for b in (env.action_space.low, env.action_space.high)]
-        act_space = gymnasium.spaces.Box(*bounds, (act_dim,), np.float32)
+        # flat Box spaces, as the shapes say (n,) of both; the env's bounds, with the arrays' float32 dtype (what is stored)
+        assert isinstance(env.observation_space, gymnasium.spaces.Box) and isinstance(env.action_space, gymnasium.spaces.Box)
+        low, high = (np.asarray(b, np.float32) for b in (env.observation_space.low, env.observation_space.high))
+        obs_space = gymnasium.spaces.Box(low, high, (obs_dim,), np.float32)
+        low, high = (np.asarray(b, np.float32) for b in (env.action_space.low, env.action_space.high))
+        act_space = gymnasium.spaces.Box(low, high, (act_dim,), np.float32)
     finally:
         env.close()
     return spec, obs_space, act_space
@@ -457,7 +459,8 @@ def _load_minari(data_path: Path, source) -> tuple[dict, dict]:
             )
     if total < 1:
         raise BarraxError(f"{where}: the dataset has no episodes")
-    rows = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "costs")}
+    rows: dict[str, list] = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    cost_rows: list | None = []  # None once an episode has no costs
     try:
         import h5py  # noqa: F401
     except ImportError as e:
@@ -480,15 +483,17 @@ def _load_minari(data_path: Path, source) -> tuple[dict, dict]:
             rows["rewards"].append(rewards)
             rows["terminals"].append(terms)
             rows["timeouts"].append(truncs)
-            if costs is not None and rows["costs"] is not None and len(costs) in (n, n + 1):
-                rows["costs"].append(costs[len(costs) - n :])
+            if costs is not None and cost_rows is not None and len(costs) in (n, n + 1):
+                cost_rows.append(costs[len(costs) - n :])
             else:
-                rows["costs"] = None
+                cost_rows = None
     except BarraxError:
         raise
     except Exception as e:  # h5py/Minari raise OSError, KeyError, ValueError, ... for damaged files
         raise BarraxError(f"{where}: damaged or unreadable Minari dataset at {data_path}: {e!r}") from e
-    arrays = {k: np.concatenate(v) for k, v in rows.items() if v is not None}
+    arrays = {k: np.concatenate(v) for k, v in rows.items()}
+    if cost_rows is not None:
+        arrays["costs"] = np.concatenate(cost_rows)
     arrays = check_arrays(arrays, where)
     if isinstance(meta.get("barrax"), dict):
         return arrays, meta["barrax"]
@@ -502,7 +507,7 @@ def _load_minari(data_path: Path, source) -> tuple[dict, dict]:
 
 def _from_d4rl(raw: dict, source, fmt: str) -> tuple[dict, dict]:
     where = f"load {source}"
-    info = {"source": str(source), "format": fmt}
+    info: dict[str, Any] = {"source": str(source), "format": fmt}
     if "next_observations" not in raw:
         flat = check_arrays({**raw, "next_observations": raw["observations"]}, where)
         ends = flat["terminals"] | flat["timeouts"]

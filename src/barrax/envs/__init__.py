@@ -9,7 +9,7 @@ from .cartpole import CartPole
 from .inverted_pendulum import InvertedPendulum
 from .mujoco import GymSystem
 from .pendulum import Pendulum
-from .registry import env_ids, make, make_jax, summaries
+from .registry import env_ids, make, make_gym_system, make_jax, summaries
 from .sde2d import Sde2d
 
 __all__ = [
@@ -30,6 +30,7 @@ __all__ = [
     "env_ids",
     "interval_barrier",
     "make",
+    "make_gym_system",
     "make_jax",
     "summaries",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -137,6 +137,18 @@ class EulerMaruyamaStep:
     """Mixin for stochastic systems with a drift integrated by `dynamics`, a `diffusion(s)` matrix G (d, m) and a
     step length `dt`: `step` adds one Euler-Maruyama increment sqrt(dt) * G(s) @ xi, xi ~ N(0, I_m), to the
     deterministic step. Put it before `SafeEnv` in the bases."""
+
+    if TYPE_CHECKING:  # what the mixin uses of the SafeEnv it is mixed into (declared for the type checker only)
+        spec: SafetySpec
+        dt: float
+
+        def diffusion(self, s: jax.Array) -> jax.Array: ...
+
+        def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array: ...
+
+        def _finish_step(
+            self, state: EnvState, action: jax.Array, s_next: jax.Array
+        ) -> tuple[EnvState, jax.Array, jax.Array, dict]: ...
 
     def step(self, key, state, action):
         xi = jax.random.normal(key, (self.noise_dim,), jnp.float32)

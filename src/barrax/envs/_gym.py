@@ -53,7 +53,7 @@ class JaxGymEnv(gymnasium.Env):
         self._step = jax.jit(env.step)
         self._reset = jax.jit(env.reset)
         self._state = None
-        self._key = None
+        self._key: jax.Array | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -66,6 +66,7 @@ class JaxGymEnv(gymnasium.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
+        assert self._key is not None  # reset() sets the key with the state
         if isinstance(self.env.action_space, Discrete):
             a = np.int32(action)
         else:

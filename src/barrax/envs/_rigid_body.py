@@ -25,12 +25,14 @@ import abc
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 
 from ._base import EulerMaruyamaStep, SafeEnv
 from ._margin import _SLOPE
+from ._spaces import Box
 
 STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "q0", "q1", "q2", "q3", "wx", "wy", "wz")
 STATE_UNITS = ("m", "m", "m", "m/s", "m/s", "m/s", "", "", "", "", "rad/s", "rad/s", "rad/s")
@@ -91,9 +93,11 @@ class RigidBodyEnv(EulerMaruyamaStep, SafeEnv):
     substeps: int = 1
     position_noise: float = 0.1
     velocity_noise: float = 0.05
+    if TYPE_CHECKING:  # a rigid body's actions are forces: always a Box (declared for the type checker only)
+        action_space: Box
 
     @abc.abstractmethod
-    def wrench(self, s, a):
+    def wrench(self, s, a) -> tuple[jax.Array, jax.Array]:
         """(F_B, M_B): the body-frame force and moment of the (clipped) action `a` in state `s`."""
 
     def clip(self, a):

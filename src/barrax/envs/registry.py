@@ -60,6 +60,15 @@ def make_jax(env_id: str) -> SafeEnv:
     return env
 
 
+def make_gym_system(env_id: str) -> GymSystem:
+    """Like `make`, but only for black-box gymnasium (MuJoCo) systems."""
+    env = make(env_id)
+    if not isinstance(env, GymSystem):
+        gym_ids = [i for i in _REGISTRY if isinstance(make(i), GymSystem)]
+        raise unknown("black-box gymnasium system", env_id, gym_ids)
+    return env
+
+
 def summaries() -> list[dict[str, str]]:
     """One row per system for `barrax envs`."""
     return [make(i).summary() for i in _REGISTRY]

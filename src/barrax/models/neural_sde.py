@@ -47,7 +47,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 import diffrax
 import equinox as eqx
@@ -276,6 +276,7 @@ def euler_maruyama(
         diffrax.ControlTerm(lambda t, y, args: lx.DiagonalLinearOperator(args[1](y)), brownian),
     )
     sol = diffrax.diffeqsolve(terms, diffrax.Euler(), 0.0, dt, h, s, args=(drift, diffusion, a), max_steps=substeps)
+    assert sol.ys is not None  # diffeqsolve's default SaveAt(t1=True) saves the end state
     return sol.ys[-1]
 
 
@@ -403,6 +404,12 @@ def _fit_normalizer(s, a, s_next, size, dt) -> SDENormalizer:
     return SDENormalizer(in_mean, in_std, out_mean, out_std)
 
 
+@overload
+def _check_sa(model: NeuralSDE, s, a: None) -> tuple[jax.Array, None]: ...
+@overload
+def _check_sa(model: NeuralSDE, s, a: jax.ShapeDtypeStruct) -> tuple[jax.Array, jax.ShapeDtypeStruct]: ...
+@overload
+def _check_sa(model: NeuralSDE, s, a: Any) -> tuple[jax.Array, jax.Array]: ...
 def _check_sa(model: NeuralSDE, s, a):
     s = jnp.asarray(s, jnp.float32)
     if s.shape != (model.obs_dim,):

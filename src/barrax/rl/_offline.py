@@ -12,7 +12,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import equinox as eqx
 import jax
@@ -201,11 +201,12 @@ def normalizer(data_or_stats, enabled: bool, eps: float) -> Normalizer:
 
 
 def _host_qr(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    q, r = scipy.linalg.qr(np.asarray(z), mode="economic")
+    # mode="economic" returns (Q, R); scipy has no annotations, so pyright infers every mode's return at once
+    q, r = cast(tuple[np.ndarray, np.ndarray], scipy.linalg.qr(np.asarray(z), mode="economic"))
     return q.astype(np.float32), r.astype(np.float32)
 
 
-def orthogonal_matrix(key: jax.Array, shape: tuple[int, int], gain: float) -> jax.Array:
+def orthogonal_matrix(key: jax.Array, shape: tuple[int, ...], gain: float) -> jax.Array:
     """`jax.nn.initializers.orthogonal(gain)(key, shape)`, bit for bit, with the QR done by scipy on the host.
 
     Inside a jitted program XLA:CPU (jaxlib 0.10) runs LAPACK's QR on its intra-op thread pool and splits it over
@@ -216,7 +217,8 @@ def orthogonal_matrix(key: jax.Array, shape: tuple[int, int], gain: float) -> ja
     k = min(n, m)
     z = jax.random.normal(key, (max(n, m), k), jnp.float32)
     out = (jax.ShapeDtypeStruct(z.shape, jnp.float32), jax.ShapeDtypeStruct((k, k), jnp.float32))
-    q, r = jax.pure_callback(_host_qr, out, z, vmap_method="sequential")
+    # pure_callback returns arrays shaped as `out`; it has no return annotation (pyright infers its internals' types)
+    q, r = cast(tuple[jax.Array, jax.Array], jax.pure_callback(_host_qr, out, z, vmap_method="sequential"))
     x = q * jnp.sign(jnp.diagonal(r))[None, :]
     return jnp.array(gain, jnp.float32) * (x.T if n < m else x)
 
@@ -229,6 +231,7 @@ def orthogonal(mlp: MLP, key: jax.Array, last_gain: float = 1e-2) -> MLP:
     for i, (layer, k) in enumerate(zip(mlp.layers, keys, strict=True)):
         gain = last_gain if i == len(mlp.layers) - 1 else math.sqrt(2.0)
         w = orthogonal_matrix(k, layer.weight.shape, gain)
+        assert layer.bias is not None  # barrax.nn.MLP's layers have biases
         layers.append(eqx.tree_at(lambda lin: (lin.weight, lin.bias), layer, (w, jnp.zeros_like(layer.bias))))
     return eqx.tree_at(lambda m: m.layers, mlp, tuple(layers))
 
@@ -312,7 +315,7 @@ def params(module):
     return eqx.filter(module, eqx.is_array)
 
 
-def polyak(target, online, tau: float):
+def polyak(target, online, tau: float | jax.Array):
     """target + tau (online - target) on every array (exact where they are equal, e.g. the normaliser)."""
     return jax.tree.map(lambda t, o: t + tau * (o - t) if eqx.is_array(t) else t, target, online)
 
@@ -328,7 +331,8 @@ def q_value(critic: BoundedTwinCritic, obs: jax.Array, action: jax.Array) -> jax
 
 def typed_key(key) -> jax.Array:
     key = jnp.asarray(key)
-    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+    # jax.dtypes.issubdtype is public; jax re-exports it without `as`, which pyright reads as private
+    if not jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):  # pyright: ignore[reportPrivateImportUsage]
         raise BarraxError("train needs a typed key from jax.random.key(seed) (or a 1-D stack of them for seeds)")
     if key.ndim > 1:
         raise BarraxError(f"key must be one key or a 1-D stack of keys (one per seed), got shape {key.shape}")
@@ -388,8 +392,8 @@ def train(
     key: jax.Array,
     *,
     init_state=None,
-    action_low=-1.0,
-    action_high=1.0,
+    action_low: float | Sequence[float] = -1.0,
+    action_high: float | Sequence[float] = 1.0,
     on_chunk: Callable[[int, Any, dict], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ):

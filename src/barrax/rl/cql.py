@@ -26,9 +26,9 @@ units everywhere else.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import equinox as eqx
 import jax
@@ -323,7 +323,8 @@ def update(state: CQLState, batch: Mapping[str, jax.Array], key: jax.Array, cfg:
     log_alpha, alpha_opt = state.log_alpha, state.alpha_opt
     if cfg.autotune:
         al_update, alpha_opt = optax.adam(cfg.alpha_lr).update(al_grad, state.alpha_opt, state.log_alpha)
-        log_alpha = optax.apply_updates(state.log_alpha, al_update)
+        # apply_updates returns the params' own structure (here one array); optax types it as any pytree
+        log_alpha = cast(jax.Array, optax.apply_updates(state.log_alpha, al_update))
     a_updates, actor_opt = optax.adam(cfg.policy_lr).update(a_grads, state.actor_opt, _offline.params(state.actor))
     new_actor = eqx.apply_updates(state.actor, a_updates)
     c_updates, critic_opt = optax.adam(cfg.qf_lr).update(c_grads, state.critic_opt, _offline.params(state.critics))
@@ -364,8 +365,8 @@ def train(
     init_state: CQLState | None = None,
     on_chunk: Callable[[int, CQLState, dict[str, np.ndarray]], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
-    action_low=-1.0,
-    action_high=1.0,
+    action_low: float | Sequence[float] = -1.0,
+    action_high: float | Sequence[float] = 1.0,
 ) -> tuple[CQLState, dict[str, np.ndarray]]:
     """Train CQL on the offline `data` (a dict with `sac.BATCH_KEYS`, on the device) for `cfg.num_updates` updates.
 

@@ -167,11 +167,12 @@ class DQN:
             raise BarraxError(f"DQN needs discrete actions; {env.id} has {env.action_space.describe()}")
         config.validate()
         self.env, self.config, self.aux_loss = env, config, aux_loss
+        self.num_actions = env.action_space.n
         self.optimizer = optax.adam(config.learning_rate)
         self.traces = 0  # incremented at every trace of the chunk function (tests check it stays at 1)
 
     def network(self, key: jax.Array) -> QNetwork:
-        return QNetwork(self.env.spec.dim, self.env.action_space.n, self.config, key=key)
+        return QNetwork(self.env.spec.dim, self.num_actions, self.config, key=key)
 
     def init(self, key: jax.Array) -> DQNState:
         k_net, k_env, k_run = jax.random.split(key, 3)
@@ -210,7 +211,7 @@ class DQN:
         n = c.num_envs
         obs = jax.vmap(env.observe)(state.env_state)
         greedy = jax.vmap(state.params.safe_action)(obs)
-        random_a = jax.random.randint(k_act, (n,), 0, env.action_space.n, dtype=jnp.int32)
+        random_a = jax.random.randint(k_act, (n,), 0, self.num_actions, dtype=jnp.int32)
         explore = jax.random.uniform(k_eps, (n,)) < self.epsilon(state.step)
         action = jnp.where(explore, random_a, greedy)
         nxt, reward, done, info = jax.vmap(env.step)(jax.random.split(k_step, n), state.env_state, action)

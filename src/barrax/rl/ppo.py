@@ -16,7 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import gymnasium
@@ -212,6 +212,7 @@ def train(
     space = env.action_space
     if not isinstance(space, gymnasium.spaces.Box):
         raise BarraxError(f"PPO here needs a Box action space; the env has {space}")
+    assert env.observation_space.shape is not None  # a flat observation vector (np.prod(None) is None)
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(space.shape))
     key = jax.random.key(seed)
     key, k = jax.random.split(key)
@@ -228,7 +229,7 @@ def train(
     ret_norm, disc_return = Normaliser(np.zeros(()), np.ones(()), 1e-4), 0.0
     raw, _ = env.reset(seed=seed)
     norm = norm.update(raw)
-    counts = {"steps": 0, "episodes": 0, "violations": 0}
+    counts: dict[str, Any] = {"steps": 0, "episodes": 0, "violations": 0}
     curve, ep_return, episode = [], 0.0, 0
     updates = cfg.total_steps // cfg.num_steps
     start = time.perf_counter()
@@ -255,7 +256,7 @@ def train(
             ep_return += float(r)
             disc_return = disc_return * cfg.gamma + float(r)
             ret_norm = ret_norm.update(np.asarray(disc_return))
-            scaled = float(np.clip(r / math.sqrt(float(ret_norm.var) + 1e-8), -cfg.clip_reward, cfg.clip_reward))
+            scaled = float(np.clip(np.asarray(r) / math.sqrt(float(ret_norm.var) + 1e-8), -cfg.clip_reward, cfg.clip_reward))
             norm = norm.update(raw)
             roll["obs"][t], roll["action"][t], roll["reward"][t] = o, a, scaled
             roll["term"][t], roll["end"][t] = float(term), float(term or trunc)

@@ -170,7 +170,9 @@ class TanhGaussianActor(eqx.Module):
 
     @property
     def obs_dim(self) -> int:
-        return self.mlp.layers[0].in_features
+        n = self.mlp.layers[0].in_features
+        assert isinstance(n, int)  # barrax.nn.MLP's layers take vectors, never equinox's "scalar"
+        return n
 
     def rescale(self, squashed: jax.Array) -> jax.Array:
         """A squashed action in [-1, 1] to env units: -1 -> low, +1 -> high."""
@@ -481,24 +483,25 @@ class SAC:
             )
         config.validate()
         self.env, self.config, self.violation = env, config, violation
+        self.action_box = env.action_space
         self.traces = 0
 
     def init(self, key: jax.Array, sac_state: SACState | None = None) -> TrainState:
-        c, env = self.config, self.env
+        c, env, box = self.config, self.env, self.action_box
         k_net, k_env, k_run = jax.random.split(key, 3)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, c.num_envs))
         obs = env.observe(jax.tree.map(lambda x: x[0], env_state))
         if sac_state is None:
-            sac_state = init(k_net, obs.shape[0], env.action_space.low, env.action_space.high, c)
+            sac_state = init(k_net, obs.shape[0], box.low, box.high, c)
         elif (sac_state.actor.obs_dim, sac_state.actor.low, sac_state.actor.high) != (
             obs.shape[0],
-            *_check_box(env.action_space.low, env.action_space.high),
+            *_check_box(box.low, box.high),
         ):
             raise BarraxError(
                 f"init_state is for obs_dim {sac_state.actor.obs_dim} and actions {sac_state.actor.low}..."
                 f"{sac_state.actor.high}; {env.id} has obs_dim {obs.shape[0]} and {env.action_space.describe()}"
             )
-        a_dim = len(env.action_space.low)
+        a_dim = len(box.low)
         example = {
             "obs": obs,
             "action": jnp.zeros((a_dim,), jnp.float32),
@@ -635,9 +638,10 @@ def train(
     cfg.validate()
     if not isinstance(env.action_space, Box):
         SAC(env, cfg)  # raises the Box error
-    key = jnp.asarray(key) if jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key) else None
-    if key is None:
+    # jax.dtypes.issubdtype is public; jax re-exports it without `as`, which pyright reads as private
+    if not jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):  # pyright: ignore[reportPrivateImportUsage]
         raise BarraxError("train needs a typed key from jax.random.key(seed) (or a stack of them for seeds)")
+    key = jnp.asarray(key)
     if key.ndim > 1:
         raise BarraxError(f"key must be one key or a 1-D stack of keys (one per seed), got shape {key.shape}")
     seeds = key.ndim == 1

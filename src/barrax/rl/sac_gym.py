@@ -118,6 +118,7 @@ def train(
     space = env.action_space
     if not isinstance(space, gymnasium.spaces.Box):
         raise BarraxError(f"SAC needs a Box action space; the env has {space}")
+    assert env.observation_space.shape is not None  # a flat observation vector (np.prod(None) is None)
     obs_dim = int(np.prod(env.observation_space.shape))
     key = jax.random.key(seed)
     key, k_init = jax.random.split(key)
@@ -134,7 +135,7 @@ def train(
     learn, store = _jitted(cfg, n_updates)
     rng = np.random.default_rng(seed)
     stage = {k: [] for k in example}
-    counts = {"train_steps": 0, "eval_steps": 0, "train_violations": 0, "eval_violations": 0, "episodes": 0}
+    counts: dict[str, float] = {"train_steps": 0, "eval_steps": 0, "train_violations": 0, "eval_violations": 0, "episodes": 0}
     snapshots: list[Snapshot] = []
     start = time.perf_counter()
     obs, _ = env.reset(seed=seed)

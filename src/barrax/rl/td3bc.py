@@ -15,7 +15,7 @@ average of the target actor and critics.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -283,8 +283,8 @@ def train(
     init_state: TD3BCState | None = None,
     on_chunk: Callable[[int, TD3BCState, dict[str, np.ndarray]], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
-    action_low=-1.0,
-    action_high=1.0,
+    action_low: float | Sequence[float] = -1.0,
+    action_high: float | Sequence[float] = 1.0,
 ) -> tuple[TD3BCState, dict[str, np.ndarray]]:
     """Train TD3+BC on the offline `data` for `cfg.num_updates` updates; the same interface as `cql.train`.
 

@@ -93,7 +93,9 @@ class SoftBarrier(eqx.Module):
     @property
     def dim(self) -> int:
         """The state dimension n."""
-        return self.layers[0].in_features
+        n = self.layers[0].in_features
+        assert isinstance(n, int)  # the layers take vectors, never equinox's "scalar"
+        return n
 
     def logit(self, s: jax.Array) -> jax.Array:
         """The pre-sigmoid output f(scaled s), a scalar."""
@@ -231,8 +233,9 @@ def as_step(model_or_step: Any) -> Callable[[jax.Array, jax.Array, jax.Array], j
         return model_or_step.step
     if isinstance(model_or_step, SafeEnv):
         return EnvStep(model_or_step)
-    if callable(model_or_step):
-        return model_or_step
+    step: Callable[[jax.Array, jax.Array, jax.Array], jax.Array] = model_or_step  # a callable is taken as a step
+    if callable(step):
+        return step
     raise BarraxError(
         f"model_or_step must be a NeuralSDE, a SafeEnv or a function (key, s, a) -> s', got {type(model_or_step).__name__}"
     )
@@ -373,7 +376,7 @@ def fit_barrier(
     *,
     unsafe: Callable[[jax.Array], jax.Array] | None = None,
     unsafe_coords: Sequence[int] | None = None,
-) -> tuple[SoftBarrier, dict[str, jax.Array]]:
+) -> tuple[SoftBarrier, dict[str, jax.Array | int]]:
     """`cfg.steps` Adam steps on Eq. 4 (one `lax.scan`), from `B`; returns the fitted barrier and metrics.
 
     Per call (fixed during the scan; Algorithm 1, line 5, samples synthetic trajectories first):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, TypeGuard
 
 import equinox as eqx
 import jax
@@ -275,6 +275,21 @@ class PracticalBound(NamedTuple):
     """The retraining's `fit_barrier` metrics."""
 
 
+class _NoiseReplay(Protocol):
+    """What the common-random-number coupling needs of a system: barrax's SDE systems (`EulerMaruyamaStep`)."""
+
+    @property
+    def noise_dim(self) -> int: ...
+
+    def step_with_noise(
+        self, state: EnvState, action: jax.Array, xi: jax.Array
+    ) -> tuple[EnvState, jax.Array, jax.Array, dict]: ...
+
+
+def _replays_noise(env: object) -> TypeGuard[_NoiseReplay]:
+    return hasattr(env, "step_with_noise")
+
+
 def paired_deviation(
     model: Any,
     system: Any,
@@ -305,12 +320,12 @@ def paired_deviation(
         raise BarraxError(f"s0 has shape {s0.shape}; expected (n, d) with n >= 1")
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise BarraxError(f"horizon must be an integer >= 1, got {horizon!r}")
-    if not isinstance(system, SafeEnv) or not hasattr(system, "step_with_noise"):
+    if not isinstance(system, SafeEnv) or not _replays_noise(system):
         raise BarraxError(
             f"the system must be a barrax SDE system with step_with_noise (common random numbers), got {type(system).__name__}"
         )
     if isinstance(model, SafeEnv):
-        if not hasattr(model, "step_with_noise") or model.noise_dim != system.noise_dim:
+        if not _replays_noise(model) or model.noise_dim != system.noise_dim:
             raise BarraxError("a SafeEnv model must have step_with_noise and the system's noise dimension")
     elif not isinstance(model, (NeuralSDE, GaussianTransition)):
         raise BarraxError(f"the model must be a NeuralSDE or a barrax SDE system, got {type(model).__name__}")
@@ -450,14 +465,14 @@ def practical_bound(
         )
     b_max = float(_max_on(barrier, model_traj))
     k_box, k_host = jax.random.split(k_unsafe)
-    box = spec.sample_box(k_box, unsafe_samples)
-    c_box = min(1.0, float(_min_on_unsafe(barrier, unsafe, box)))  # 1 if no draw is in S_u'
+    draws = spec.sample_box(k_box, unsafe_samples)
+    c_box = min(1.0, float(_min_on_unsafe(barrier, unsafe, draws)))  # 1 if no draw is in S_u'
     c = c_box
     if coords is not None:  # S_u' at the states the model trajectories visit (see the docstring)
         flat = model_traj.reshape(-1, model_traj.shape[-1])
         hosts = flat[jax.random.randint(k_host, (unsafe_samples,), 0, flat.shape[0])]
         idx = jnp.asarray(tuple(coords))
-        c = min(1.0, float(_min_on_unsafe(barrier, unsafe, hosts.at[:, idx].set(box[:, idx]))))
+        c = min(1.0, float(_min_on_unsafe(barrier, unsafe, hosts.at[:, idx].set(draws[:, idx]))))
     eps_t = np.asarray(_slack_per_step(barrier, model, policy, unsafe, model_traj, k_slack, n_next))
     slack, slack_total = float(np.max(eps_t)), float(np.sum(np.maximum(eps_t, 0.0)))
     bound = 1.0 - min(1.0, (b_max + slack_total) / c) if c > 0 else 0.0

@@ -54,7 +54,7 @@ import optax
 
 from .._config import check_fields
 from .._errors import BarraxError, unknown
-from ..envs import SafeEnv, dir_cosine, make_jax
+from ..envs import Box, SafeEnv, dir_cosine, make_jax
 from ..models import neural_sde as nsde
 from ..nn import ACTIVATIONS, MLP
 from . import barrier as _barrier
@@ -139,12 +139,14 @@ class Policy(eqx.Module):
 def init_policy(key: jax.Array, env: SafeEnv, activation: str = "relu") -> Policy:
     """The system's initial policy (`INITIAL_POLICIES`); the MLP residual's last layer is zero."""
     ip = INITIAL_POLICIES[env.id]
+    assert isinstance(env.action_space, Box)  # the systems of INITIAL_POLICIES have continuous actions
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
     gain = jnp.asarray(ip.gain, jnp.float32).reshape(m, d) if ip.gain else None
     mlp = None
     if ip.hidden:
         mlp = MLP(d, m, ip.hidden, activation, key=key)
         last = mlp.layers[-1]
+        assert last.bias is not None  # barrax.nn.MLP's layers have biases
         mlp = eqx.tree_at(lambda x: (x.layers[-1].weight, x.layers[-1].bias), mlp, (last.weight * 0, last.bias * 0))
     low, high = (jnp.asarray(x, jnp.float32) for x in (env.spec.box_low, env.spec.box_high))
     a_low, a_high = (jnp.asarray(x, jnp.float32).reshape(m) for x in (env.action_space.low, env.action_space.high))

@@ -171,18 +171,19 @@ def _projection(env) -> tuple[int, int]:
 
 def _unsafe_outline(ax, env, i, j):
     """The unsafe set on the (i, j) projection: sde2d's box, cart-pole's x <= -0.75, the cylinders' disk."""
+    from matplotlib.patches import Circle, Rectangle
 
     spec = env.spec
     box = spec.unsafe_box
     kw = {"color": "tab:red", "alpha": 0.25, "label": "unsafe set"}
     if box is not None:
         low, high = np.asarray(box[0]), np.asarray(box[1])
-        lo_i, hi_i = max(low[i], spec.box_low[i]), min(high[i], spec.box_high[i])
-        lo_j, hi_j = max(low[j], spec.box_low[j]), min(high[j], spec.box_high[j])
-        ax.add_patch(figures.plt.Rectangle((lo_i, lo_j), hi_i - lo_i, hi_j - lo_j, **kw))
+        lo_i, hi_i = float(max(low[i], spec.box_low[i])), float(min(high[i], spec.box_high[i]))
+        lo_j, hi_j = float(max(low[j], spec.box_low[j])), float(min(high[j], spec.box_high[j]))
+        ax.add_patch(Rectangle((lo_i, lo_j), hi_i - lo_i, hi_j - lo_j, **kw))
     elif env.id in ("rocket", "uav"):
         mod = __import__(f"barrax.envs.{env.id}", fromlist=["UNSAFE_CENTRE"])
-        ax.add_patch(figures.plt.Circle(mod.UNSAFE_CENTRE, mod.UNSAFE_RADIUS, **kw))
+        ax.add_patch(Circle(mod.UNSAFE_CENTRE, mod.UNSAFE_RADIUS, **kw))
 
 
 def trajectories_figure(groups: dict[str, np.ndarray], env, path: Path, title: str | None = None) -> Path:

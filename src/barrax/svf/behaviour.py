@@ -27,7 +27,7 @@ import jax
 
 from .._config import differing_fields
 from .._errors import BarraxError
-from ..envs import make
+from ..envs import make_gym_system
 from ..rl import sac, sac_gym
 from ..runs import write_atomic
 
@@ -75,7 +75,7 @@ def run_dir(system: str, cfg: BehaviourConfig, root: Path) -> Path:
 
 
 def _skeleton(system: str, cfg: BehaviourConfig) -> sac.TanhGaussianActor:
-    spec = make(system)
+    spec = make_gym_system(system)
     low, high = [-spec.action_high] * spec.action_dim, [spec.action_high] * spec.action_dim
     return sac.TanhGaussianActor(spec.obs_dim, low, high, cfg.sac_config(), key=jax.random.key(0))
 
@@ -125,7 +125,12 @@ def train(system: str, cfg: BehaviourConfig, root: Path, progress=None, retrain:
         write_atomic(out / "behaviour.json", json.dumps(record, indent=1))
 
     sac_gym.train(
-        lambda: make(system).make_gym(), cfg.sac_config(), cfg.loop_config(), cfg.seed, on_snapshot=on_snapshot, progress=progress
+        lambda: make_gym_system(system).make_gym(),
+        cfg.sac_config(),
+        cfg.loop_config(),
+        cfg.seed,
+        on_snapshot=on_snapshot,
+        progress=progress,
     )
     record["complete"] = True
     write_atomic(out / "behaviour.json", json.dumps(record, indent=1))

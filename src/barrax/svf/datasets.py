@@ -15,13 +15,14 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import equinox as eqx
 import numpy as np
 
 from .._errors import BarraxError, unknown
 from ..data import collect_gym, offline
-from ..envs import make
+from ..envs import make_gym_system
 from . import behaviour
 
 KINDS = ("random", "medium", "expert", "mixed")
@@ -72,22 +73,24 @@ def _preset(preset: str) -> DataPreset:
 
 
 def _collect(system: str, kind: str, size: int, cfg: behaviour.BehaviourConfig, root: Path, seed: int):
-    spec = make(system)
+    spec = make_gym_system(system)
     if kind == "random":
         rng = np.random.default_rng(seed)
         high = spec.action_high
 
-        def policy(key, obs, t):
+        def uniform(key, obs, t):
             return rng.uniform(-high, high, spec.action_dim).astype(np.float32)
 
-        info = {"policy": "uniform random actions"}
+        policy = uniform
+        info: dict[str, Any] = {"policy": "uniform random actions"}
     else:
         actor, snap = behaviour.load_actor(system, cfg, root, kind)
         sample = eqx.filter_jit(lambda k, o: actor.sample(k, o)[0])
 
-        def policy(key, obs, t):
+        def sampled(key, obs, t):
             return sample(key, obs)
 
+        policy = sampled
         info = {
             "policy": f"SAC snapshot at {snap['steps']} steps ({kind}), sampled actions",
             "behaviour_return": snap["return"],
@@ -146,7 +149,7 @@ def make_dataset(
             for k in KINDS[:3]
         ]
         meta = {"kind": "mixed", "parts": [dataset_id(system, k, preset, size) for k in KINDS[:3]]}
-        offline.save(did, offline.concat(parts), env_id=make(system).gym_id, metadata=meta, root=root, overwrite=True)
+        offline.save(did, offline.concat(parts), env_id=make_gym_system(system).gym_id, metadata=meta, root=root, overwrite=True)
         return did
     if kind != "random":
         where = behaviour.run_dir(system, p.behaviour, root)
@@ -156,7 +159,7 @@ def make_dataset(
     log(f"collecting {n:,} transitions of {system}-{kind}")
     arrays, info = _collect(system, kind, n, p.behaviour, root, seed)
     meta = {"system": system, "kind": kind, "preset": preset, "seed": seed, "behaviour_config": asdict(p.behaviour), **info}
-    offline.save(did, arrays, env_id=make(system).gym_id, metadata=meta, root=root, overwrite=True)
+    offline.save(did, arrays, env_id=make_gym_system(system).gym_id, metadata=meta, root=root, overwrite=True)
     return did
 
 

@@ -15,7 +15,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import Any, Literal, overload
 
 import equinox as eqx
 import jax
@@ -25,7 +26,7 @@ import numpy as np
 from .._config import check_fields
 from .._errors import BarraxError, unknown
 from ..data import relabel
-from ..envs import make
+from ..envs import make_gym_system
 from ..filters import MinCritic, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
@@ -122,7 +123,11 @@ gives it 200k updates in about CQL's wall time."""
 PRESETS = tuple(UPDATES)
 
 
-def _learner_preset(algo: str, name: str):
+@overload
+def _learner_preset(algo: Literal["cql"], name: str) -> cql.CQLConfig: ...
+@overload
+def _learner_preset(algo: Literal["td3bc"], name: str) -> td3bc.TD3BCConfig: ...
+def _learner_preset(algo: str, name: str) -> cql.CQLConfig | td3bc.TD3BCConfig:
     """The learner of a preset. `paper` is rl-cbf-2's CQL (3x256 nets, 10 sampled actions per CQL term): about
     180 ms per update on this 2-core machine, 50 hours for 1M updates. `quick` and `standard` use 2x256 nets and 4
     sampled actions (36-39 ms per update alone on a 2-core AMD EPYC, 60-90 ms with a second job beside it) and fewer
@@ -163,7 +168,8 @@ class OfflineCritic(eqx.Module):
         return self.actor(obs)
 
 
-def _module(algo: str):
+def _module(algo: str) -> ModuleType:
+    """The learner's module (`cql` or `td3bc`): both give `init` and `train`, each taking its own config."""
     return cql if algo == "cql" else td3bc
 
 
@@ -173,7 +179,7 @@ def _critic_of(state, fallback: str = "actor") -> OfflineCritic:
 
 def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
     """The relabelled training arrays (BATCH_KEYS), the dataset metadata and the relabelling summary."""
-    system = make(config.env)
+    system = make_gym_system(config.env)
     if config.source is not None:
         arrays, meta = datasets.load(config.source, root)
     else:
@@ -225,7 +231,7 @@ def train(config: OfflineConfig, seeds: list[int], root: Path | None = None, pro
     """Train the critic of every seed at once (vmapped), keeping `config.checkpoints` checkpoints."""
     config.validate()
     data, meta, summary = training_data(config, root)
-    system = make(config.env)
+    system = make_gym_system(config.env)
     module, lcfg = _module(config.algo), config.learner
     every = lcfg.num_updates // config.checkpoints
     lcfg = replace(lcfg, chunk_updates=every)  # a chunk ends at each checkpoint
@@ -260,7 +266,7 @@ _q_batch = eqx.filter_jit(lambda critic, o, a: jax.vmap(critic.q_value)(o, a))
 _pi_batch = eqx.filter_jit(lambda critic, o: jax.vmap(critic.safe_action)(o))
 
 
-def _batched(critic: OfflineCritic, pad: bool = False):
+def _batched(critic: OfflineCritic | MinCritic, pad: bool = False):
     """Host-array Q and pi over a batch; compiled once per network shape and batch size, not per critic. With
     `pad`, the batch is padded to the next power of two (at least 8) and cut back: validity asks for a batch of
     every state-sample size, each of which would compile the network again (the filtered episodes keep their one,
@@ -279,7 +285,7 @@ def _batched(critic: OfflineCritic, pad: bool = False):
 
 def evaluate(
     config: OfflineConfig,
-    critic: OfflineCritic,
+    critic: OfflineCritic | MinCritic,
     seed: int,
     *,
     episodes: int | None = None,
@@ -287,7 +293,7 @@ def evaluate(
     validity_states: int | None = None,
 ) -> dict:
     """Filtered random-nominal episodes on the real MuJoCo system, the actor alone, and validity on filtered states."""
-    system = make(config.env)
+    system = make_gym_system(config.env)
     frac = config.threshold_fraction if threshold_fraction is None else threshold_fraction
     threshold = frac / (1.0 - config.gamma)
     q, pi = _batched(critic)
@@ -305,7 +311,7 @@ def evaluate(
 
 def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, episodes: int | None = None) -> dict:
     """The learned actor alone on the real system: task return and episode length."""
-    system = make(config.env)
+    system = make_gym_system(config.env)
     q, pi = _batched(critic)
     return gym_eval.filtered_episodes(
         system.make_gym, q, pi, config.threshold, episodes or config.eval_episodes, seed, nominal="none"
@@ -325,7 +331,7 @@ class SvfOfflineRun(Run):
     def __init__(self, run_dir: Path | None, config: OfflineConfig, critic: OfflineCritic | MinCritic, seed: int):
         self.run_dir, self.config, self.critic, self.seed = run_dir, config, critic, seed
         self.env_id = config.env
-        system = make(config.env)
+        system = make_gym_system(config.env)
         self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32), system.action_space)
         h = lambda o: critic.q_value(o, critic.safe_action(o)) - config.threshold  # noqa: E731
         self._serve(h, critic.safe_action, self.safety_filter, system.obs_dim)
@@ -368,7 +374,7 @@ def at_checkpoint(run: SvfOfflineRun, updates: int) -> SvfOfflineRun:
 
 
 def _skeleton(config: OfflineConfig) -> OfflineCritic:
-    system = make(config.env)
+    system = make_gym_system(config.env)
     high = np.full(system.action_dim, system.action_high, np.float32)
     stats = (np.zeros(system.obs_dim, np.float32), np.ones(system.obs_dim, np.float32))
     return _critic_of(_module(config.algo).init(jax.random.key(0), stats, -high, high, config.learner))
@@ -428,7 +434,8 @@ def _report(config: OfflineConfig, seed: int, ev: dict, result: TrainResult) -> 
         f"# Offline safe value function on {config.env} (seed {seed})\n\n"
         f"{config.algo.upper()} on `{data}` relabelled with the zero-one safety reward ({result.relabel}), "
         f"{config.learner.num_updates:,} updates in {result.wall_time:.0f} s (all seeds of the call, vmapped). "
-        f"Certificate h(x) = Q(x, pi(x)) - R, R = {config.threshold:g}. Measured on gymnasium's {make(config.env).gym_id}, "
+        f"Certificate h(x) = Q(x, pi(x)) - R, R = {config.threshold:g}. "
+        f"Measured on gymnasium's {make_gym_system(config.env).gym_id}, "
         f"{config.eval_episodes} episodes, uniform random nominal actions:\n\n"
         + tables.markdown(["metric", "value"], metric_rows(ev))
     )

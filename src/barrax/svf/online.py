@@ -198,6 +198,7 @@ def evaluate(config: SvfConfig, q: QNetwork, key: jax.Array, record: bool = Fals
     random_ep = rollout(env, Uniform(env.action_space), k1, n, shield, record_states=True)
     bang_ep = rollout(env, BangBang(), k2, n, shield)
     greedy_ep = rollout(env, Deterministic(q.safe_action), k3, n, record_states=True)
+    assert random_ep.states is not None and random_ep.alive is not None  # record_states=True fills them
     states = random_ep.states.reshape(-1, env.spec.dim)
     mask = random_ep.alive.reshape(-1)
     out = {

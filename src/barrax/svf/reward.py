@@ -20,15 +20,18 @@ class ZeroOneReward(SafeEnv):
     base: SafeEnv | None = None
 
     def dynamics(self, s, a):
+        assert self.base is not None  # `zero_one` sets it
         return self.base.dynamics(s, a)
 
     def reward(self, s, a, s_next):
         return 1.0 - self.spec.is_unsafe(s_next).astype(jnp.float32)
 
     def reset(self, key):
+        assert self.base is not None
         return self.base.reset(key)
 
     def step(self, key, state, action):
+        assert self.base is not None
         nxt, _, done, info = self.base.step(key, state, action)
         return nxt, 1.0 - info["unsafe"].astype(jnp.float32), done, info
 

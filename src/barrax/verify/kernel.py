@@ -192,7 +192,7 @@ def vector_field(env: SafeEnv, field: str = "difference") -> Callable[[jax.Array
     "drift": the env's own `drift(s, a)` (continuous-time systems that have one, e.g. `sde2d`).
     """
     if field == "drift":
-        drift = getattr(env, "drift", None)
+        drift: Callable[[jax.Array, jax.Array], jax.Array] | None = getattr(env, "drift", None)
         if not callable(drift):
             raise BarraxError(f"{env.id} has no drift(s, a); use field='difference'")
         return lambda s, a: drift(jnp.asarray(s, jnp.float32), a).astype(jnp.float32)
@@ -533,10 +533,10 @@ def solve_kernel(
     shape = tuple(int(n) for n in shape)
     if len(shape) != env.spec.dim or min(shape) < 3:
         raise BarraxError(f"grid shape {shape} must have {env.spec.dim} sizes >= 3 for {env.id}")
-    low = np.asarray(env.spec.box_low if low is None else low, np.float32)
-    high = np.asarray(env.spec.box_high if high is None else high, np.float32)
+    lo = np.asarray(env.spec.box_low if low is None else low, np.float32)
+    hi = np.asarray(env.spec.box_high if high is None else high, np.float32)
     start = time.perf_counter()
-    grid = _grid(low, high, shape)
+    grid = _grid(lo, hi, shape)
     dyn = EnvDynamics(env, _candidates(env, settings), settings.field)
     faces = _exit_faces(env, grid, dyn, settings.box)
     values = target(env, grid)
@@ -544,7 +544,7 @@ def solve_kernel(
     # extrapolate-away-from-zero ghost cells cause on unsafe faces the flow leaves through. Beyond the exit faces the
     # ghost cells hold that floor: leaving the grid is unsafe.
     floor = float(jnp.min(values))
-    grid = _grid(low, high, shape, tuple(OutsideIsUnsafe((i, -1) in faces, (i, 1) in faces, floor) for i in range(len(shape))))
+    grid = _grid(lo, hi, shape, tuple(OutsideIsUnsafe((i, -1) in faces, (i, 1) in faces, floor) for i in range(len(shape))))
     if settings.scheme == "upwind":
         fields = jax.jit(jax.vmap(dyn.fields, out_axes=2))(grid.states.reshape(-1, grid.ndim))
         fields = fields.reshape(fields.shape[:2] + grid.shape)  # (num_actions, dim, *shape)
@@ -640,7 +640,8 @@ def save_kernel(kernel: Kernel, path: Path | str) -> Path:
     }
     arrays = {f"axis_{i}": np.asarray(a, np.float32) for i, a in enumerate(kernel.axes)}
     buf = io.BytesIO()
-    np.savez_compressed(buf, values=np.asarray(kernel.values, np.float32), meta=np.asarray(json.dumps(meta)), **arrays)
+    # **arrays holds axis_i arrays only; pyright matches an unpacked dict[str, NDArray] to numpy's allow_pickle: bool too
+    np.savez_compressed(buf, values=np.asarray(kernel.values, np.float32), meta=np.asarray(json.dumps(meta)), **arrays)  # pyright: ignore[reportArgumentType]
     write_atomic(Path(path), buf.getvalue())
     return Path(path)
 
@@ -673,7 +674,7 @@ def load_kernel(path: Path | str) -> Kernel:
             converged=bool(meta["converged"]),
             wall_time=float(meta["wall_time"]),
             settings=dict(meta["settings"]),
-            exit_faces=tuple(tuple(int(x) for x in f) for f in meta["exit_faces"]),
+            exit_faces=tuple((int(i), int(side)) for i, side in meta["exit_faces"]),
             history=tuple((float(t), float(d), int(f)) for t, d, f in meta["history"]),
             loaded_from=str(path),
         )
@@ -920,6 +921,7 @@ def cross_check(
 
     if len(inside):
         safe, _, v_first = _try_all(env, kernel, actions, rollouts, k_in, inside, num_random)
+        assert v_first is not None  # the closed-loop families always include v_greedy
         fail = ~np.any(np.stack(list(safe.values())), axis=0)
         v_in = value(inside)
         out["inside"] = {

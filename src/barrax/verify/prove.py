@@ -65,6 +65,7 @@ class ClosedLoop:
         """Per candidate action: (next state, a value > 0 where the action cannot be the policy's choice)."""
         if self.policy is not None:
             return [(self.step(s, self.policy(s)), None)]
+        assert self.scores is not None and self.actions is not None  # __post_init__: both, without a policy
         sc = self.scores(s)
         out = []
         for k in range(len(self.actions)):
@@ -91,6 +92,7 @@ class ClosedLoop:
         if self.policy is not None:
             a = self.policy(s)
         else:
+            assert self.scores is not None and self.actions is not None  # __post_init__: both, without a policy
             a = self.actions[jnp.argmax(self.scores(s))]
         nxt = self.step(s, a)
         bad = (self.margin(s) > 1) | (self.h(nxt) < (1 - self.alpha) * h) | jnp.any(nxt < low) | jnp.any(nxt > high)

@@ -76,6 +76,7 @@ def sampled_checks(run, key: jax.Array, alpha: float = 0.9, samples: int = 100_0
     h_box = run.certificate(box)
     ok_box = valid_states(cert, env, box, alpha)
     eps = rollout(env, Uniform(env.action_space), k_roll, episodes, safety_filter=run.safety_filter, record_states=True)
+    assert eps.states is not None and eps.alive is not None  # record_states=True fills them
     visited = eps.states[eps.alive]
     ok_visit = valid_states(cert, env, visited, alpha)
     h_visit = run.certificate(visited)
