@@ -1,6 +1,6 @@
 # Two commands do everything on a fresh machine with Python 3.11 and make:
 #   make demo   set up .venv, install barrax, train the quick safe value function on CartPole and report
-#   make test   set up .venv, install barrax, lint, build the docs strictly and run the test suite (CI; the `slow` tests excluded)
+#   make test   set up .venv, install barrax, lint and type-check, build the docs strictly and run the test suite (CI; the `slow` tests excluded)
 # and `make test-slow` runs the `slow` tests: each trains a preset end to end and checks its stated quality.
 PY ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
@@ -22,6 +22,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/basedpyright
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 	rm -f .pytest-report.xml
 	@# a test whose worker crashed (an intermittent native fault in XLA) is rerun once, only if nothing else failed
@@ -34,6 +35,7 @@ test-slow: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/basedpyright
 
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve
