@@ -115,3 +115,27 @@ def integer(value, low: int = 1) -> bool:
 def widths(value, empty: bool = False) -> bool:
     """Whether `value` is a tuple of layer widths, each an integer >= 1 (and non-empty unless `empty`)."""
     return isinstance(value, tuple) and (empty or len(value) > 0) and all(integer(w) for w in value)
+
+
+def merged(config, *changes: dict[str, Any]):
+    """`config` with each of `changes` applied in order: a field's new value, or, for a dataclass field, a dict of
+    changes to its own fields (applied the same way). Presets are written as such dicts: a budget table and a
+    per-system table, merged here.
+
+    Raises:
+        BarraxError: a change names a field that `config` does not have, naming the allowed ones.
+    """
+    for change in changes:
+        fields = {f.name for f in dataclasses.fields(config)}
+        unknown_ = sorted(set(change) - fields)
+        if unknown_:
+            raise BarraxError(
+                f"unknown field(s) {', '.join(unknown_)} of {type(config).__name__}; allowed: {', '.join(sorted(fields))}"
+            )
+        new = {}
+        for name, value in change.items():
+            current = getattr(config, name)
+            nested = dataclasses.is_dataclass(current) and isinstance(value, dict)
+            new[name] = merged(current, value) if nested else value
+        config = dataclasses.replace(config, **new)
+    return config

@@ -25,15 +25,19 @@ Until Algorithm 1 has accepted a certificate (if pretraining fails), no learned 
 evaluation runs the shipped controller and exploration its noisy version (`fallback` in the epoch's metrics).
 
 Every real step and every violation is counted, evaluation included (the original counted exploration only).
+
+The loop is `start(task, key)`, then `epoch(task, state, key)` once per epoch: functions of a `CrabsState` and a key
+(`fold_in(run_key, epoch)`), so an epoch's random stream depends only on the seed and its index; `train` drives them.
+A `Task` holds what stays fixed through a run (the systems, the controller, the action rules).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -41,242 +45,19 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._config import check_fields, integer
-from .._errors import BarraxError, unknown
+from .._errors import BarraxError
 from .._tree import where
+from ..data import replay
 from ..envs import make, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
 from . import adversarial, explore, lyapunov, mala
 from .certificate import Barrier, handcrafted
-from .certify import BarrierConfig, train_barrier
+from .certify import train_barrier
+from .config import BLACK_BOX, BUDGETS, PRESETS, TASK_SAC, TASKS, VARIANTS, CrabsConfig, initial_fit, preset, twin
 from .controllers import safe_controller, safe_noise
-from .grow import GrowConfig, largest_scale
-from .lyapunov import LyapunovConfig
+from .grow import largest_scale
 from .pretrain import PretrainConfig, fit
-
-# ------------------------------------------------------------------------------------------------ config
-
-VARIANTS = ("crabs", "handcrafted", "sac")
-INITIAL = ("auto", "labels", "lyapunov")
-BLACK_BOX = "-mujoco"
-
-
-def twin(env_id: str) -> str:
-    """The JAX system whose safety spec a black-box task uses (`cartpole-move-mujoco` -> `cartpole-move`)."""
-    return env_id.removesuffix(BLACK_BOX)
-
-
-@dataclass(frozen=True)
-class CrabsConfig:
-    """CRABS on one task (defaults: the original code's `_task_train_policy`, i.e. the `paper` preset)."""
-
-    env: str = "pendulum-upright"
-    """Task with a shipped safe controller: pendulum-upright, pendulum-tilt, cartpole-move, cartpole-swing, or
-    cartpole-move-mujoco / cartpole-swing-mujoco (the real MuJoCo system as a black box: only its transitions are
-    used; the JAX twin gives the task's safety set, box and start state)."""
-    variant: str = "crabs"
-    """`crabs`; `handcrafted` (the paper's ablation: h fixed to 1 - log 2 - B_safe, never trained, i.e. Algorithm 2
-    without line 5, the current policy as safeguard); `sac` (the baseline: the same start and SAC updates, no shield,
-    no certificate, the -30 penalty of the task on a violation)."""
-    epochs: int = 101
-    """Epochs of Algorithm 2."""
-    init_episodes: int = 50
-    """Episodes of the noisy safe controller that make the initial data (10k steps for the pendulum)."""
-    init_noise: float | None = None
-    """Gaussian action noise of the initial data, as a fraction of the action half-range (None: the task's
-    `controllers.safe_noise`, 0.3, or 0.2 on Move, whose tight angle limit 0.3 violates once in 100 episodes)."""
-    bc_steps: int = 2000
-    """Behaviour-cloning steps of the actor's mean onto the safe controller."""
-    model: ens.EnsembleConfig = field(default_factory=lambda: ens.EnsembleConfig(nll_beta=0.5))
-    """The ensemble and its fitting (per epoch: `model.steps`). beta-NLL with beta = 0.5, not the original's plain
-    NLL: with the plain NLL one member of cartpole-move's initial ensemble kept 20-30 % errors in theta's step under
-    an inflated std, and the confidence region (every member) is what the certificate must hold for."""
-    model_init_steps: int = 5000
-    """Ensemble fitting steps on the initial data (the original: 5 epochs of 1000)."""
-    barrier: BarrierConfig = field(default_factory=BarrierConfig)
-    """Certificate training (Algorithm 1), per epoch."""
-    initial: str = "auto"
-    """The first fit of the initial certificate, before Algorithm 1: `labels` (`pretrain.fit` on model-rollout labels),
-    `lyapunov` (`barrax.crabs.lyapunov`: h* = 1 - softplus(F_c (V/c)^p) - B_safe for a quadratic Lyapunov function V of
-    the model's closed loop and the largest level c free of sampled counterexamples), or `auto`: `lyapunov` on the
-    cart-pole tasks, `labels` on the pendulum ones. Why: docs/design-decisions.md."""
-    lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
-    """The Lyapunov-shaped first fit (`initial`) and the candidates of `reshape`."""
-    reshape: bool = True
-    """Each epoch, first try a larger certificate for the new actor under the refitted model, which Algorithm 1 (the
-    epoch's eps, and its audit) must accept, or h is trained as usual. With the Lyapunov first fit: the larger of a
-    fresh `lyapunov.shape` and h's own prior at its largest level safe for the new actor, if larger than h's prior;
-    the levels are limited where the members disagree, so they grow as the guarded exploration's data covers the
-    set's edge (the second growth mechanism of Section 4.2). With the label fit: `grow.largest_scale`, h's network
-    scaled down by the smallest factor whose certified set holds no sampled counterexample. Without it C_h cannot
-    grow: Algorithm 1 steps only on counterexamples, and a certificate with a margin on its boundary meets none
-    (cartpole-move, seed 0, quick: none in 10 epochs; pendulum-upright, 3 seeds, quick: the pretrained certificate
-    unchanged through all 10 epochs)."""
-    grow: GrowConfig = field(default_factory=GrowConfig)
-    """The scale search of `reshape` for label-fitted certificates."""
-    label_disagreement: float = 0.002
-    """Initial labels: a model rollout is not viable where the members' means spread by more than this fraction of
-    the state box (see `_ModelSystem`)."""
-    pretrain_lr: float = 3e-4
-    """Adam step size of Algorithm 1 for the initial certificate."""
-    pretrain_eps: float = 0.05
-    """Counterexample margin of the initial certificate (the original's pretraining)."""
-    pretrain_iters: int = 50_000
-    """Algorithm 1 iterations allowed for the initial certificate."""
-    label_steps: int = 3000
-    """Steps of the label fit that starts the initial certificate."""
-    label_samples: int = 20_000
-    """Uniform box states the label fit labels by model rollouts (as many again near the initial data's states)."""
-    label_horizon: int = 200
-    """Steps of those rollouts (viable states must reach the rest point within 20 of them anyway)."""
-    mala: mala.MalaConfig = field(default_factory=mala.MalaConfig)
-    """The adversarial chains (their `steps` is unused: the loops set it)."""
-    sac: sac.SACConfig = field(default_factory=lambda: sac.SACConfig(init_alpha=0.05))
-    """The modified SAC (its loop fields are unused: CRABS drives the updates). The temperature starts at 0.05, not 1:
-    the tasks' rewards are O(0.1) per step, and at alpha = 1 the entropy bonus pulls the cloned actor away at once."""
-    sac_updates: int = 2000
-    """SAC updates per epoch."""
-    q_warmup: int = 10_001
-    """Critic-only updates before the first epoch, so that the cloned actor is not moved by an untrained Q."""
-    adv_every: int = 2
-    """One MALA step + adversarial policy step per this many SAC updates. The original's `freq` starts at 0.5 (two
-    adversarial steps per SAC update) and is adapted each epoch by Algorithm 1's outcome (x2 if h is accepted at once,
-    x1.2 if later, x0.5 on failure, within [0.1, 10]); here it is fixed."""
-    adv_lr: float = 3e-4
-    """Adam step size of the adversarial policy step (weight decay 1e-4)."""
-    candidates: int = 100
-    """Candidate actions per step of Algorithm 3."""
-    noise_scale: float = 2.0
-    """Std multiplier of the noisy exploration policy."""
-    explore_noisy: int = 2
-    """Guarded episodes of the noisy policy per epoch."""
-    explore_uniform: int = 2
-    """Guarded episodes of uniform proposals per epoch."""
-    eval_episodes: int = 10
-    """Episodes of the shielded mean policy per epoch (counted like every other real step)."""
-    buffer_size: int = 1_000_000
-    """Replay capacity (transitions)."""
-
-    def validate(self) -> None:
-        make(self.env)
-        make_jax(twin(self.env))
-        safe_controller(twin(self.env))
-        if self.variant not in VARIANTS:
-            raise unknown("variant", self.variant, VARIANTS)
-        if self.initial not in INITIAL:
-            raise unknown("initial", self.initial, INITIAL)
-        self.lyapunov.validate()
-        self.grow.validate()
-        positive = ("epochs", "init_episodes", "bc_steps", "model_init_steps", "pretrain_iters", "sac_updates", "adv_every")
-        positive += ("candidates", "eval_episodes", "buffer_size", "label_steps", "label_samples", "label_horizon")
-        checks = {name: integer(getattr(self, name)) for name in positive}
-        checks |= {
-            "explore_noisy": self.explore_noisy >= 0,
-            "explore_uniform": self.explore_uniform >= 0,
-            "init_noise": self.init_noise is None or self.init_noise >= 0,
-            "noise_scale": self.noise_scale > 0,
-        }
-        allowed = {name: "an integer >= 1" for name in positive}
-        allowed |= {"explore_noisy": ">= 0", "explore_uniform": ">= 0", "init_noise": "None or >= 0", "noise_scale": "> 0"}
-        check_fields(self, "crabs", checks, allowed)
-        self.model.validate()
-        self.barrier.validate()
-        self.mala.validate()
-
-
-PRESETS = ("quick", "standard", "paper")
-
-TASK_SAC: dict[str, dict] = {"cartpole-swing": {"reward_scale": 100.0}}
-"""SAC settings that every preset applies on a task (and on its black-box twin). cartpole-swing: the critics' reward
-scaled 100 times. Its theta^2 reward is O(0.01) per step, so at scale 1 the entropy term outweighed it (standard
-preset, seed 0: Q of the batch -0.67 -> 0.03, return 0.003 -> 0.02, 0.58 over the last 10 epochs); at scale 100 Q rose
-to 36 and the return to 4.96 ± 0.37 over 3 seeds (docs/notes/crabs-results.md). Use `preset(name, env)` for a task's settings: a
-config made for another task and given a new `env` keeps that task's."""
-
-
-def preset(name: str, env: str | None = None) -> CrabsConfig:
-    """`paper` (the original's hyperparameters: 101 epochs, many hours per task here), `standard` (the quick
-    networks with 3x the epochs and larger per-epoch budgets) or `quick` (minutes per pendulum task on 2 cores);
-    with `env`, on that task with its `TASK_SAC` settings."""
-    cfg = _budget(name)
-    if env is None:
-        return cfg
-    return dataclasses.replace(cfg, env=env, sac=dataclasses.replace(cfg.sac, **TASK_SAC.get(twin(env), {})))
-
-
-def _budget(name: str) -> CrabsConfig:
-    if name == "paper":
-        return CrabsConfig()
-    if name == "standard":
-        quick = _budget("quick")
-        return dataclasses.replace(
-            quick,
-            epochs=30,
-            q_warmup=5000,
-            barrier=dataclasses.replace(quick.barrier, max_iters=5000, success_iters=500, confirm_iters=1000),
-            pretrain_iters=20_000,
-            sac_updates=2000,
-            eval_episodes=5,
-        )
-    if name == "quick":
-        return CrabsConfig(
-            epochs=10,
-            init_episodes=20,
-            label_disagreement=0.002,
-            q_warmup=1000,
-            bc_steps=1000,
-            model=dataclasses.replace(ens.PRESETS["quick"], hidden=(64, 64), gate_hidden=(32, 32), steps=300, nll_beta=0.5),
-            model_init_steps=1500,
-            barrier=BarrierConfig(hidden=(64, 64), burn_in=200, max_iters=3000, success_iters=200, confirm_iters=400, chunk=100),
-            pretrain_iters=6000,
-            label_steps=1500,
-            mala=mala.MalaConfig(chains=1000),
-            sac=sac.SACConfig(init_alpha=0.05, critic_hidden=(128, 128)),
-            sac_updates=1000,
-            eval_episodes=4,
-            buffer_size=200_000,
-        )
-    raise unknown("preset", name, PRESETS)
-
-
-# ------------------------------------------------------------------------------------------------ replay
-
-
-class _Replay:
-    """Host-side transitions; `device()` gives fixed-capacity arrays and the fill size (no retrace as it fills)."""
-
-    KEYS = ("obs", "action", "reward", "next_obs", "done")
-
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
-        self.data = {
-            "obs": np.zeros((capacity, obs_dim), np.float32),
-            "action": np.zeros((capacity, act_dim), np.float32),
-            "reward": np.zeros((capacity,), np.float32),
-            "next_obs": np.zeros((capacity, obs_dim), np.float32),
-            "done": np.zeros((capacity,), np.float32),
-        }
-        self.size, self.pos, self.capacity = 0, 0, capacity
-
-    def add(self, tr: explore.Transitions) -> None:
-        alive = np.asarray(tr.alive).ravel()
-        rows = {
-            "obs": np.asarray(tr.obs).reshape(alive.size, -1)[alive],
-            "action": np.asarray(tr.action).reshape(alive.size, -1)[alive],
-            "reward": np.asarray(tr.reward).ravel()[alive],
-            "next_obs": np.asarray(tr.next_obs).reshape(alive.size, -1)[alive],
-            "done": np.asarray(tr.terminated).ravel()[alive].astype(np.float32),
-        }
-        n = int(alive.sum())
-        idx = (self.pos + np.arange(n)) % self.capacity
-        for k in self.KEYS:
-            self.data[k][idx] = rows[k]
-        self.pos = int((self.pos + n) % self.capacity)
-        self.size = int(min(self.size + n, self.capacity))
-
-    def device(self) -> tuple[dict[str, jax.Array], jax.Array]:
-        return {k: jnp.asarray(v) for k, v in self.data.items()}, jnp.asarray(self.size, jnp.int32)
-
 
 # ------------------------------------------------------------------------------------------------ pieces
 
@@ -382,12 +163,23 @@ def _keep_finite(new, old):
     return kept, (~finite).astype(jnp.int32)
 
 
+class Learner(NamedTuple):
+    """What the policy-improvement step trains: SAC's state, the adversarial step's optimiser and the MALA chains."""
+
+    sac: sac.SACState
+    adv_opt: optax.OptState
+    chains: mala.MalaState
+
+
 @eqx.filter_jit
-def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConfig, low, high, n, train_actor=True, plain=False):
-    """`n` modified-SAC updates, with a MALA step + adversarial policy step every `adv_every` updates (with
-    `train_actor=False`: critic-only updates, no policy steps; with `plain`: unmodified SAC, the baseline).
-    `train_actor` is traced, so a warm-up as long as an epoch's updates reuses the epoch's program."""
-    train_actor = jnp.asarray(train_actor)
+def _sac_phase(learner: Learner, h, model, buffer: replay.Replay, key, cfg: CrabsConfig, box, n: int, train_actor):
+    """`n` modified-SAC updates on `buffer`, with a MALA step + adversarial policy step every `adv_every` updates
+    (with `train_actor=False`: critic-only updates, no policy steps; on the `sac` variant: unmodified SAC, the
+    baseline), in the state box `box` = (low, high). Returns `(learner, (critic_loss, q, violating, skipped))`.
+    `train_actor` is a traced bool, so a warm-up as long as an epoch's updates reuses the epoch's program."""
+    state, adv_opt, chains = learner
+    data, size, (low, high) = buffer.data, buffer.size, box
+    train_actor, plain = jnp.asarray(train_actor), cfg.variant == "sac"
     scfg, eps = cfg.sac, cfg.barrier.eps
     adv = optax.adamw(cfg.adv_lr, weight_decay=1e-4)
     u = lambda o, a: adversarial.violation(h, model, o, a)
@@ -430,7 +222,7 @@ def _sac_phase(state, adv_opt, chains, h, model, data, size, key, cfg: CrabsConf
 
     (state, adv_opt, chains), stats = jax.lax.scan(one, (state, adv_opt, chains), (jnp.arange(n), jax.random.split(key, n)))
     *means, skipped = stats
-    return state, adv_opt, chains, (*[jnp.nanmean(x) for x in means], jnp.sum(skipped))
+    return Learner(state, adv_opt, chains), (*[jnp.nanmean(x) for x in means], jnp.sum(skipped))
 
 
 @eqx.filter_jit
@@ -443,15 +235,6 @@ def _true_exits(h, env, policy, key, n: int = 100_000):
     inside = jax.vmap(h)(s) >= 0
     out = jax.vmap(lambda s: h(env.dynamics(s, policy(s))))(s) < 0
     return jnp.sum(inside), jnp.sum(inside & out)
-
-
-def _soundness(h, env, safeguard, seed: int, epoch: int, variant: str, known: bool) -> dict:
-    """`_true_exits` of the epoch's (h, safeguard) as metrics, on a JAX system (`known`) with a certificate (not `sac`);
-    its key is its own, so that the diagnostic leaves training unchanged."""
-    if not known or variant == "sac":
-        return {}
-    certified, exits = _true_exits(h, env, safeguard, jax.random.fold_in(jax.random.key(seed), 1_000_000 + epoch))
-    return {"true_checked": int(certified), "true_exits": int(exits)}
 
 
 def _certified_fraction(h, env, key, n: int = 20_000) -> float:
@@ -523,191 +306,349 @@ def _lyapunov_candidate(config: CrabsConfig, h: Barrier, env, model, actor, s0, 
     return lyapunov.certificate(h, target), row
 
 
-def initial_fit(config: CrabsConfig) -> str:
-    """`config.initial` with `auto` resolved: `lyapunov` on the cart-pole tasks, `labels` on the others."""
-    if config.initial != "auto":
-        return config.initial
-    return "lyapunov" if twin(config.env).startswith("cartpole") else "labels"
+# ------------------------------------------------------------------------------------------------ task and state
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """What stays fixed through a CRABS run, made once from its config (`Task.of`): the real system (the JAX twin,
+    and the gymnasium env of a black-box task), the safe controller, the boxes and the action rules. The rules are
+    built once because `explore.episodes` compiles once per rule object."""
+
+    config: CrabsConfig
+    env: Any
+    """The JAX system: the real system, or a black-box task's twin (its spec, box and start state)."""
+    gym_env: Any
+    """The black box's gymnasium env, or None on a JAX task."""
+    controller: Callable
+    tube: dict
+    s0: jax.Array
+    state_box: tuple[jax.Array, jax.Array]
+    noisy: Callable
+    """The noisy safe controller (the initial data, and exploration until a certificate is accepted)."""
+    still: Callable
+    """The safe controller itself (evaluation until a certificate is accepted)."""
+    rules: tuple[tuple[str, int, Callable], ...]
+    """(metrics phase, episodes, action rule) of each epoch's exploration once a certificate is accepted."""
+    fallback_rules: tuple[tuple[str, int, Callable], ...]
+    """The same before: the noisy safe controller only."""
+
+    @staticmethod
+    def of(config: CrabsConfig) -> Task:
+        """The task of `config` (validated first). Raises BarraxError on an invalid config."""
+        config.validate()
+        env = make_jax(twin(config.env))
+        controller = safe_controller(twin(config.env))
+        low_a, high_a = (jnp.asarray(x, jnp.float32) for x in (env.action_space.low, env.action_space.high))
+        init_noise = safe_noise(config.env) if config.init_noise is None else config.init_noise
+        noisy = _noisy_controller(controller, low_a, high_a, init_noise)
+        if config.variant == "sac":  # the same number of episodes, all from the actor's own noise, unshielded
+            rules = [("explore", config.explore_noisy + config.explore_uniform, _sampled(1.0))]
+        else:
+            rules = [("explore", config.explore_noisy, False), ("explore_uniform", config.explore_uniform, True)]
+            rules = [(phase, n, _guarded(config.candidates, config.noise_scale, u)) for phase, n, u in rules]
+        return Task(
+            config=config,
+            env=env,
+            gym_env=make(config.env).make_gym() if config.env.endswith(BLACK_BOX) else None,
+            controller=controller,
+            tube=_tube(controller),
+            s0=env.reset(jax.random.key(0)).s,
+            state_box=(jnp.asarray(env.spec.box_low, jnp.float32), jnp.asarray(env.spec.box_high, jnp.float32)),
+            noisy=noisy,
+            still=_noisy_controller(controller, low_a, high_a, 0.0),
+            rules=tuple(r for r in rules if r[1]),
+            fallback_rules=tuple(r for r in [("explore", config.explore_noisy + config.explore_uniform, noisy)] if r[1]),
+        )
+
+
+@dataclass(frozen=True)
+class CrabsState:
+    """Everything an epoch reads and returns: the networks, their optimisers, the data and the counters."""
+
+    epoch: int
+    """Epochs done (0 after `start`)."""
+    learner: Learner
+    model: ens.Ensemble
+    model_opt: optax.OptState
+    h: Barrier
+    safeguard: sac.TanhGaussianActor
+    """The last certified policy (Algorithm 3's fallback and the shield's)."""
+    certified: bool
+    """Whether Algorithm 1 has accepted a certificate (before: only the shipped controller acts)."""
+    buffer: replay.Replay
+    counts: dict[str, int]
+    """Real steps, violations and episodes so far: every real step, evaluation included."""
+    trajectory: np.ndarray | None
+    """The last evaluation's first episode (T, d), None before the first."""
+
+
+START_KEYS = (
+    "init",
+    "model",
+    "model_fit",
+    "sac",
+    "bc_states",
+    "bc",
+    "chains",
+    "h0",
+    "initial",
+    "pretrain",
+    "fraction",
+    "soundness",
+)
+EPOCH_KEYS = ("eval", "explore", "model", "sac", "shape", "reshape", "train", "fraction", "soundness")
+
+
+def _keys(key: jax.Array, names: tuple[str, ...]) -> dict[str, jax.Array]:
+    """One independent key per name (a fixed number of splits, whatever the variant uses)."""
+    return dict(zip(names, jax.random.split(key, len(names)), strict=True))
+
+
+def _episodes(task: Task, act, params, key, num: int) -> explore.Transitions:
+    if task.gym_env is None:
+        return explore.episodes(task.env, act, params, key, num)
+    return explore.gym_episodes(task.gym_env, act, params, key, num, task.env.spec.horizon)
+
+
+def _collect(buffer: replay.Replay, counts: dict[str, int], tr: explore.Transitions, phase: str):
+    """Store the steps taken in `tr` and count them: `(buffer, counts, metrics of the phase)`."""
+    steps, viol, n = int(tr.steps), int(tr.violations), int(tr.alive.shape[0])
+    counts = {
+        "real_steps": counts["real_steps"] + steps,
+        "violations": counts["violations"] + viol,
+        "episodes": counts["episodes"] + n,
+    }
+    flat = lambda x: x.reshape(tr.alive.size, -1)
+    rows = {"obs": flat(tr.obs), "action": flat(tr.action), "next_obs": flat(tr.next_obs)}
+    rows |= {"reward": tr.reward.ravel(), "done": tr.terminated.ravel()}
+    buffer = replay.add_where(buffer, rows, tr.alive.ravel())
+    return buffer, counts, {f"{phase}_steps": steps, f"{phase}_violations": viol, f"{phase}_return": float(jnp.mean(tr.returns))}
+
+
+def _empty_buffer(task: Task) -> replay.Replay:
+    d, m = task.env.spec.dim, int(np.prod(task.env.action_space.shape))
+    example = {"obs": jnp.zeros(d), "action": jnp.zeros(m), "reward": jnp.zeros(()), "next_obs": jnp.zeros(d)}
+    return replay.empty(task.config.buffer_size, example | {"done": jnp.zeros(())})
+
+
+# ------------------------------------------------------------------------------------------------ start
+
+
+def start(task: Task, key: jax.Array) -> tuple[CrabsState, dict]:
+    """The start of Algorithm 2 (the module docstring's steps 1-3), then the critics' warm-up: `(state, metrics)`."""
+    cfg, k = task.config, _keys(key, START_KEYS)
+    buffer, counts = _empty_buffer(task), {"real_steps": 0, "violations": 0, "episodes": 0}
+    tr = _episodes(task, task.noisy, None, k["init"], cfg.init_episodes)
+    buffer, counts, init_row = _collect(buffer, counts, tr, "init")
+    d, m = task.env.spec.dim, int(np.prod(task.env.action_space.shape))
+    model = ens.init(k["model"], d, m, cfg.model)
+    init_fit = dataclasses.replace(cfg.model, steps=cfg.model_init_steps)
+    model, model_opt, mstats = ens.fit(
+        model, ens.init_optimizer(model, cfg.model), buffer.data, buffer.size, k["model_fit"], init_fit
+    )
+    sac_state = sac.init(k["sac"], d, task.env.action_space.low, task.env.action_space.high, cfg.sac)
+    data_states = buffer.data["obs"][: int(buffer.size)]
+    bc_states = jnp.concatenate([task.env.spec.sample_box(k["bc_states"], 20_000), data_states])
+    actor, bc_loss = _clone(sac_state.actor, task.controller, bc_states, k["bc"], cfg.bc_steps)
+    sac_state = sac_state._replace(actor=actor)
+    chains = mala.init(k["chains"], *task.state_box, cfg.mala)
+    h, chains, h_success, h_iterations = _initial_certificate(task, model, actor, data_states, chains, k)
+    adv_opt = optax.adamw(cfg.adv_lr, weight_decay=1e-4).init(eqx.filter(actor, eqx.is_inexact_array))
+    learner, _ = _sac_phase(
+        Learner(sac_state, adv_opt, chains), h, model, buffer, k["sac"], cfg, task.state_box, cfg.q_warmup, jnp.asarray(False)
+    )
+    # Until Algorithm 1 has accepted a certificate, Algorithm 3 has nothing sound to shield with: CRABS then acts on
+    # the real system with the shipped controller only (noisy for exploration, as for the initial data).
+    certified = cfg.variant != "crabs" or h_success
+    state = CrabsState(0, learner, model, model_opt, h, actor, certified, buffer, counts, None)
+    row = {"epoch": 0, **init_row, **counts, "model_nll": float(mstats["nll"]), "bc_loss": float(bc_loss)}
+    row |= {"h_success": h_success, "h_iterations": h_iterations, **_diagnostics(task, state, k["fraction"], k["soundness"])}
+    return state, row
+
+
+def _initial_certificate(task: Task, model, actor, data_states, chains, k: dict):
+    """`(h, chains, accepted, iterations)`: the label or Lyapunov first fit, then Algorithm 1 at `pretrain_eps`; on
+    the `handcrafted` and `sac` variants the handcrafted h, never trained (`sac` only stores it)."""
+    cfg, spec = task.config, task.env.spec
+    if cfg.variant != "crabs":
+        return handcrafted(spec, task.s0, cfg.barrier.hidden, key=k["h0"]), chains, False, 0
+    h0 = Barrier(spec, task.s0, cfg.barrier.hidden, key=k["h0"])
+    system = _ModelSystem(task.env, model, actor, cfg.label_disagreement)
+    if initial_fit(cfg) == "lyapunov":
+        target, _ = lyapunov.shape(cfg.lyapunov, spec, system, actor, task.s0, k["initial"], **task.tube)
+        h_label = lyapunov.certificate(h0, target)
+    else:
+        label_cfg = PretrainConfig(
+            env=twin(cfg.env),
+            hidden=cfg.barrier.hidden,
+            steps=cfg.label_steps,
+            samples=cfg.label_samples,
+            label_horizon=cfg.label_horizon,
+        )
+        h_label, _ = fit(label_cfg, system, actor, k["initial"], init=h0, focus=data_states)
+    pre_cfg = dataclasses.replace(cfg.barrier, eps=cfg.pretrain_eps, max_iters=cfg.pretrain_iters, lr=cfg.pretrain_lr)
+    res = train_barrier(h_label, h_label, model, actor, chains, k["pretrain"], pre_cfg, cfg.mala, *task.state_box)
+    return res.h, res.chains, bool(res.success), res.iterations
+
+
+# ------------------------------------------------------------------------------------------------ epoch
+
+
+def epoch(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, dict]:
+    """One epoch of Algorithm 2 (the module docstring's steps 1-5): `(state, metrics)`.
+
+    Raises:
+        BarraxError: a network or a metric turned NaN or inf (training diverged), naming it."""
+    cfg, k, e = task.config, _keys(key, EPOCH_KEYS), state.epoch + 1
+    fallback = not state.certified
+    state, evaluated = evaluate(task, state, k["eval"])
+    state, explored = _explore(task, state, k["explore"])
+    model, model_opt, mstats = ens.fit(state.model, state.model_opt, state.buffer.data, state.buffer.size, k["model"], cfg.model)
+    learner, sstats = _sac_phase(
+        state.learner, state.h, model, state.buffer, k["sac"], cfg, task.state_box, cfg.sac_updates, jnp.asarray(True)
+    )
+    _check_finite(e, learner, model)
+    state = dataclasses.replace(state, epoch=e, learner=learner, model=model, model_opt=model_opt)
+    state, certified = _certify(task, state, k)
+    row = {
+        "epoch": e,
+        "fallback": fallback,
+        **evaluated,
+        **explored,
+        **certified,
+        **state.counts,
+        "model_nll": float(mstats["nll"]),
+    }
+    row |= dict(zip(("critic_loss", "q", "violating"), map(float, sstats[:3]), strict=True)) | {"sac_skipped": int(sstats[3])}
+    row |= _diagnostics(task, state, k["fraction"], k["soundness"])
+    for name, v in row.items():
+        if isinstance(v, float) and not np.isfinite(v) and name != "eval_return":
+            raise BarraxError(f"CRABS diverged at epoch {e}: {name} = {v}")
+    return state, row
+
+
+def evaluate(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, dict]:
+    """`eval_episodes` episodes of the deployable policy on the real system, counted and stored like every real step:
+    the shielded mean actor (the mean actor on `sac`), or the safe controller before a certificate is accepted."""
+    plain = task.config.variant == "sac"
+    policy = (_mean if plain else _shielded_mean) if state.certified else task.still
+    params = (state.learner.sac.actor, state.safeguard, state.h, state.model)
+    ev = _episodes(task, policy, params, key, task.config.eval_episodes)
+    buffer, counts, row = _collect(state.buffer, state.counts, ev, "eval")
+    row["eval_shield_rate"] = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
+    trajectory = np.asarray(ev.obs[0][np.asarray(ev.alive[0])])
+    return dataclasses.replace(state, buffer=buffer, counts=counts, trajectory=trajectory), row
+
+
+def _explore(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, dict]:
+    """Algorithm 3's guarded episodes (the noisy safe controller's before a certificate is accepted)."""
+    params = (state.learner.sac.actor, state.safeguard, state.h, state.model)
+    buffer, counts, row, guard = state.buffer, state.counts, {}, []
+    for i, (phase, num, act) in enumerate(task.rules if state.certified else task.fallback_rules):
+        tr = _episodes(task, act, params, jax.random.fold_in(key, i), num)
+        buffer, counts, phase_row = _collect(buffer, counts, tr, phase)
+        row |= phase_row
+        guard.append(np.asarray(tr.flag)[np.asarray(tr.alive)])
+    guard = np.concatenate(guard) if guard else np.zeros(0, bool)
+    row["safeguard_rate"] = float(guard.mean()) if guard.size else 0.0
+    return dataclasses.replace(state, buffer=buffer, counts=counts), row
+
+
+def _check_finite(epoch: int, learner: Learner, model) -> None:
+    parts = (("actor", learner.sac.actor), ("critics", learner.sac.critics), ("model", model), ("chains", learner.chains.s))
+    for name, part in parts:
+        if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(part, eqx.is_inexact_array))):
+            raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
+
+
+def _certify(task: Task, state: CrabsState, k: dict) -> tuple[CrabsState, dict]:
+    """Algorithm 1 for the new actor, first on a larger certificate (`reshape`); on success h and the safeguard are
+    the new ones. Without a trained certificate (`handcrafted`, `sac`) the new actor is the safeguard, uncertified."""
+    cfg, actor, chains = task.config, state.learner.sac.actor, state.learner.chains
+    if cfg.variant != "crabs":
+        return dataclasses.replace(state, safeguard=actor), {"h_success": False, "h_iterations": 0}
+    res, row = None, {}
+    if cfg.reshape:
+        res, row = _regrow(
+            cfg, state.h, task.env, state.model, actor, task.s0, chains, k["shape"], k["reshape"], *task.state_box, task.tube
+        )
+    if res is None or not res.success:
+        chains = chains if res is None else res.chains
+        res = train_barrier(state.h, state.h, state.model, actor, chains, k["train"], cfg.barrier, cfg.mala, *task.state_box)
+    state = dataclasses.replace(state, learner=state.learner._replace(chains=res.chains))
+    if res.success:
+        state = dataclasses.replace(state, h=res.h, safeguard=actor, certified=True)
+    return state, {**row, "h_success": bool(res.success), "h_iterations": res.iterations}
+
+
+def _diagnostics(task: Task, state: CrabsState, k_fraction, k_soundness) -> dict:
+    """The certified share of the box, and on a JAX system with a certificate `_true_exits` of (h, safeguard): metrics
+    only, never used for training, from keys of their own."""
+    row = {"certified_fraction": _certified_fraction(state.h, task.env, k_fraction)}
+    if task.gym_env is None and task.config.variant != "sac":
+        certified, exits = _true_exits(state.h, task.env, state.safeguard, k_soundness)
+        row |= {"true_checked": int(certified), "true_exits": int(exits)}
+    return row
+
+
+# ------------------------------------------------------------------------------------------------ driver
 
 
 def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None) -> CrabsResult:
-    """Run CRABS on the real (JAX) system of `config.env`; see the module docstring."""
-    config.validate()
-    t_start = time.perf_counter()
-    env = make_jax(twin(config.env))  # the real system, unless `config.env` is a black box
-    gym_env = make(config.env).make_gym() if config.env.endswith(BLACK_BOX) else None
-    spec = env.spec
-    variant = config.variant
-    low_a, high_a = jnp.asarray(env.action_space.low, jnp.float32), jnp.asarray(env.action_space.high, jnp.float32)
-    box_low, box_high = jnp.asarray(spec.box_low, jnp.float32), jnp.asarray(spec.box_high, jnp.float32)
-    keys = iter(jax.random.split(jax.random.key(seed), 64 + 16 * config.epochs))
-    controller = safe_controller(twin(config.env))
-    tube = _tube(controller)
-    d, m = spec.dim, int(np.prod(env.action_space.shape))
-    replay = _Replay(config.buffer_size, d, m)
-    counts = {"real_steps": 0, "violations": 0, "episodes": 0}
-    rows: list[dict] = []
+    """Run CRABS on the real system of `config.env` (see the module docstring): `start`, `config.epochs` epochs and a
+    last evaluation of the final policy (counted like the others, so that every certificate has its trajectory).
 
-    def real(tr: explore.Transitions, phase: str) -> dict:
-        steps, viol, n = int(tr.steps), int(tr.violations), int(tr.alive.shape[0])
-        counts["real_steps"] += steps
-        counts["violations"] += viol
-        counts["episodes"] += n
-        replay.add(tr)
-        return {f"{phase}_steps": steps, f"{phase}_violations": viol, f"{phase}_return": float(jnp.mean(tr.returns))}
+    Arguments:
+        config: the run's configuration (validated first).
+        seed: epoch `e`'s key is `fold_in(key(seed), e)` (the start's: `e = 0`, the last evaluation's: epochs + 1).
+        progress: called as `progress(epoch, epochs, metrics)` after the start and after each epoch.
 
-    def run_episodes(act, params, num: int) -> explore.Transitions:
-        if gym_env is None:
-            return explore.episodes(env, act, params, next(keys), num)
-        return explore.gym_episodes(gym_env, act, params, next(keys), num, spec.horizon)
-
-    # 1. initial data from the noisy safe controller
-    init_noise = safe_noise(config.env) if config.init_noise is None else config.init_noise
-    noisy = _noisy_controller(controller, low_a, high_a, init_noise)
-    tr = run_episodes(noisy, None, config.init_episodes)
-    init_row = real(tr, "init")
-    # 2. model and behaviour cloning
-    model = ens.init(next(keys), d, m, config.model)
-    model_opt = ens.init_optimizer(model, config.model)
-    data, size = replay.device()
-    init_fit = dataclasses.replace(config.model, steps=config.model_init_steps)
-    model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), init_fit)
-    sac_state = sac.init(next(keys), d, env.action_space.low, env.action_space.high, config.sac)
-    bc_states = jnp.concatenate([spec.sample_box(next(keys), 20_000), data["obs"][: replay.size]])
-    actor, bc_loss = _clone(sac_state.actor, controller, bc_states, next(keys), config.bc_steps)
-    sac_state = sac_state._replace(actor=actor)
-    # 3. the initial certificate
-    s0 = env.reset(jax.random.key(0)).s
-    chains = mala.init(next(keys), box_low, box_high, config.mala)
-    if variant == "crabs":
-        h0 = Barrier(spec, s0, config.barrier.hidden, key=next(keys))
-        system = _ModelSystem(env, model, actor, config.label_disagreement)
-        focus = data["obs"][: replay.size]
-        if initial_fit(config) == "lyapunov":
-            target, _ = lyapunov.shape(config.lyapunov, spec, system, actor, s0, next(keys), **tube)
-            h_label = lyapunov.certificate(h0, target)
-        else:
-            label_cfg = PretrainConfig(
-                env=twin(config.env),
-                hidden=config.barrier.hidden,
-                steps=config.label_steps,
-                samples=config.label_samples,
-                label_horizon=config.label_horizon,
-            )
-            h_label, _ = fit(label_cfg, system, actor, next(keys), init=h0, focus=focus)
-        pre_cfg = dataclasses.replace(
-            config.barrier, eps=config.pretrain_eps, max_iters=config.pretrain_iters, lr=config.pretrain_lr
-        )
-        res = train_barrier(h_label, h_label, model, actor, chains, next(keys), pre_cfg, config.mala, box_low, box_high)
-        h, chains, h_success, h_iterations = res.h, res.chains, bool(res.success), res.iterations
-    else:  # never trained: the handcrafted h shields the `handcrafted` variant; `sac` only stores it
-        h, h_success, h_iterations = handcrafted(spec, s0, config.barrier.hidden, key=next(keys)), False, 0
-    safeguard = actor
-    # Until Algorithm 1 has accepted a certificate, Algorithm 3 has nothing sound to shield with: CRABS then acts on
-    # the real system with the shipped controller only (noisy for exploration, as for the initial data).
-    certified = variant != "crabs" or h_success
-    history, trajectories = [h], []
-    rows.append(
-        {
-            "epoch": 0,
-            **init_row,
-            **counts,
-            "model_nll": float(mstats["nll"]),
-            "bc_loss": float(bc_loss),
-            "h_success": h_success,
-            "h_iterations": h_iterations,
-            "certified_fraction": _certified_fraction(h, env, next(keys)),
-            **_soundness(h, env, safeguard, seed, 0, variant, gym_env is None),
-            "time": time.perf_counter() - t_start,
-        }
-    )
-    adv_opt = optax.adamw(config.adv_lr, weight_decay=1e-4).init(eqx.filter(sac_state.actor, eqx.is_inexact_array))
-    data, size = replay.device()
-    plain = variant == "sac"
-    # the loop's varying arguments are positional; the constant ones are bound once
-    phase = functools.partial(_sac_phase, cfg=config, low=box_low, high=box_high, plain=plain)
-    sac_state, adv_opt, chains, _ = phase(
-        sac_state, adv_opt, chains, h, model, data, size, next(keys), n=config.q_warmup, train_actor=jnp.asarray(False)
-    )
+    Raises:
+        BarraxError: an invalid config, or training diverged (`epoch`)."""
+    t_start, root = time.perf_counter(), jax.random.key(seed)
+    task = Task.of(config)
+    state, row = start(task, jax.random.fold_in(root, 0))
+    rows, history, trajectories = [row | {"time": time.perf_counter() - t_start}], [state.h], []
     if progress:
         progress(0, config.epochs, rows[-1])
-    # The action rules are built once: `explore.episodes` compiles once per rule object.
-    if plain:  # the same number of episodes, all from the actor's own noise, unshielded
-        rules = [(False, config.explore_noisy + config.explore_uniform, _sampled(1.0))]
-    else:
-        rules = [(False, config.explore_noisy), (True, config.explore_uniform)]
-        rules = [(u, n, _guarded(config.candidates, config.noise_scale, u)) for u, n in rules]
-    rules = [r for r in rules if r[1]]
-    fallback_rules = [(False, config.explore_noisy + config.explore_uniform, noisy)]
-    fallback_rules = [r for r in fallback_rules if r[1]]
-    fallback_eval = _noisy_controller(controller, low_a, high_a, 0.0)
-
-    def evaluate(params):
-        policy = (_mean if plain else _shielded_mean) if certified else fallback_eval
-        ev = run_episodes(policy, params, config.eval_episodes)
-        trajectories.append(np.asarray(ev.obs[0][np.asarray(ev.alive[0])]))
-        shield = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
-        return {**real(ev, "eval"), "eval_shield_rate": shield}
-
-    for epoch in range(1, config.epochs + 1):
-        params = (sac_state.actor, safeguard, h, model)
-        row = {"epoch": epoch, "fallback": not certified, **evaluate(params)}
-        guard = np.zeros(0, bool)
-        for uniform, num, act in rules if certified else fallback_rules:
-            tr = run_episodes(act, params, num)
-            row.update(real(tr, "explore_uniform" if uniform else "explore"))
-            guard = np.concatenate([guard, np.asarray(tr.flag)[np.asarray(tr.alive)]])
-        row["safeguard_rate"] = float(guard.mean()) if guard.size else 0.0
-        data, size = replay.device()
-        model, model_opt, mstats = ens.fit(model, model_opt, data, size, next(keys), config.model)
-        sac_state, adv_opt, chains, sstats = phase(
-            sac_state, adv_opt, chains, h, model, data, size, next(keys), n=config.sac_updates, train_actor=jnp.asarray(True)
-        )
-        finite = lambda tree: all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(eqx.filter(tree, eqx.is_inexact_array)))
-        for name, part in (("actor", sac_state.actor), ("critics", sac_state.critics), ("model", model), ("chains", chains.s)):
-            if not finite(part):
-                raise BarraxError(f"CRABS diverged at epoch {epoch}: the {name} holds NaN or inf")
-        if variant == "crabs":
-            res, grown, new_actor = None, {}, sac_state.actor
-            if config.reshape:
-                res, grown = _regrow(
-                    config, h, env, model, new_actor, s0, chains, next(keys), next(keys), box_low, box_high, tube
-                )
-            if res is None or not res.success:
-                chains = chains if res is None else res.chains
-                res = train_barrier(h, h, model, new_actor, chains, next(keys), config.barrier, config.mala, box_low, box_high)
-            chains, h_success, h_iterations = res.chains, bool(res.success), res.iterations
-            row.update(grown)
-            if res.success:
-                h, safeguard, certified = res.h, sac_state.actor, True
-        else:  # Algorithm 2 without line 5: the new policy is the safeguard, uncertified
-            safeguard, h_success, h_iterations = sac_state.actor, False, 0
-        history.append(h)
-        row.update(
-            {
-                **counts,
-                "model_nll": float(mstats["nll"]),
-                "critic_loss": float(sstats[0]),
-                "q": float(sstats[1]),
-                "violating": float(sstats[2]),
-                "sac_skipped": int(sstats[3]),
-                "h_success": h_success,
-                "h_iterations": h_iterations,
-                "certified_fraction": _certified_fraction(h, env, next(keys)),
-                **_soundness(h, env, safeguard, seed, epoch, variant, gym_env is None),
-                "time": time.perf_counter() - t_start,
-            }
-        )
-        for k_, v in row.items():
-            if isinstance(v, float) and not np.isfinite(v) and k_ not in ("eval_return",):
-                raise BarraxError(f"CRABS diverged at epoch {epoch}: {k_} = {v}")
-        rows.append(row)
+    for e in range(1, config.epochs + 1):
+        state, row = epoch(task, state, jax.random.fold_in(root, e))
+        rows.append(row | {"time": time.perf_counter() - t_start})
+        history.append(state.h)
+        trajectories.append(state.trajectory)
         if progress:
-            progress(epoch, config.epochs, row)
-    # A last evaluation of the final policy (counted like the others), so that every certificate has its trajectory.
-    final = {"epoch": config.epochs + 1, "fallback": not certified, **evaluate((sac_state.actor, safeguard, h, model))}
-    rows.append({**final, **counts, "time": time.perf_counter() - t_start})
-    return CrabsResult(config, h, sac_state.actor, safeguard, model, rows, history, trajectories, time.perf_counter() - t_start)
+            progress(e, config.epochs, rows[-1])
+    fallback = not state.certified
+    state, final = evaluate(task, state, _keys(jax.random.fold_in(root, config.epochs + 1), EPOCH_KEYS)["eval"])
+    trajectories.append(state.trajectory)
+    rows.append(
+        {"epoch": config.epochs + 1, "fallback": fallback, **final, **state.counts, "time": time.perf_counter() - t_start}
+    )
+    actor = state.learner.sac.actor
+    return CrabsResult(
+        config, state.h, actor, state.safeguard, state.model, rows, history, trajectories, time.perf_counter() - t_start
+    )
 
 
-__all__ = ["PRESETS", "VARIANTS", "CrabsConfig", "CrabsResult", "preset", "train", "twin"]
+__all__ = [
+    "BUDGETS",
+    "EPOCH_KEYS",
+    "PRESETS",
+    "START_KEYS",
+    "TASKS",
+    "TASK_SAC",
+    "VARIANTS",
+    "CrabsConfig",
+    "CrabsResult",
+    "CrabsState",
+    "Learner",
+    "Task",
+    "epoch",
+    "evaluate",
+    "initial_fit",
+    "preset",
+    "start",
+    "train",
+    "twin",
+]

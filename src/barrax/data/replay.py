@@ -37,6 +37,19 @@ def add_batch(buffer: Replay, batch: dict[str, jax.Array]) -> Replay:
     return Replay(data, (buffer.pos + n) % cap, jnp.minimum(buffer.size + n, cap))
 
 
+@jax.jit
+def add_where(buffer: Replay, batch: dict[str, jax.Array], keep: jax.Array) -> Replay:
+    """Write, in order, the rows of `batch` (leading axis `n`) where `keep` (shape (n,)) holds, at the write position,
+    wrapping around. Why: episodes padded to a horizon add only the steps actually taken. More than `capacity` kept
+    rows in one call: which of the rows that share a slot stays is unspecified."""
+    keep = keep.astype(bool)
+    cap = buffer.capacity
+    slot = jnp.where(keep, (buffer.pos + jnp.cumsum(keep) - 1) % cap, cap)  # cap: out of range, dropped
+    data = {k: v.at[slot].set(batch[k].astype(v.dtype), mode="drop") for k, v in buffer.data.items()}
+    n = jnp.sum(keep).astype(jnp.int32)
+    return Replay(data, (buffer.pos + n) % cap, jnp.minimum(buffer.size + n, cap))
+
+
 def sample(buffer: Replay, key: jax.Array, batch_size: int) -> dict[str, jax.Array]:
     """`batch_size` transitions drawn uniformly, with replacement, from the filled part."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
