@@ -6,7 +6,10 @@ certificate for it is then learned (`barrax.crabs.pretrain`) and can be proved (
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from .._errors import unknown
@@ -95,7 +98,7 @@ def safe_noise(env_id: str) -> float:
     return SAFE_NOISE.get(env_id, DEFAULT_SAFE_NOISE)
 
 
-def safe_controller(env_id: str) -> eqx.Module:
+def safe_controller(env_id: str) -> Callable[[jax.Array], jax.Array]:
     """The shipped initial safe policy `pi(s) -> action` for `env_id`."""
     if env_id not in _CONTROLLERS:
         raise unknown("env with a shipped safe controller", env_id, _CONTROLLERS)

@@ -37,7 +37,7 @@ import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import equinox as eqx
 import jax
@@ -48,7 +48,7 @@ import optax
 from .._errors import BarraxError
 from .._tree import where
 from ..data import replay
-from ..envs import make, make_jax
+from ..envs import Box, SafeEnv, make_gym_system, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
 from . import adversarial, explore, lyapunov, mala
@@ -101,7 +101,9 @@ def _shielded_mean(key, params, s):
 
 
 @eqx.filter_jit
-def _clone(actor, controller, states, key, steps: int, log_std: float = -1.5, lr: float = 1e-3):
+def _clone(
+    actor: sac.TanhGaussianActor, controller: Callable, states, key, steps: int, log_std: float = -1.5, lr: float = 1e-3
+) -> tuple[sac.TanhGaussianActor, jax.Array]:
     """Fit the actor's mean to the controller on `states` (MSE in [-1, 1] action units) and its pre-tanh log-std to
     `log_std`, so that the first noisy actions stay near the safe controller's."""
     opt = optax.adam(lr)
@@ -121,7 +123,7 @@ def _clone(actor, controller, states, key, steps: int, log_std: float = -1.5, lr
         return (optax.apply_updates(p, upd), o), val
 
     (params, _), losses = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, steps))
-    return eqx.combine(params, static), losses[-1]
+    return cast(sac.TanhGaussianActor, eqx.combine(params, static)), losses[-1]  # combine is untyped
 
 
 class _ModelSystem(eqx.Module):
@@ -130,9 +132,9 @@ class _ModelSystem(eqx.Module):
     where the members disagree is labelled not viable, so the initial certificate stays near the data. A pytree,
     so that jitted code takes the model's weights as arguments, not as constants embedded in the program."""
 
-    env: object = eqx.field(static=True)
+    env: SafeEnv = eqx.field(static=True)
     model: ens.Ensemble
-    policy: eqx.Module
+    policy: Callable
     disagreement: float = eqx.field(static=True)
 
     @property
@@ -279,6 +281,7 @@ def _regrow(config: CrabsConfig, h: Barrier, env, model, actor, s0, chains, k_sh
         candidate, row = _lyapunov_candidate(config, h, env, model, actor, s0, k_shape, tube)
     if not row["reshape_tried"]:
         return None, row
+    assert candidate is not None  # tried only with a candidate
     res = train_barrier(candidate, candidate, model, actor, chains, k_train, config.barrier, config.mala, low, high)
     return res, {**row, "reshape_accepted": bool(res.success), "reshape_iterations": res.iterations}
 
@@ -288,17 +291,19 @@ def _lyapunov_candidate(config: CrabsConfig, h: Barrier, env, model, actor, s0, 
     centre) at the largest level safe for `actor`, to be tried if larger than h's prior (`tube`: `_tube` of the task's
     controller)."""
     ly_cfg, system = config.lyapunov, _ModelSystem(env, model, actor, config.label_disagreement)
+    prior = h.prior
+    assert isinstance(prior, lyapunov.Quadratic)  # `_regrow` calls this only for a certificate with a Lyapunov prior
     k_fresh, k_same = jax.random.split(key)
     found = []
     for name, search in (
         ("fresh", lambda: lyapunov.shape(ly_cfg, env.spec, system, actor, s0, k_fresh, **(tube or {}))),
-        ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, h.prior, k_same)),
+        ("same", lambda: lyapunov.largest_level(ly_cfg, env.spec, system, actor, prior, k_same)),
     ):
         try:
             target, info = search()
         except BarraxError:
             continue
-        found.append((target.log_volume() - h.prior.log_volume(), name, target, info["c"]))
+        found.append((target.log_volume() - prior.log_volume(), name, target, info["c"]))
     if not found:
         return None, {"reshape_c": None, "reshape_log_growth": None, "reshape_tried": False}
     growth, name, target, c = max(found, key=lambda x: x[0])
@@ -338,6 +343,8 @@ class Task:
         """The task of `config` (validated first). Raises BarraxError on an invalid config."""
         config.validate()
         env = make_jax(twin(config.env))
+        if not isinstance(env.action_space, Box):
+            raise BarraxError(f"CRABS needs a continuous action box; {config.env} has {env.action_space}")
         controller = safe_controller(twin(config.env))
         low_a, high_a = (jnp.asarray(x, jnp.float32) for x in (env.action_space.low, env.action_space.high))
         init_noise = safe_noise(config.env) if config.init_noise is None else config.init_noise
@@ -350,7 +357,7 @@ class Task:
         return Task(
             config=config,
             env=env,
-            gym_env=make(config.env).make_gym() if config.env.endswith(BLACK_BOX) else None,
+            gym_env=make_gym_system(config.env).make_gym() if config.env.endswith(BLACK_BOX) else None,
             controller=controller,
             tube=_tube(controller),
             s0=env.reset(jax.random.key(0)).s,
@@ -486,7 +493,7 @@ def _initial_certificate(task: Task, model, actor, data_states, chains, k: dict)
             samples=cfg.label_samples,
             label_horizon=cfg.label_horizon,
         )
-        h_label, _ = fit(label_cfg, system, actor, k["initial"], init=h0, focus=data_states)
+        h_label, _ = fit(label_cfg, cast(SafeEnv, system), actor, k["initial"], init=h0, focus=data_states)
     pre_cfg = dataclasses.replace(cfg.barrier, eps=cfg.pretrain_eps, max_iters=cfg.pretrain_iters, lr=cfg.pretrain_lr)
     res = train_barrier(h_label, h_label, model, actor, chains, k["pretrain"], pre_cfg, cfg.mala, *task.state_box)
     return res.h, res.chains, bool(res.success), res.iterations

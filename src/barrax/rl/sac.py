@@ -378,7 +378,7 @@ def update(
     *,
     weight: jax.Array | None = None,
     violation: Violation | None = None,
-    train_actor: bool = True,
+    train_actor: bool | jax.Array = True,
 ) -> tuple[SACState, dict[str, jax.Array]]:
     """One SAC gradient step on `batch` (obs, action, reward, next_obs, done = terminated); pure and jittable.
 
