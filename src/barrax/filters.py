@@ -22,6 +22,7 @@ import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray, Shaped
 
 from ._errors import BarraxError
 from .envs import Box, Discrete
@@ -39,19 +40,19 @@ REASONS = (
 class Critic(Protocol):
     """What the value-threshold filter needs: a value of an action and a safe action."""
 
-    def q_value(self, obs: jax.Array, action: jax.Array) -> jax.Array: ...
+    def q_value(self, obs: Float[Array, " obs"], action: Shaped[Array, "*action"]) -> Float[Array, ""]: ...
 
-    def safe_action(self, obs: jax.Array) -> jax.Array: ...
+    def safe_action(self, obs: Float[Array, " obs"]) -> Shaped[Array, "*action"]: ...
 
 
 def fail_closed(
     space: Discrete | Box,
-    obs: jax.Array,
-    nominal: jax.Array,
+    obs: Float[Array, " obs"],
+    nominal: Shaped[Array, "*action"],
     value_of: Callable,
-    threshold: float | jax.Array,
+    threshold: float | Float[Array, ""],
     fallback: Callable,
-) -> tuple[jax.Array, dict[str, jax.Array]]:
+) -> tuple[Shaped[Array, "*action"], dict[str, Array]]:
     """The shared decision of every filter: keep `nominal` only if it is valid and `value_of(obs, nominal) >= threshold`.
 
     Arguments:
@@ -100,7 +101,9 @@ class ValueThresholdFilter(eqx.Module):
     threshold: float | jax.Array
     action_space: Discrete | Box = eqx.field(static=True)
 
-    def __call__(self, key, obs, nominal_action):
+    def __call__(
+        self, key: PRNGKeyArray, obs: Float[Array, " obs"], nominal_action: Shaped[Array, "*action"]
+    ) -> tuple[Shaped[Array, "*action"], dict[str, Array]]:
         return fail_closed(self.action_space, obs, nominal_action, self.critic.q_value, self.threshold, self.critic.safe_action)
 
 
@@ -185,6 +188,8 @@ class NextStateShield(eqx.Module):
     fallback: Callable
     action_space: Box | Discrete = eqx.field(static=True)
 
-    def __call__(self, key, obs, nominal_action):
+    def __call__(
+        self, key: PRNGKeyArray, obs: Float[Array, " obs"], nominal_action: Shaped[Array, "*action"]
+    ) -> tuple[Shaped[Array, "*action"], dict[str, Array]]:
         value_of = lambda o, a: jnp.min(jax.vmap(self.h)(self.predict(o, a)))  # noqa: E731
         return fail_closed(self.action_space, obs, nominal_action, value_of, 0.0, self.fallback)

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, Shaped
 
 from ._spaces import Box, Discrete
 
@@ -16,8 +17,8 @@ from ._spaces import Box, Discrete
 class EnvState(NamedTuple):
     """The state of a functional env: the physical state `s` and the step count `t` of the episode."""
 
-    s: jax.Array
-    t: jax.Array
+    s: Float[Array, " d"]
+    t: Int[Array, ""]
 
 
 @dataclass(frozen=True)
@@ -38,9 +39,9 @@ class SafetySpec:
     """
 
     state_names: tuple[str, ...]
-    is_unsafe: Callable[[jax.Array], jax.Array]
-    margin: Callable[[jax.Array], jax.Array]
-    sample_initial: Callable[[jax.Array], jax.Array]
+    is_unsafe: Callable[[Float[Array, " d"]], Bool[Array, ""]]
+    margin: Callable[[Float[Array, " d"]], Float[Array, ""]]
+    sample_initial: Callable[[PRNGKeyArray], Float[Array, " d"]]
     box_low: tuple[float, ...]
     box_high: tuple[float, ...]
     horizon: int
@@ -50,7 +51,7 @@ class SafetySpec:
     state_units: tuple[str, ...] = ()
     unsafe_coords: tuple[int, ...] | None = None
     unsafe_box: tuple[tuple[float, ...], tuple[float, ...]] | None = None
-    unsafe_distance: Callable[[jax.Array], jax.Array] | None = None
+    unsafe_distance: Callable[[Float[Array, " d"]], Float[Array, ""]] | None = None
 
     @property
     def dim(self) -> int:
@@ -61,7 +62,7 @@ class SafetySpec:
         unit = self.state_units[i] if i < len(self.state_units) else ""
         return f"{self.state_names[i]} [{unit}]" if unit else self.state_names[i]
 
-    def sample_box(self, key: jax.Array, n: int) -> jax.Array:
+    def sample_box(self, key: PRNGKeyArray, n: int) -> Float[Array, "n d"]:
         """`n` states uniform in the state box, shape (n, dim)."""
         low, high = jnp.asarray(self.box_low, jnp.float32), jnp.asarray(self.box_high, jnp.float32)
         return jax.random.uniform(key, (n, self.dim), jnp.float32, low, high)
@@ -88,17 +89,19 @@ class SafeEnv(abc.ABC):
     """The gymnasium env with the same dynamics and observations, if any (for cross-checks)."""
 
     @abc.abstractmethod
-    def dynamics(self, s: jax.Array, a: jax.Array) -> jax.Array:
+    def dynamics(self, s: Float[Array, " d"], a: Shaped[Array, "*action"]) -> Float[Array, " d"]:
         """The next physical state from `s` under action `a`."""
 
     @abc.abstractmethod
-    def reward(self, s: jax.Array, a: jax.Array, s_next: jax.Array) -> jax.Array:
+    def reward(self, s: Float[Array, " d"], a: Shaped[Array, "*action"], s_next: Float[Array, " d"]) -> Float[Array, ""]:
         """The task reward of the transition (s, a, s_next)."""
 
-    def reset(self, key: jax.Array) -> EnvState:
+    def reset(self, key: PRNGKeyArray) -> EnvState:
         return EnvState(self.spec.sample_initial(key).astype(jnp.float32), jnp.zeros((), jnp.int32))
 
-    def step(self, key: jax.Array, state: EnvState, action: jax.Array) -> tuple[EnvState, jax.Array, jax.Array, dict[str, Any]]:
+    def step(
+        self, key: PRNGKeyArray, state: EnvState, action: Shaped[Array, "*action"]
+    ) -> tuple[EnvState, Float[Array, ""], Bool[Array, ""], dict[str, Any]]:
         """One step: `(next_state, reward, done, info)`; `info` has `unsafe`, `cost`, `terminated`, `truncated`."""
         del key  # deterministic systems; stochastic ones override step and call `_finish_step`
         return self._finish_step(state, action, self.dynamics(state.s, action))
@@ -115,7 +118,7 @@ class SafeEnv(abc.ABC):
         info = {"unsafe": unsafe, "cost": unsafe.astype(jnp.float32), "terminated": unsafe, "truncated": truncated}
         return EnvState(s_next, t), r, jnp.logical_or(unsafe, truncated), info
 
-    def observe(self, state: EnvState) -> jax.Array:
+    def observe(self, state: EnvState) -> Float[Array, " d"]:
         return state.s
 
     def summary(self) -> dict[str, str]:

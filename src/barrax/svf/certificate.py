@@ -5,6 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
 from ..envs import Discrete
 from ..filters import ValueThresholdFilter
@@ -17,7 +18,7 @@ class ValueCertificate(eqx.Module):
     q: QNetwork
     threshold: float | jax.Array
 
-    def __call__(self, obs: jax.Array) -> jax.Array:
+    def __call__(self, obs: Float[Array, " obs"]) -> Float[Array, ""]:
         return self.q.value(obs) - self.threshold
 
     def filter(self) -> ValueThresholdFilter:

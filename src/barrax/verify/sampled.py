@@ -10,17 +10,18 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from ..envs import SafeEnv, SafetySpec
 
 
-def coverage(certificate: Callable, spec: SafetySpec, key: jax.Array, num: int = 10_000) -> jax.Array:
+def coverage(certificate: Callable, spec: SafetySpec, key: PRNGKeyArray, num: int = 10_000) -> Float[Array, ""]:
     """Fraction of states uniform in the state box with h >= 0."""
     s = spec.sample_box(key, num)
     return jnp.mean(jax.vmap(certificate)(s) >= 0)
 
 
-def valid_states(certificate: Callable, env: SafeEnv, states: jax.Array, alpha: float) -> jax.Array:
+def valid_states(certificate: Callable, env: SafeEnv, states: Float[Array, "n d"], alpha: float) -> Bool[Array, " n"]:
     """Per state, whether the CBF conditions hold there under the true dynamics (`rho(h, x)` of the paper).
 
     rho = (x safe or h(x) < 0) and (h(x) < 0 or max_a h(f(x, a)) >= (1 - alpha) h(x)); the max is over all discrete
@@ -35,7 +36,9 @@ def valid_states(certificate: Callable, env: SafeEnv, states: jax.Array, alpha: 
     return (~unsafe | outside) & (outside | (h_next >= (1 - alpha) * h))
 
 
-def validity(certificate: Callable, env: SafeEnv, states: jax.Array, alpha: float, mask: jax.Array | None = None) -> jax.Array:
+def validity(
+    certificate: Callable, env: SafeEnv, states: Float[Array, "n d"], alpha: float, mask: Bool[Array, " n"] | None = None
+) -> Float[Array, ""]:
     """Fraction of `states` (those where `mask` holds) that satisfy the CBF conditions, see `valid_states`."""
     ok = valid_states(certificate, env, states, alpha)
     if mask is None:
@@ -58,7 +61,7 @@ def _proportion(k, n) -> dict:
     return {"count": int(k), "of": int(n), "fraction": int(k) / max(int(n), 1), "ci95": [lo, hi]}
 
 
-def sampled_checks(run, key: jax.Array, alpha: float = 0.9, samples: int = 100_000, episodes: int = 100) -> dict:
+def sampled_checks(run, key: PRNGKeyArray, alpha: float = 0.9, samples: int = 100_000, episodes: int = 100) -> dict:
     """Coverage and validity(alpha) of a run's certificate on uniform box states and on the state distribution of
     its filter with a uniformly random nominal policy, with counts and Wilson 95 % intervals.
 
