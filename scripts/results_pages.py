@@ -202,7 +202,7 @@ def missing_from_nav(root: Path, names: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description="Generate (or, with --check, compare) docs/results/ from results/.")
     parser.add_argument("--check", action="store_true", help="compare with docs/results/ instead of writing it")
     parser.add_argument("--root", type=Path, default=ROOT, help="the repository root (default: this script's)")
     args = parser.parse_args(argv)
