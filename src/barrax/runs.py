@@ -257,11 +257,17 @@ class RunWriter:
         self.out = check_out(out, overwrite)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         _remove_orphans(self.out)
-        self.tmp = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.partial.{os.getpid()}."))
+        self.tmp: Path | None = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.partial.{os.getpid()}."))
         self.overwrite = overwrite
 
+    def _open(self) -> Path:
+        """The temporary directory. Raises BarraxError once the run was committed (or kept aside)."""
+        if self.tmp is None:
+            raise BarraxError(f"the run for {self.out} was already committed; open a new RunWriter to write another")
+        return self.tmp
+
     def path(self, name: str) -> Path:
-        p = self.tmp / name
+        p = self._open() / name
         p.parent.mkdir(parents=True, exist_ok=True)
         return p
 
@@ -276,30 +282,32 @@ class RunWriter:
 
     def _seal(self) -> None:
         """Record the sha256 of every `.eqx` file in `config.json` (`checksums`), verified when a run is loaded."""
-        record_path = self.tmp / "config.json"
+        tmp = self._open()
+        record_path = tmp / "config.json"
         if not record_path.is_file():
             return
         record = json.loads(record_path.read_text())
-        record["checksums"] = {str(p.relative_to(self.tmp)): _sha256(p) for p in sorted(self.tmp.rglob("*.eqx"))}
+        record["checksums"] = {str(p.relative_to(tmp)): _sha256(p) for p in sorted(tmp.rglob("*.eqx"))}
         write_atomic(record_path, json.dumps(record, indent=2, sort_keys=True) + "\n")
 
     def commit(self) -> Path:
         self._seal()
-        _stamp_report(self.tmp, self.started)
+        tmp = self._open()
+        _stamp_report(tmp, self.started)
         if self.out.exists() or self.out.is_symlink():
             replaceable = self.overwrite and self.out.is_dir() and (is_output(self.out) or not any(self.out.iterdir()))
             if not replaceable:
-                kept = self.out.with_name(f"{self.out.name}.unsaved-{os.getpid()}-{self.tmp.name.rsplit('.', 1)[-1]}")
-                os.replace(self.tmp, kept)
+                kept = self.out.with_name(f"{self.out.name}.unsaved-{os.getpid()}-{tmp.name.rsplit('.', 1)[-1]}")
+                os.replace(tmp, kept)
                 self.tmp = None  # nothing left to abort
                 raise BarraxError(f"{self.out} appeared while the run was being written; the run is kept in {kept}")
             old = self.out.with_name(f".{self.out.name}.old")
             shutil.rmtree(old, ignore_errors=True)
             os.replace(self.out, old)
-            os.replace(self.tmp, self.out)
+            os.replace(tmp, self.out)
             shutil.rmtree(old, ignore_errors=True)
         else:
-            os.replace(self.tmp, self.out)
+            os.replace(tmp, self.out)
         self.tmp = None  # committed: nothing left to abort
         return self.out
 
