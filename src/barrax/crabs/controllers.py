@@ -84,10 +84,8 @@ _CONTROLLERS = {
 }
 
 
-# Gaussian action noise (a fraction of the action half-range) under which the controller stays safe, measured on the
-# JAX systems over 100 episodes each (tests/crabs/test_controllers.py): 0.3 for the pendulum tasks and Swing; Move's
-# |theta| <= 0.2 is tight: with the tube controller 0.4 fails 57 of 100 episodes and 0.3 none (with the LQR alone
-# 0.3 failed 1), so Move keeps 0.2.
+# Gaussian action noise (a fraction of the action half-range) under which the controller stays safe on the JAX
+# systems (tests/crabs/test_controllers.py); Move's |theta| <= 0.2 is tight, so it keeps 0.2 (docs/design-decisions.md).
 SAFE_NOISE = {"cartpole-move": 0.2, "cartpole-move-mujoco": 0.2}
 DEFAULT_SAFE_NOISE = 0.3
 

@@ -34,10 +34,7 @@ the state-space model implemented here.
 diagonal `ControlTerm`, Brownian motion from a `VirtualBrownianTree`: exact in law at every query time and safe to
 differentiate through, unlike `UnsafeBrownianPath`); `rollout` scans it under a policy. The noise is reparametrised
 (a function of the key only), so rollouts are differentiable with respect to the policy and the model parameters.
-Cost, measured on 2 shared cores (256 rollouts of 100 steps, 10 substeps, the quick nets): against a hand-written
-Euler-Maruyama `lax.scan` with `jax.random.normal` increments, the Diffrax solve is 3.3-5x slower forward and 1.5x
-slower for a gradient; the difference is the Brownian tree (a grid path of pre-drawn increments through the same
-`diffeqsolve` runs at parity forward and 0.7x for the gradient).
+The Brownian tree costs several times a hand-written Euler-Maruyama scan (docs/design-decisions.md).
 `fit` reads a fixed-capacity buffer and a traced fill size, so it compiles once per config and buffer shape.
 """
 
@@ -240,9 +237,8 @@ class GaussianTransition(eqx.Module):
     """The model as the discrete-time SDE of the paper's Eq. 2: a step function `(key, s, a) -> s'` drawing
     s' = mean + std * z, z ~ N(0, I), with (mean, std) = `model.predict(s, a)` (`NeuralSDE.step_with_noise`).
 
-    The law the model was fitted with (Eq. 3), and `step`'s law to first order in dt, without the Brownian tree:
-    measured on 2 cores (sde2d, the soft-barrier quick sizes), 4x faster than `step` for a policy gradient through
-    100-step rollouts and 18x for a barrier fit.
+    The law the model was fitted with (Eq. 3), and `step`'s law to first order in dt, without the Brownian tree,
+    so several times faster than `step` for policy gradients and barrier fits (docs/design-decisions.md).
     """
 
     model: NeuralSDE

@@ -158,13 +158,10 @@ DEFAULT_SETTINGS: dict[str, KernelSettings] = {
     "pendulum-upright": KernelSettings(num_actions=5),
     "pendulum-tilt": KernelSettings(num_actions=5),
     "sde2d": KernelSettings(num_actions=5),
-    # The upwind PDE on cartpole-move did not converge in minutes (21^4, T = 6 s: 22 % of the box, 43 % of its states
-    # lost in the rollout cross-check); dynamic programming on the discrete-time map at 31^4 converges (T = 27 s, 5 min:
-    # 14.3 % of the box, 0 / 1000 inside states lost, 30 / 1000 outside states kept safe, i.e. slightly conservative).
-    # On cartpole-balance (dt = 0.02 s, bang-bang control) the same scheme erodes the kernel to nothing at 21^4.
+    # dynamic programming on the discrete-time map: the upwind PDE does not converge in minutes here
+    # (docs/design-decisions.md)
     "cartpole-move": KernelSettings(num_actions=5, scheme="discrete", max_time=60.0, stop="kernel", stable_time=2.0),
-    # This kernel keeps shrinking slowly for a long time (cartpole-swing at 21^4: 2.6 % of its nodes leave between
-    # T = 10 s and 30 s; tol not reached by 30 s), so stop at 10 s: minutes instead of ~20, slightly optimistic.
+    # stopped at 10 s, slightly optimistic: this kernel keeps shrinking slowly for a long time (docs/design-decisions.md)
     "cartpole-swing": KernelSettings(num_actions=5, max_time=10.0),
 }
 """Per-env solver settings used when `viability_kernel` gets none (default: `KernelSettings()`)."""
