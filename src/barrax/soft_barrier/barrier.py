@@ -42,8 +42,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from .._config import check_fields
-from .._errors import BarraxError
+from .._config import check_fields, merged
+from .._errors import BarraxError, unknown
 from ..envs import EnvState, SafeEnv, SafetySpec
 from ..models.neural_sde import GaussianTransition, NeuralSDE
 from ..nn import ACTIVATIONS
@@ -188,20 +188,27 @@ class BarrierConfig:
         check_fields(self, "barrier", checks, defaults | allowed)
 
 
-PRESETS: dict[str, BarrierConfig] = {
-    # The code's network and Adam step, Eq. 4's unit weights; sizes where both are silent are ours.
-    "paper": BarrierConfig(init_batch=500, unsafe_batch=500, decrease_batch=500, n_next=16, rollouts=256),
-    # Seconds on 2 cores for a 2-D system with a cheap step function.
-    "quick": BarrierConfig(hidden=(32, 32), steps=800, init_batch=128, unsafe_batch=128, decrease_batch=128, rollouts=32),
+BUDGETS: dict[str, dict[str, Any]] = {
+    "paper": {"init_batch": 500, "unsafe_batch": 500, "decrease_batch": 500, "n_next": 16, "rollouts": 256},
+    "quick": {"hidden": (32, 32), "steps": 800, "init_batch": 128, "unsafe_batch": 128, "decrease_batch": 128, "rollouts": 32},
 }
+"""Each preset's changes to `BarrierConfig`'s defaults (the code's network and Adam step, Eq. 4's unit weights):
+`paper` sets the batch sizes (the code's where it gives them, ours where it is silent), `quick` takes seconds on 2
+cores for a 2-D system with a cheap step function."""
+
+PRESETS: dict[str, BarrierConfig] = {name: merged(BarrierConfig(), changes) for name, changes in BUDGETS.items()}
+"""The presets as configs."""
 
 
 def preset(name: str = "quick", **overrides: Any) -> BarrierConfig:
-    """The named preset (`paper` or `quick`) with `overrides` applied, validated."""
-    if name not in PRESETS:
-        raise BarraxError(f"unknown barrier preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
+    """The named preset (`BUDGETS`: `paper` or `quick`) with top-level fields replaced by `overrides`, validated.
+
+    Raises:
+        BarraxError: an unknown preset, naming the known ones; an unknown field; a bad value."""
+    if name not in BUDGETS:
+        raise unknown("barrier preset", name, BUDGETS)
     try:
-        cfg = dataclasses.replace(PRESETS[name], **overrides)
+        cfg = dataclasses.replace(merged(BarrierConfig(), BUDGETS[name]), **overrides)
     except TypeError as e:
         raise BarraxError(f"bad barrier config override: {e}") from None
     cfg.validate()

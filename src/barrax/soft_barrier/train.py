@@ -13,8 +13,7 @@ Each of `iterations` iterations (Algorithm 1, lines 2-7):
    trajectories): -log(1 - B) = softplus(logit) >= B, equal to B to first order where B is small, and unlike B it
    does not saturate (no vanishing gradient) where model trajectories cross S_u (ours; the paper gives no form).
    The max over rollouts (`eta_over="max"`; "mean" averages them) is what the bound sees: one rare trajectory near
-   S_u sets it (sde2d, quick, seed 0, loop_margin 0.1, model floor 1e-3: bound without the slack term 0.83 with the
-   mean, 0.97 with the max; with it 0.46 and 0.92).
+   S_u sets it (docs/design-decisions.md).
    The barrier of this loop is fitted against S_u + `loop_margin` (ours), so that the policy keeps clear of the set
    that Remark 2 will enlarge by the model error.
    J_hat is divided by the horizon T so that lambda has one scale on every system (lambda T multiplies eta^2
@@ -52,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._config import check_fields
+from .._config import check_fields, merged
 from .._errors import BarraxError, unknown
 from ..envs import Box, SafeEnv, dir_cosine, make_jax
 from ..models import neural_sde as nsde
@@ -172,7 +171,7 @@ class SoftBarrierConfig:
     """lambda of Definition 1, on eta^2 against J_hat / T; 0 = no barrier term (Table 1's reference row) (ours)."""
     eta_over: str = "mean"
     """How eta(theta) reduces the rollouts' max_t -log(1 - B): "mean" over them, or "max", as Remark 2's bound takes
-    the max over trajectories (a rare trajectory near S_u sets the bound) (ours, both; `ETA_OVER` per system)."""
+    the max over trajectories (a rare trajectory near S_u sets the bound) (ours, both; per system in `PER_SYSTEM`)."""
     gamma: float = 1.0
     """Discount of Eq. 5 (the paper gives none; 1 matches Table 1's undiscounted J)."""
     policy_steps: int = 50
@@ -243,91 +242,103 @@ class SoftBarrierConfig:
             raise BarraxError(f"bad soft-barrier config value model.dt={self.model.dt!r}; allowed: {dt:g} ({self.env}'s dt)")
 
 
-PRESET_NAMES = ("quick", "standard", "paper")
 ETA_REDUCTIONS = ("max", "mean")
-# lambda per system (ours; the paper gives none): about 3x the initial policy's reward per step (docs/design-decisions.md).
-LAMBDAS = {"sde2d": 3.0, "cartpole-sde": 3.0, "rocket": 10.0, "uav": 30.0}
-# loop_margin per system (ours): a few times the model deviation Delta seen without it (docs/design-decisions.md).
-LOOP_MARGINS = {"sde2d": 0.1, "cartpole-sde": 0.2, "rocket": 0.0, "uav": 1.0}
-# eta_over per system (ours): the mean over rollouts where the max made the policy flee (docs/design-decisions.md).
-ETA_OVER = {"sde2d": "max", "cartpole-sde": "max", "rocket": "mean", "uav": "mean"}
-# Barrier fits (ours, not Eq. 4's plain mean): a per-state supermartingale hinge (docs/design-decisions.md).
 _HINGE_LOOP = {"decrease_form": "hinge", "decrease_weight": 20.0, "init_weight": 10.0, "unsafe_weight": 10.0, "unsafe_batch": 256}
-# The Remark 2 barrier is fitted fresh (not warm-started), with Eq. 4's unit S_0 and S_u weights (docs/design-decisions.md).
+"""The loop barrier's fit in every preset: a per-state supermartingale hinge (ours, not Eq. 4's plain mean)."""
 _HINGE_BOUND = {"decrease_form": "hinge", "decrease_weight": 100.0}
+"""The Remark 2 barrier's fit in every preset (fresh, with Eq. 4's unit S_0 and S_u weights)."""
 
 
-# The neural SDE's diffusion floor per system (ours; the model's default is 1e-2): see docs/design-decisions.md.
-MODEL_FLOORS = {"sde2d": 1e-2, "cartpole-sde": 1e-3, "rocket": 3e-3, "uav": 1e-3}
+def _whole(config) -> dict[str, Any]:
+    """Every field of `config` as changes: another module's preset in full, whatever default it is applied to."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+
+
+_PAPER_BARRIER = _whole(_barrier.PRESETS["paper"])
+
+BUDGETS: dict[str, dict[str, Any]] = {
+    "quick": {
+        "iterations": 8,
+        "policy_steps": 40,
+        "policy_rollouts": 32,
+        "model": {"steps": 600},
+        "barrier": {"steps": 300, "rollouts": 32, **_HINGE_LOOP},
+        "final_model_steps": 1000,
+        "bound_barrier": {"steps": 3000, "rollouts": 64, **_HINGE_BOUND},
+    },
+    "standard": {
+        "iterations": 30,
+        "real_episodes": 32,
+        "policy_steps": 100,
+        "model": {"steps": 1000},
+        "barrier": {"hidden": (64, 64), "steps": 600, "rollouts": 64, **_HINGE_LOOP},
+        "final_model_steps": 4000,
+        "bound_barrier": {"hidden": (64, 64), "steps": 6000, "rollouts": 128, **_HINGE_BOUND},
+    },
+    "paper": {
+        "iterations": 100,
+        "real_episodes": 32,
+        "policy_steps": 150,
+        "policy_rollouts": 256,
+        "policy_lr": 1e-3,
+        "model": _whole(nsde.PRESETS["paper"]),
+        "barrier": {**_PAPER_BARRIER, **_HINGE_LOOP},
+        "final_model_steps": 10000,
+        "bound_barrier": {**_PAPER_BARRIER, "steps": 10000, **_HINGE_BOUND},
+    },
+}
+"""Each preset's changes to `SoftBarrierConfig`'s defaults (whose model and barriers are the quick ones): `quick`
+takes minutes per system on 2 cores (tests, demo, `softbarrier-table1 --preset quick`), `standard` about 4x quick's
+iterations and steps (tens of minutes per system), `paper` the code's sizes where it gives them (the neural SDE's
+and the barrier's `paper` presets, 100 iterations; hours per system)."""
+
+PRESET_NAMES = tuple(BUDGETS)
+
+PER_SYSTEM: dict[str, dict[str, Any]] = {
+    "sde2d": {"lam": 3.0, "loop_margin": 0.1, "eta_over": "max", "model": {"diffusion_floor": 1e-2}},
+    "cartpole-sde": {"lam": 3.0, "loop_margin": 0.2, "eta_over": "max", "model": {"diffusion_floor": 1e-3}},
+    "rocket": {"lam": 10.0, "loop_margin": 0.0, "eta_over": "mean", "model": {"diffusion_floor": 3e-3}},
+    "uav": {"lam": 30.0, "loop_margin": 1.0, "eta_over": "mean", "model": {"diffusion_floor": 1e-3}},
+}
+"""What every preset changes on a system (ours; the paper gives none of them): lambda about 3x the initial policy's
+reward per step, loop_margin a few times the model error Delta seen without it, eta_over the mean where the max made
+the policy flee, and the neural SDE's diffusion floor (docs/design-decisions.md)."""
+
+_CHEAP = {
+    "model": {"steps": 400},
+    "policy_rollouts": 64,
+    "bound_barrier": {"steps": 6000, "rollouts": 256, "decrease_batch": 512},
+}
+QUICK_PER_SYSTEM: dict[str, dict[str, Any]] = {
+    "sde2d": {**_CHEAP, "iterations": 12},
+    "cartpole-sde": _CHEAP,
+    "rocket": {"final_model_steps": 6000},
+    "uav": {"policy_lr": 1e-3, "final_model_steps": 1500},
+}
+"""What the `quick` preset also changes on a system (docs/design-decisions.md): on sde2d and cart-pole (cheap steps)
+shorter model fits, more policy rollouts and larger bound-barrier fits; sde2d 12 iterations; the UAV's policy step
+size 1e-3; the 13-D bodies' longer final model fits."""
+
+# `PER_SYSTEM` by field (the experiments' reports state them)
+LAMBDAS = {env: changes["lam"] for env, changes in PER_SYSTEM.items()}
+LOOP_MARGINS = {env: changes["loop_margin"] for env, changes in PER_SYSTEM.items()}
+ETA_OVER = {env: changes["eta_over"] for env, changes in PER_SYSTEM.items()}
+MODEL_FLOORS = {env: changes["model"]["diffusion_floor"] for env, changes in PER_SYSTEM.items()}
 
 
 def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBarrierConfig:
-    """The named budget for `env`, with `overrides` (top-level fields) applied and validated.
+    """The `name` budget (`BUDGETS`) on `env` with its `PER_SYSTEM` (and for `quick` its `QUICK_PER_SYSTEM`)
+    changes and the system's dt, then top-level fields replaced by `overrides`, validated.
 
-    - quick: minutes on 2 cores (tests, demo, `softbarrier-table1 --preset quick`);
-    - standard: about 4x quick's iterations and steps (tens of minutes per system);
-    - paper: the code's sizes where it gives them (hidden 128 model, 500-sample barrier batches, 100 iterations);
-      hours per system on 2 cores.
-    """
-    if name not in PRESET_NAMES:
+    Raises:
+        BarraxError: an unknown preset or system, naming the known ones; an unknown field; a bad value."""
+    if name not in BUDGETS:
         raise unknown("soft-barrier preset", name, PRESET_NAMES)
     if env not in SYSTEMS:
         raise unknown("env", env, SYSTEMS)
-    system = make_jax(env)
-    big = env in ("rocket", "uav")
-    floor = MODEL_FLOORS[env]
-    if name == "quick":
-        model = nsde.config_for(system, "quick", steps=600 if big else 400, drift_hidden=(64, 64), diffusion_floor=floor)
-        barrier = dataclasses.replace(_barrier.PRESETS["quick"], steps=300, rollouts=32, **_HINGE_LOOP)
-        # sde2d and cart-pole (cheap steps): larger bound-barrier fits (docs/design-decisions.md).
-        fit = {"steps": 3000, "rollouts": 64} if big else {"steps": 6000, "rollouts": 256, "decrease_batch": 512}
-        bound_b = dataclasses.replace(_barrier.PRESETS["quick"], **fit, **_HINGE_BOUND)
-        cfg = SoftBarrierConfig(
-            env=env,
-            # sde2d: 12 iterations (docs/design-decisions.md)
-            iterations=12 if env == "sde2d" else 8,
-            real_episodes=16,
-            policy_steps=40,
-            policy_rollouts=32 if big else 64,
-            # UAV at 1e-3, the others at 3e-3 (docs/design-decisions.md)
-            policy_lr=1e-3 if env == "uav" else 3e-3,
-            model=model,
-            barrier=barrier,
-            # the rocket's final model fit is longer (docs/design-decisions.md)
-            final_model_steps={"rocket": 6000, "uav": 1500}.get(env, 1000),
-            bound_barrier=bound_b,
-        )
-    elif name == "standard":
-        model = nsde.config_for(system, "quick", steps=1000, diffusion_floor=floor)
-        barrier = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=600, rollouts=64, **_HINGE_LOOP)
-        bound_b = dataclasses.replace(_barrier.PRESETS["quick"], hidden=(64, 64), steps=6000, rollouts=128, **_HINGE_BOUND)
-        cfg = SoftBarrierConfig(
-            env=env,
-            iterations=30,
-            real_episodes=32,
-            policy_steps=100,
-            model=model,
-            barrier=barrier,
-            final_model_steps=4000,
-            bound_barrier=bound_b,
-        )
-    else:
-        model = nsde.config_for(system, "paper", diffusion_floor=floor)
-        barrier = dataclasses.replace(_barrier.PRESETS["paper"], **_HINGE_LOOP)
-        bound_b = dataclasses.replace(_barrier.PRESETS["paper"], steps=10000, **_HINGE_BOUND)
-        cfg = SoftBarrierConfig(
-            env=env,
-            iterations=100,
-            real_episodes=32,
-            policy_steps=150,
-            policy_rollouts=256,
-            policy_lr=1e-3,
-            model=model,
-            barrier=barrier,
-            final_model_steps=10000,
-            bound_barrier=bound_b,
-        )
-    cfg = dataclasses.replace(cfg, lam=LAMBDAS[env], loop_margin=LOOP_MARGINS[env], eta_over=ETA_OVER[env])
+    on_budget = QUICK_PER_SYSTEM[env] if name == "quick" else {}
+    system = {"env": env, "model": {"dt": float(make_jax(env).spec.dt)}}
+    cfg = merged(SoftBarrierConfig(), BUDGETS[name], PER_SYSTEM[env], on_budget, system)
     try:
         cfg = dataclasses.replace(cfg, **overrides)
     except TypeError as e:
@@ -772,9 +783,12 @@ def _eta_star(B, model, policy, spec, key):
 
 
 __all__ = [
+    "BUDGETS",
     "INITIAL_POLICIES",
     "NOMINALS",
+    "PER_SYSTEM",
     "PRESET_NAMES",
+    "QUICK_PER_SYSTEM",
     "SYSTEMS",
     "Policy",
     "SoftBarrierConfig",

@@ -16,14 +16,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Literal, overload
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import check_fields
+from .._config import check_fields, merged
 from .._errors import BarraxError, unknown
 from ..data import relabel
 from ..envs import make_gym_system
@@ -112,47 +112,43 @@ class OfflineConfig:
         check_fields(self, "offline SVF", checks, allowed)
 
 
-UPDATES = {
-    "quick": {"cql": 5_000, "td3bc": 5_000},
-    "standard": {"cql": 20_000, "td3bc": 200_000},
-    "paper": {"cql": 1_000_000, "td3bc": 1_000_000},
+_SMALL_CQL = {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
+
+BUDGETS: dict[str, dict[str, Any]] = {
+    "quick": {
+        "data_preset": "quick",
+        "cql": {"num_updates": 5_000, "chunk_updates": 500, **_SMALL_CQL},
+        "td3bc": {"num_updates": 5_000, "chunk_updates": 500},
+    },
+    "standard": {
+        "data_preset": "standard",
+        "cql": {"num_updates": 20_000, "chunk_updates": 2_000, **_SMALL_CQL},
+        "td3bc": {"num_updates": 200_000, "chunk_updates": 20_000},
+    },
+    "paper": {"data_preset": "paper"},
 }
-"""Gradient updates per preset and learner: the paper's 1M, and what fits on 2 CPU cores (see `_learner_preset`).
-TD3+BC's update is about 8x cheaper than CQL's (20k took 156 s against 1,234 s here, side by side), so `standard`
-gives it 200k updates in about CQL's wall time."""
-PRESETS = tuple(UPDATES)
+"""Each preset's changes to `OfflineConfig`'s defaults (the learners' own, rl-cbf-2's CQL and CORL's TD3+BC with 1M
+updates: the `paper` budget), on the dataset preset of the same name. `quick` (minutes) and `standard` fit on 2 CPU
+cores: CQL with 2x256 nets and 4 sampled actions, and at `standard` TD3+BC, about 8x cheaper per update, with 10x
+CQL's updates (docs/design-decisions.md). Every report states the preset it used."""
 
-
-@overload
-def _learner_preset(algo: Literal["cql"], name: str) -> cql.CQLConfig: ...
-@overload
-def _learner_preset(algo: Literal["td3bc"], name: str) -> td3bc.TD3BCConfig: ...
-def _learner_preset(algo: str, name: str) -> cql.CQLConfig | td3bc.TD3BCConfig:
-    """The learner of a preset. `paper` is rl-cbf-2's CQL (3x256 nets, 10 sampled actions per CQL term): about
-    180 ms per update on this 2-core machine, 50 hours for 1M updates. `quick` and `standard` use 2x256 nets and 4
-    sampled actions (36-39 ms per update alone on a 2-core AMD EPYC, 60-90 ms with a second job beside it) and fewer
-    updates; TD3+BC keeps CORL's 2x256 nets at every preset. Every report states the preset it used."""
-    n = UPDATES[name][algo]
-    if algo == "cql":
-        small = {} if name == "paper" else {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
-        return cql.CQLConfig(num_updates=n, chunk_updates=n // 10, **small)
-    return td3bc.TD3BCConfig(num_updates=n, chunk_updates=n // 10)
+PRESETS = tuple(BUDGETS)
 
 
 def preset(name: str, env: str = "hopper", dataset: str = "mixed", algo: str = "cql") -> OfflineConfig:
-    """The named budget: `quick` (minutes), `standard`, or `paper` (1M updates on 1M-transition datasets)."""
-    if name not in UPDATES:
-        raise unknown("preset", name, UPDATES)
+    """The `name` budget (`BUDGETS`: `quick`, `standard` or `paper`) for `env`, `dataset` and `algo`.
+
+    Raises:
+        BarraxError: an unknown preset or algo, naming the known ones."""
+    if name not in BUDGETS:
+        raise unknown("preset", name, BUDGETS)
     if algo not in ALGOS:
         raise unknown("algo", algo, ALGOS)
-    return OfflineConfig(
-        env=env,
-        dataset=dataset,
-        data_preset=name,
-        algo=algo,
-        cql=_learner_preset("cql", name),
-        td3bc=_learner_preset("td3bc", name),
-    )
+    return merged(OfflineConfig(), BUDGETS[name], {"env": env, "dataset": dataset, "algo": algo})
+
+
+UPDATES: dict[str, dict[str, int]] = {name: {algo: getattr(preset(name), algo).num_updates for algo in ALGOS} for name in BUDGETS}
+"""Gradient updates per preset and learner, as `BUDGETS` makes them."""
 
 
 class OfflineCritic(eqx.Module):

@@ -6,13 +6,14 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._config import check_fields, integer
+from .._config import check_fields, integer, merged
 from .._errors import BarraxError, unknown
 from ..envs import Discrete, SafeEnv, SafetySpec, env_ids, make, make_jax
 from ..evaluate import rollout, summarize
@@ -107,21 +108,26 @@ def threshold_sweep(config: SvfConfig, q: QNetwork, env: SafeEnv, key: jax.Array
     return rows
 
 
-# Both presets use the original script's DQN hyperparameters with two Q heads (clipped double Q, Q = min of the
-# heads), which made the filter markedly safer than the paper's single head (see the ablation report).
-PRESETS: dict[str, SvfConfig] = {
-    # The original script's budget: 2M environment steps.
-    "paper": SvfConfig(dqn=DQNConfig(total_steps=2_000_000, heads=2, chunk_steps=100_000)),
-    # A few minutes on 2 cores, used by the demo and the tests.
-    "quick": SvfConfig(dqn=DQNConfig(total_steps=300_000, heads=2, chunk_steps=50_000)),
+BUDGETS: dict[str, dict[str, Any]] = {
+    "paper": {"dqn": {"total_steps": 2_000_000, "heads": 2, "chunk_steps": 100_000}},
+    "quick": {"dqn": {"total_steps": 300_000, "heads": 2, "chunk_steps": 50_000}},
 }
+"""Each preset's changes to `SvfConfig`'s defaults (the original script's DQN hyperparameters): `paper` is its budget
+of 2M environment steps, `quick` a few minutes on 2 cores (the demo and the tests). Both use two Q heads, Q = their
+minimum (docs/design-decisions.md)."""
+
+PRESETS: dict[str, SvfConfig] = {name: merged(SvfConfig(), changes) for name, changes in BUDGETS.items()}
+"""The presets as configs."""
 
 
 def preset(name: str, **overrides) -> SvfConfig:
-    """A named preset (`quick` or `paper`) with top-level fields replaced."""
-    if name not in PRESETS:
-        raise unknown("preset", name, PRESETS)
-    return replace(PRESETS[name], **overrides)
+    """The `name` budget (`BUDGETS`: `quick` or `paper`) with top-level fields replaced by `overrides`.
+
+    Raises:
+        BarraxError: an unknown preset, naming the known ones."""
+    if name not in BUDGETS:
+        raise unknown("preset", name, BUDGETS)
+    return replace(merged(SvfConfig(), BUDGETS[name]), **overrides)
 
 
 def supervised_loss(spec: SafetySpec, num: int, coef: float) -> Callable[[QNetwork, jax.Array], jax.Array]:
