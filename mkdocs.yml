@@ -33,6 +33,7 @@ nav:
   - Systems: systems.md
   - API reference: api.md
   - Design decisions: design-decisions.md
+  - Benchmarks: benchmarks.md
   - Development: development.md
   - Results:
       - Overview: results/index.md
