@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import BarraxError
-from .envs import SafeEnv
+from .envs import SafeEnv, run_episodes
 
 
 class Episodes(NamedTuple):
@@ -119,24 +119,20 @@ def rollout_gym(env, policy: Callable, num_episodes: int, seed: int = 0, max_ste
     `max_steps` cuts episodes of envs that have no time limit of their own.
     """
     key = jax.random.key(seed)
-    fields = {k: [] for k in ("length", "ret", "violations", "interventions", "nonfinite")}
-    for episode in range(num_episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        length, ret, violations, interventions, nonfinite = 0, 0.0, 0, 0, False
-        while True:
-            key, k = jax.random.split(key)
-            action = np.asarray(policy(k, jnp.asarray(obs), length))
-            obs, reward, terminated, truncated, info = env.step(action)
-            length += 1
-            ret += float(reward)
-            violations += int(bool(info.get("unsafe", False)))
-            interventions += int(bool(info.get("intervened", False)))
-            nonfinite |= not np.all(np.isfinite(obs))
-            if terminated or truncated or nonfinite or (max_steps is not None and length >= max_steps):
-                break
-        for name, value in zip(fields, (length, ret, violations, interventions, nonfinite)):
-            fields[name].append(value)
-    return Episodes(**{k: jnp.asarray(v) for k, v in fields.items()})
+
+    def act(obs, t):
+        nonlocal key
+        key, k = jax.random.split(key)
+        return policy(k, jnp.asarray(obs), t)
+
+    steps = run_episodes(env, act, num_episodes, seed=seed, max_steps=max_steps, stop_on_nonfinite=True)
+    return Episodes(
+        length=jnp.asarray(steps.lengths.tolist()),
+        ret=jnp.asarray(steps.returns.tolist()),
+        violations=jnp.asarray(steps.per_episode(steps.unsafe).tolist()),
+        interventions=jnp.asarray(steps.per_episode(steps.intervened).tolist()),
+        nonfinite=jnp.asarray((steps.per_episode(steps.nonfinite) > 0).tolist()),
+    )
 
 
 def summarize(episodes: Episodes, horizon: int, env_id: str = "") -> dict[str, float]:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..envs import SafeEnv
+from ..envs import SafeEnv, run_episodes
 from . import adversarial
 
 
@@ -122,18 +122,19 @@ def gym_episodes(gym_env, act: Callable, params, key: jax.Array, num: int, horiz
         "alive": np.zeros((num, horizon), bool),
         "flag": np.zeros((num, horizon), bool),
     }
-    for e in range(num):
-        obs, _ = gym_env.reset(seed=int(seeds[e]))
-        for t in range(horizon):
-            a, flag = rule(keys[e, t], params, jnp.asarray(obs, jnp.float32))
-            a = np.asarray(a, np.float32).reshape(act_shape)
-            nxt, r, terminated, truncated, _ = gym_env.step(a)
-            row = {"obs": obs, "action": a.ravel(), "reward": r, "next_obs": nxt, "terminated": terminated}
-            for k, v in {**row, "alive": True, "flag": bool(flag)}.items():
-                out[k][e, t] = v
-            obs = nxt
-            if terminated or truncated:
-                break
+    episode = -1
+
+    def policy(obs, t):
+        nonlocal episode
+        episode += t == 0  # the episodes run one after another, each from t = 0
+        a, flag = rule(keys[episode, t], params, jnp.asarray(obs, jnp.float32))
+        return np.asarray(a, np.float32).reshape(act_shape), flag
+
+    steps = run_episodes(gym_env, policy, seed=[int(s) for s in seeds], max_steps=horizon)
+    at = (steps.episode, steps.t)
+    out["obs"][at], out["action"][at], out["reward"][at] = steps.obs, steps.action.reshape(-1, act_dim), steps.reward
+    out["next_obs"][at], out["terminated"][at], out["flag"][at] = steps.next_obs, steps.terminated, steps.flag
+    out["alive"][at] = True
     return Transitions(**{k: jnp.asarray(v) for k, v in out.items()})
 
 

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
+from ..envs import run_episodes
 
 
 def collect_gym(env, policy: Callable, num_steps: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -20,28 +21,20 @@ def collect_gym(env, policy: Callable, num_steps: int, seed: int = 0) -> dict[st
     """
     if num_steps < 1:
         raise BarraxError(f"num_steps must be >= 1, got {num_steps}")
-    rows = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "costs")}
     key = jax.random.key(seed)
-    obs, _ = env.reset(seed=seed)
-    t, episode = 0, 0
-    for _ in range(num_steps):
+
+    def act(obs, t):
+        nonlocal key
         key, k = jax.random.split(key)
-        action = np.asarray(policy(k, jnp.asarray(obs), t))
-        nxt, reward, terminated, truncated, info = env.step(action)
-        if "unsafe" not in info:
-            raise BarraxError("the env's info has no 'unsafe': wrap it in barrax.envs.SafetyWrapper(env, is_unsafe)")
-        for name, value in zip(rows, (obs, action, reward, nxt, terminated, truncated, float(info["unsafe"]))):
-            rows[name].append(value)
-        obs, t = nxt, t + 1
-        if terminated or truncated:
-            episode += 1
-            obs, _ = env.reset(seed=seed + episode)
-            t = 0
-    out = {k: np.asarray(v) for k, v in rows.items()}
-    out["observations"] = out["observations"].astype(np.float32)
-    out["next_observations"] = out["next_observations"].astype(np.float32)
-    out["rewards"] = out["rewards"].astype(np.float32)
-    out["costs"] = out["costs"].astype(np.float32)
-    out["terminals"] = out["terminals"].astype(bool)
-    out["timeouts"] = out["timeouts"].astype(bool)
-    return out
+        return policy(k, jnp.asarray(obs), t)
+
+    steps = run_episodes(env, act, seed=seed, total_steps=num_steps, require_unsafe=True)
+    return {
+        "observations": steps.obs.astype(np.float32),
+        "actions": steps.action,
+        "rewards": steps.reward.astype(np.float32),
+        "next_observations": steps.next_obs.astype(np.float32),
+        "terminals": steps.terminated,
+        "timeouts": steps.truncated,
+        "costs": steps.unsafe.astype(np.float32),
+    }

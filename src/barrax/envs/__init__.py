@@ -6,6 +6,7 @@ from ._margin import box_obstacle_margin, interval_barrier
 from ._rigid_body import dir_cosine
 from ._spaces import Box, Discrete
 from .cartpole import CartPole
+from .gym_episodes import GymSteps, run_episodes
 from .inverted_pendulum import InvertedPendulum
 from .mujoco import GymSystem
 from .pendulum import Pendulum
@@ -18,6 +19,7 @@ __all__ = [
     "CartPole",
     "Discrete",
     "EnvState",
+    "GymSteps",
     "GymSystem",
     "InvertedPendulum",
     "JaxGymEnv",
@@ -32,5 +34,6 @@ __all__ = [
     "make",
     "make_gym_system",
     "make_jax",
+    "run_episodes",
     "summaries",
 ]

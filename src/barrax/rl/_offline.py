@@ -22,6 +22,7 @@ import scipy.linalg
 
 from .._errors import BarraxError
 from ..data import replay
+from ..loop import run_chunks
 from ..nn import MLP, bounded
 from .sac import BATCH_KEYS
 
@@ -431,18 +432,16 @@ def train(
             )
     n_chunks = cfg.num_updates // cfg.chunk_updates
     loop = compiled(update, dataclasses.replace(cfg, num_updates=cfg.chunk_updates), seeds, cfg.chunk_updates)
-    rows = []
-    for i in range(n_chunks):
+
+    def chunk(state, i):
         state, m = loop.run(state, device_data, k_run, jnp.asarray(i, jnp.int32))
-        m = {k: np.asarray(v) for k, v in jax.device_get(m).items()}
-        m["step"] = np.asarray(jax.device_get(state.step))
-        rows.append(m)
+        return state, {**m, "step": state.step}
+
+    def check(_, m):
         if not np.all(np.isfinite(m["critic_loss"])):
             raise BarraxError(f"{name} diverged: critic loss {m['critic_loss']} at update {m['step']}")
-        if on_chunk is not None:
-            on_chunk(i + 1, state, m)
-        if progress is not None:
-            progress(i + 1, n_chunks)
+
+    state, rows = run_chunks(chunk, state, n_chunks, check=check, on_chunk=on_chunk, progress=progress)
     axis = 1 if seeds else 0
     metrics = {k: np.stack([r[k] for r in rows], axis=axis) for k in rows[0]}
     return state, metrics

@@ -27,6 +27,7 @@ import optax
 
 from .._config import check_fields
 from .._errors import BarraxError
+from ..loop import run_chunks
 from ..nn import MLP
 
 
@@ -233,7 +234,11 @@ def train(
     curve, ep_return, episode = [], 0.0, 0
     updates = cfg.total_steps // cfg.num_steps
     start = time.perf_counter()
-    for u in range(updates):
+
+    def rollout_and_update(learner, u):
+        """Rollout `u` on the real system (its host-side state is this closure's), then one jitted update."""
+        nonlocal raw, norm, ret_norm, disc_return, ep_return, episode
+        net, opt_state, key = learner
         lr = cfg.lr * (1.0 - u / updates) if cfg.anneal_lr else cfg.lr
         # acting is a numpy forward pass of the small actor: no device dispatch per real step
         weights = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in net.actor.layers]
@@ -282,12 +287,19 @@ def train(
         }
         key, k = jax.random.split(key)
         net, opt_state, losses = update(net, opt_state, batch, last, jnp.asarray(lr, jnp.float32), k)
-        if not np.all(np.isfinite(np.asarray(losses))):
-            raise BarraxError(f"PPO diverged at real step {counts['steps']}: losses {np.asarray(losses)}")
-        if finished:
-            curve.append({"steps": counts["steps"], "return": float(np.mean(finished))})
-        if progress is not None:
-            progress(u + 1, updates)
+        return (net, opt_state, key), {"losses": losses, "steps": counts["steps"], "finished": np.asarray(finished)}
+
+    def check(_, m):
+        if not np.all(np.isfinite(m["losses"])):
+            raise BarraxError(f"PPO diverged at real step {m['steps']}: losses {m['losses']}")
+
+    def add_to_curve(_, __, m):
+        if m["finished"].size:
+            curve.append({"steps": int(m["steps"]), "return": float(np.mean(m["finished"]))})
+
+    (net, opt_state, key), _ = run_chunks(
+        rollout_and_update, (net, opt_state, key), updates, check=check, on_chunk=add_to_curve, progress=progress
+    )
     counts["wall_s"] = time.perf_counter() - start
     counts["curve"] = curve
     policy = PPOPolicy(

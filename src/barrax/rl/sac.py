@@ -41,6 +41,7 @@ from .._errors import BarraxError
 from .._tree import where
 from ..data import replay
 from ..envs import Box, EnvState, SafeEnv
+from ..loop import run_chunks
 from ..nn import ACTIVATIONS, MLP
 
 Violation = Callable[[jax.Array, jax.Array], jax.Array]
@@ -649,16 +650,13 @@ def train(
     per_chunk = max(1, cfg.iterations // n_chunks)
     learner, run = _compiled(env, cfg, violation, seeds, per_chunk)
     ts = (jax.vmap(learner.init) if seeds else learner.init)(key, init_state)
-    rows = []
-    for i in range(n_chunks):
-        ts, m = run(ts)
-        m = jax.device_get(m)
-        rows.append(m)
-        learned = np.asarray(m["env_steps"]) > cfg.learning_starts
-        if not np.all(np.isfinite(np.asarray(m["critic_loss"])[learned])):
+
+    def check(_, m):
+        learned = m["env_steps"] > cfg.learning_starts
+        if not np.all(np.isfinite(m["critic_loss"][learned])):
             raise BarraxError(f"SAC diverged on {env.id}: critic loss {m['critic_loss']} at env step {m['env_steps']}")
-        if progress is not None:
-            progress(i + 1, n_chunks)
+
+    ts, rows = run_chunks(lambda ts, _: run(ts), ts, n_chunks, check=check, progress=progress)
     axis = 1 if seeds else 0
-    metrics = {k: np.stack([np.asarray(r[k]) for r in rows], axis=axis) for k in rows[0]}
+    metrics = {k: np.stack([r[k] for r in rows], axis=axis) for k in rows[0]}
     return ts.sac, metrics

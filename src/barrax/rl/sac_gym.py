@@ -23,6 +23,7 @@ import numpy as np
 
 from .._errors import BarraxError
 from ..data import replay
+from ..envs import run_episodes
 from . import sac
 
 
@@ -83,17 +84,9 @@ _mean = eqx.filter_jit(lambda actor, obs: actor.mean_action(obs))
 
 def evaluate_actor(env: gymnasium.Env, actor, episodes: int, seed: int) -> dict:
     """Deterministic episodes of `actor` on `env`: returns, lengths, real steps and violations."""
-    returns, lengths, violations = [], [], 0
-    for e in range(episodes):
-        obs, _ = env.reset(seed=seed + e)
-        total, t, done = 0.0, 0, False
-        while not done:
-            obs, r, term, trunc, info = env.step(np.asarray(_mean(actor, jnp.asarray(obs, jnp.float32))))
-            total, t, done = total + float(r), t + 1, term or trunc
-            violations += int(bool(info.get("unsafe", False)))
-        returns.append(total)
-        lengths.append(t)
-    return {"returns": returns, "lengths": lengths, "steps": int(sum(lengths)), "violations": violations}
+    steps = run_episodes(env, lambda obs, _: _mean(actor, jnp.asarray(obs, jnp.float32)), episodes, seed=seed)
+    returns, lengths = steps.returns.tolist(), steps.lengths.tolist()
+    return {"returns": returns, "lengths": lengths, "steps": int(sum(lengths)), "violations": int(steps.unsafe.sum())}
 
 
 def train(

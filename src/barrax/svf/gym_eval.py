@@ -18,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .._errors import BarraxError
+from ..envs import run_episodes
 
 QFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """Q(obs (B, d), actions (B, m)) -> (B,), batched."""
@@ -52,37 +53,30 @@ def filtered_episodes(
     if nominal not in ("random", "none"):
         raise BarraxError(f"nominal must be 'random' or 'none', got {nominal!r}")
     envs = [make_env() for _ in range(episodes)]
-    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
     rng = np.random.default_rng(seed)
     high = envs[0].action_space.high
-    alive = np.ones(episodes, bool)
-    lengths = np.zeros(episodes, np.int64)
-    returns = np.zeros(episodes)
-    violations = np.zeros(episodes, bool)
-    passed = 0
-    states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    while alive.any():
+
+    def policy(obs, _):
         # the whole batch every step (finished episodes' rows are ignored): one shape, one compilation
+        obs = obs.astype(np.float32)
         safe = np.asarray(pi(obs))
-        if nominal == "random":
-            a_nom = rng.uniform(-high, high, (episodes, len(high))).astype(np.float32)
-            keep = np.asarray(q(obs, a_nom)) >= threshold
-            action = np.where(keep[:, None], a_nom, safe)
-            passed += int(keep[alive].sum())
-        else:
-            action = safe
-        for i in np.flatnonzero(alive):
-            if keep_states:
-                base = envs[i].unwrapped
-                states.append((obs[i].copy(), base.data.qpos.copy(), base.data.qvel.copy()))
-            nxt, r, term, trunc, info = envs[i].step(action[i])
-            obs[i] = nxt
-            returns[i] += float(r)
-            lengths[i] += 1
-            if info.get("unsafe", False):
-                violations[i] = True
-            if term or trunc:
-                alive[i] = False
+        if nominal == "none":
+            return safe
+        a_nom = rng.uniform(-high, high, (episodes, len(high))).astype(np.float32)
+        keep = np.asarray(q(obs, a_nom)) >= threshold
+        return np.where(keep[:, None], a_nom, safe), keep
+
+    def mujoco_state(env):
+        return env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
+
+    run = run_episodes(envs, policy, seed=seed, record=mujoco_state if keep_states else None)
+    lengths = run.lengths
+    returns = run.returns
+    violations = run.per_episode(run.unsafe) > 0
+    passed = int(run.flag.sum())
+    # the visited states in the order they were visited (step by step, then env by env)
+    order = np.lexsort((run.episode, run.t)) if keep_states else []
+    states = [(run.obs[i].astype(np.float32), *run.records[i]) for i in order]
     steps = int(lengths.sum())
     out = {
         "lengths": lengths.tolist(),
