@@ -61,5 +61,6 @@ def constant_f(h: Barrier) -> Barrier:
     """`h` with its network's last layer zeroed: f is constant, so f(s) - f(s0) = 0 and only the prior and B_safe
     shape h."""
     last = h.f.layers[-1]
+    assert last.bias is not None  # `MLP` builds its layers with biases
     zeros = (jnp.zeros_like(last.weight), jnp.zeros_like(last.bias))
     return eqx.tree_at(lambda b: (b.f.layers[-1].weight, b.f.layers[-1].bias), h, zeros)

@@ -222,7 +222,9 @@ def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, ho
             bounds = refine(k, bounds)
         near = jax.random.uniform(k_near, (n_box, d), jnp.float32, *bounds)
     prior = getattr(h, "prior", None)
-    own = prior.sample(jax.random.fold_in(key, 1), n_box, 1.1) if hasattr(prior, "sample") and n_box else states[:0]
+    own = states[:0]
+    if prior is not None and hasattr(prior, "sample") and n_box:
+        own = prior.sample(jax.random.fold_in(key, 1), n_box, 1.1)
     states = jnp.concatenate([states, near, own])
     mask, _ = adversarial.counterexamples(h, model, policy, states, eps)
     return states, mask

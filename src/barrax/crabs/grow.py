@@ -56,6 +56,7 @@ def scaled(h: Barrier, a: float) -> Barrier:
     if h.prior is not None:
         raise BarraxError("grow.scaled takes a certificate without a prior; grow a Lyapunov one by its level")
     last = h.f.layers[-1]
+    assert last.bias is not None  # `MLP` builds its layers with biases
     return eqx.tree_at(lambda b: (b.f.layers[-1].weight, b.f.layers[-1].bias), h, (last.weight * a, last.bias * a))
 
 

@@ -28,6 +28,7 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -110,6 +111,7 @@ class Quadratic(eqx.Module):
 
     def offset(self, s: jax.Array) -> jax.Array:
         """s - s* - t u with t the P-nearest point of the segment (t = 0 for an ellipsoid)."""
+        assert self.axis is not None and self.half_length is not None  # `__post_init__` sets both
         e = s - self.centre
         pu = self.P @ self.axis
         t = jnp.clip(e @ pu / (self.axis @ pu), -self.half_length, self.half_length)
@@ -129,6 +131,7 @@ class Quadratic(eqx.Module):
     def sample(self, key: jax.Array, n: int, scale: float = 1.0) -> jax.Array:
         """`n` states of {V <= scale^2 c}: uniform in the ellipsoid, shifted along the segment by t ~ U(-a, a) for a
         tube (whose ends are then denser than its middle)."""
+        assert self.axis is not None and self.half_length is not None  # `__post_init__` sets both
         k_dir, k_rad, k_t = jax.random.split(key, 3)
         d = self.centre.shape[0]
         z = jax.random.normal(k_dir, (n, d))
@@ -141,6 +144,7 @@ class Quadratic(eqx.Module):
         """log of the volume of {V <= c}, up to the dimension's constant (the unit ball's volume): for the ellipsoid
         (d/2) log c - (1/2) log det P; a tube adds 2a times the ellipsoid's shadow along u,
         (omega_{d-1} / omega_d) c^((d-1)/2) sqrt(u'Pu / det P)."""
+        assert self.axis is not None and self.half_length is not None  # `__post_init__` sets both
         d = self.centre.shape[0]
         logdet = float(jnp.linalg.slogdet(self.P)[1])
         c, a = float(self.c), float(self.half_length)
@@ -265,6 +269,7 @@ def largest_level(config: LyapunovConfig, spec: SafetySpec, system, policy, quad
     centre, P, s0 = np.asarray(quadratic.centre, np.float64), np.asarray(quadratic.P, np.float64), quadratic.s0
     # The largest ellipsoid (around the tube's segment) inside the box: its half-extent along coordinate i is
     # sqrt(c (P^-1)_ii) (plus a |u_i|).
+    assert quadratic.axis is not None and quadratic.half_length is not None  # `Quadratic.__post_init__` sets both
     a, u = float(quadratic.half_length), np.abs(np.asarray(quadratic.axis, np.float64))
     room = np.minimum(centre - low, high - centre) - a * u
     if np.any(room <= 0):
@@ -272,7 +277,7 @@ def largest_level(config: LyapunovConfig, spec: SafetySpec, system, policy, quad
     c_box = float(np.min(room**2 / np.diag(np.linalg.inv(P))))
     width = jnp.asarray(high - low, jnp.float32)
     spread_limit = jnp.inf if config.disagreement is None else config.disagreement
-    info = {"levels": []}
+    info: dict[str, Any] = {"levels": []}
     chosen = None
     for k in range(config.levels):
         c = c_box * config.ratio ** (-k)

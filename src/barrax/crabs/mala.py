@@ -46,6 +46,7 @@ from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
+import jax.core  # for jax.core.Tracer: type checkers do not see `import jax` bind the submodule
 import jax.numpy as jnp
 import numpy as np
 

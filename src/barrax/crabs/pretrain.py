@@ -168,10 +168,10 @@ def fit(
     s0 = env.reset(jax.random.key(0)).s
     barrier = init if init is not None else Barrier(env.spec, s0, config.hidden, key=k_init)
     low, high = jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
-    focus = None if focus is None or not len(focus) else jnp.asarray(focus, jnp.float32)
+    focus_states = None if focus is None or not len(focus) else jnp.asarray(focus, jnp.float32)
     pool = env.spec.sample_box(k_pool, config.samples)
-    if focus is not None:  # as many labelled states again near the focus, where the viable set's boundary is
-        near = _near(jax.random.fold_in(k_pool, 1), focus, config.samples, config.focus_jitter, low, high)
+    if focus_states is not None:  # as many labelled states again near the focus, where the viable set's boundary is
+        near = _near(jax.random.fold_in(k_pool, 1), focus_states, config.samples, config.focus_jitter, low, high)
         pool = jnp.concatenate([pool, near])
     if extra_states is not None and len(extra_states):
         extra = jnp.asarray(extra_states, jnp.float32)
@@ -238,7 +238,7 @@ def fit(
     chunk_len = min(500, config.steps)
     rows, t0 = [], time.perf_counter()
     for i, k in enumerate(jax.random.split(k_train, -(-config.steps // chunk_len))):
-        params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k, pool, labels, nxt, focus, system)
+        params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k, pool, labels, nxt, focus_states, system)
         rows.append(
             {
                 "step": (i + 1) * chunk_len,

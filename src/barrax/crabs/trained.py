@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
-from ..envs import make_jax
+from ..envs import Box, make_jax
 from ..filters import NextStateShield
 from ..models import ensemble as ens
 from ..report import figures, tables
@@ -54,6 +54,8 @@ class CrabsRun(Run):
 
 def _skeleton(config: CrabsConfig, n_history: int = 0):
     env = make_jax(twin(config.env))
+    if not isinstance(env.action_space, Box):
+        raise BarraxError(f"CRABS needs a continuous action box; {config.env} has {env.action_space}")
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
     s0 = env.reset(jax.random.key(0)).s
     h = Barrier(env.spec, s0, config.barrier.hidden, key=jax.random.key(0))

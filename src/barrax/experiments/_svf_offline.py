@@ -160,6 +160,7 @@ def cell_critics(
     `runs/`; each run `checked_run` against `cfg`) for the seeds it has, trained here (vmapped) for the others."""
     by_seed, saved_times, first = {}, set(), {}
     for seed in seeds if source is not None else []:
+        assert source is not None  # the loop runs only with a source
         name = run_name(label, seed)
         if not (source / name).is_dir():
             continue

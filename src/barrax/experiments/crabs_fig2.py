@@ -50,7 +50,7 @@ def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
         task, _, variant = name.partition("/")
         if name not in (*every, *VARIANTS) and not (task in every and variant in VARIANTS):
             raise unknown("task, variant or task/variant", name, [*every, *VARIANTS])
-    pairs = [tuple(n.split("/")) for n in only if "/" in n]
+    pairs = [(t, v) for t, _, v in (n.partition("/") for n in only if "/" in n)]
     tasks = [t for t in every if t in only] or ([] if pairs else list(TASKS))
     variants = [v for v in VARIANTS if v in only] or list(VARIANTS)
     cells = [(t, v) for t in tasks for v in variants]
@@ -126,7 +126,7 @@ def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str,
         record = read_record(run_dir)
         cfg = record.get("config", {})
         task, variant, seed = cfg.get("env"), cfg.get("variant"), record.get("seed")
-        if record.get("method") != "crabs" or run_dir.name != f"{task}-{variant}-seed{seed}":
+        if record.get("method") != "crabs" or seed is None or run_dir.name != f"{task}-{variant}-seed{seed}":
             what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
             raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
         want = config_for(preset, task, variant, epochs)

@@ -103,12 +103,17 @@ def _collect(w, system: str, seed: int, result, curves: dict, results: dict) -> 
     }
 
 
+def _label(system: str) -> str:
+    """`system`'s name in the paper (its id if it has none)."""
+    return LABELS.get(system, system)
+
+
 def table_rows(results: dict) -> list[list[str]]:
     order = {s: i for i, s in enumerate(SYSTEMS)}
     results = dict(sorted(results.items(), key=lambda kv: (order.get(kv[1]["system"], 99), kv[1]["seed"])))
     return [
         [
-            LABELS.get(r["system"], r["system"]),
+            _label(r["system"]),
             str(r["seed"]),
             f"{100 * r['safe_rate']:.1f}",
             f"{100 * r['bound']:.1f}",

@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from .._errors import BarraxError  # noqa: E402
 from ..report import tables  # noqa: E402
+from ..rl import cql  # noqa: E402
 from ..runs import InPlaceWriter, RunWriter  # noqa: E402
 from ..svf import datasets  # noqa: E402
 from . import _svf_offline as common  # noqa: E402
@@ -112,8 +113,10 @@ def _reused(cells: dict) -> str:
 
 def report(preset: str, p, algo: str, seeds: list[int], cells: dict, wall: float, systems, root) -> str:
     cfg = common.cell_config(p, systems[0] if systems else "hopper", "mixed", algo)
-    nets = "x".join(map(str, cfg.learner.critic_hidden))
-    nets += f", {cfg.learner.n_actions} sampled actions per CQL term" if algo == "cql" else ""
+    learner = cfg.learner
+    nets = "x".join(map(str, learner.critic_hidden))
+    if isinstance(learner, cql.CQLConfig):  # algo == "cql"
+        nets += f", {learner.n_actions} sampled actions per CQL term"
     return f"""# SVF Table I: CQL safety filters from offline MuJoCo data (`{NAME}`, preset `{preset}`)
 
 Reproduces Table I of `safe-value-functions.md` (Section V-A). Each cell trains a {algo.upper()} critic bounded to

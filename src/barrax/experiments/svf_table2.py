@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..envs import make
+from ..envs import make_gym_system
 from ..report import tables
 from ..rl import ppo, sac_gym
 from ..runs import RunWriter
@@ -31,7 +31,7 @@ def _returns(system: str, policy, episodes: int, seed: int) -> dict:
     import equinox as eqx
     import jax.numpy as jnp
 
-    env = make(system).make_gym()
+    env = make_gym_system(system).make_gym()
     act = eqx.filter_jit(policy)
     out = []
     for e in range(episodes):
@@ -80,7 +80,7 @@ def run(
                 evs, counts = [], []
                 for s in seed_list:
                     pcfg = ppo.PPOConfig(total_steps=n, num_steps=min(2048, n))
-                    policy, c = ppo.train(make(system).make_gym, pcfg, s, progress=cb)
+                    policy, c = ppo.train(make_gym_system(system).make_gym, pcfg, s, progress=cb)
                     evs.append(_returns(system, policy, EPISODES, 50_000 + s))
                     counts.append({k: v for k, v in c.items()})
                 steps = {"online_steps": n, "per_seed": counts}
@@ -88,7 +88,9 @@ def run(
                 evs, counts = [], []
                 bcfg = BehaviourConfig(steps=n)
                 for s in seed_list:
-                    state, _, c = sac_gym.train(make(system).make_gym, bcfg.sac_config(), bcfg.loop_config(), s, progress=cb)
+                    state, _, c = sac_gym.train(
+                        make_gym_system(system).make_gym, bcfg.sac_config(), bcfg.loop_config(), s, progress=cb
+                    )
                     evs.append(_returns(system, state.actor.mean_action, EPISODES, 50_000 + s))
                     counts.append(c)
                 steps = {"online_steps": n, "per_seed": counts}
