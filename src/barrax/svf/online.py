@@ -17,6 +17,7 @@ from .._config import check_fields, integer, merged
 from .._errors import BarraxError, unknown
 from ..envs import Discrete, SafeEnv, SafetySpec, env_ids, make, make_jax
 from ..evaluate import rollout, summarize
+from ..loop import run_chunks
 from ..policies import BangBang, Deterministic, Uniform
 from ..rl import DQN, DQNConfig, QNetwork
 from ..verify import coverage, validity
@@ -173,18 +174,20 @@ def train(config: SvfConfig, seeds: Sequence[int], progress: Callable[[int, int]
     state = jax.vmap(dqn.init)(keys)
     run = eqx.filter_jit(jax.vmap(lambda st: dqn.run_chunk(st, per_chunk)))
     metrics, start = [], time.perf_counter()
-    for i in range(n_chunks):
-        state, m = run(state)
-        m = jax.device_get(m)
+
+    def check(i, m):
         step = (i + 1) * per_chunk * c.num_envs
         if step > c.learning_starts and not np.all(np.isfinite(m["td_loss"])):
             raise BarraxError(f"training diverged on {config.train_env_id} at step {step}: TD loss {m['td_loss']}")
+
+    def record(done, _, m):
+        step = done * per_chunk * c.num_envs
         for j, seed in enumerate(seeds):
             metrics.append(
                 {"seed": seed, "step": step, "wall_time": time.perf_counter() - start, **{k: float(v[j]) for k, v in m.items()}}
             )
-        if progress is not None:
-            progress(i + 1, n_chunks)
+
+    state, _ = run_chunks(lambda st, _: run(st), state, n_chunks, check=check, on_chunk=record, progress=progress)
     jax.block_until_ready(state.params)
     return TrainResult(state.params, metrics, list(seeds), time.perf_counter() - start, n_chunks * per_chunk * c.num_envs)
 
