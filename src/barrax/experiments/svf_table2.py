@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..envs import make_gym_system
+from ..envs import make_gym_system, run_episodes
 from ..report import tables
 from ..rl import ppo, sac_gym
 from ..runs import RunWriter
@@ -31,16 +31,11 @@ def _returns(system: str, policy, episodes: int, seed: int) -> dict:
     import equinox as eqx
     import jax.numpy as jnp
 
-    env = make_gym_system(system).make_gym()
     act = eqx.filter_jit(policy)
-    out = []
-    for e in range(episodes):
-        obs, _ = env.reset(seed=seed + e)
-        total, done = 0.0, False
-        while not done:
-            obs, r, term, trunc, _ = env.step(np.asarray(act(jnp.asarray(obs, jnp.float32))))
-            total, done = total + float(r), term or trunc
-        out.append(total)
+    steps = run_episodes(
+        make_gym_system(system).make_gym(), lambda obs, _: act(jnp.asarray(obs, jnp.float32)), episodes, seed=seed
+    )
+    out = steps.returns.tolist()
     return {"returns": out, "mean": float(np.mean(out))}
 
 
