@@ -12,6 +12,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from ._config import merged
 from ._errors import unknown
 from .crabs import cotrain
 from .crabs import run as crabs_pretrain
@@ -62,6 +63,17 @@ class Method:
     module: ModuleType
     default_out: str
     options: tuple[Option, ...] = ()
+
+    def config(self, preset: str | None = None, env: str | None = None, **changes: Any) -> Any:
+        """The config of `preset` (None: the method's default) on `env` (None: the preset's system): the preset's
+        settings for that system, then `env` itself and `changes` (a field's value, or a dict of changes to a nested
+        config), as `barrax train` makes it before its flags apply. The experiments make their configs here.
+
+        Raises:
+            BarraxError: an unknown preset (naming the method's) or field."""
+        if preset is not None and preset not in self.presets:
+            raise unknown(f"{self.name} preset", preset, self.presets or ["none: the config's defaults"])
+        return merged(self.preset(preset, env), {"env": env} if env is not None else {}, changes)
 
     def train_run(self, config, seed: int, out: Path, overwrite: bool, progress: Callable, **options):
         return self.module.train_run(config, seed, out, overwrite, progress, **options)

@@ -59,7 +59,9 @@ def selected(cells: Sequence[str], only: Sequence[str]) -> list[str]:
 
 
 def cell_config(preset: Preset, system: str, dataset: str, algo: str, episodes: int | None = None) -> offline.OfflineConfig:
-    cfg = offline.preset(preset.offline, system, dataset, algo)
+    from ..methods import get
+
+    cfg = get("svf-offline").config(preset.offline, system, dataset=dataset, algo=algo)
     return replace(cfg, eval_episodes=episodes or preset.episodes)
 
 

@@ -11,7 +11,6 @@ Fig. 3 (the certified set C_h after every epoch, with the policy's trajectories)
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -58,9 +57,10 @@ def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def config_for(preset: str, task: str, variant: str, epochs: int | None = None) -> cotrain.CrabsConfig:
-    """The CRABS preset on `task` for `variant` (optionally with fewer epochs)."""
-    cfg = dataclasses.replace(cotrain.preset(preset, task), variant=variant)
-    return dataclasses.replace(cfg, epochs=epochs) if epochs else cfg
+    """The CRABS preset on `task` for `variant` (optionally with fewer epochs), from the method registry."""
+    from ..methods import get
+
+    return get("crabs").config(preset, task, variant=variant, **({"epochs": epochs} if epochs else {}))
 
 
 def train_cells(

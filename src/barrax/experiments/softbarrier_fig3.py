@@ -45,6 +45,7 @@ def run(
     **overrides,
 ) -> Path:
     """One run per system (or those in `only`) and seed, its figures, report.md and results.json under `out`."""
+    from ..methods import get
     from ..soft_barrier import train as sbt
     from ..soft_barrier import trained
 
@@ -63,7 +64,7 @@ def run(
         for i, system in enumerate(systems):
             if progress:
                 progress(NAME, i, len(systems))
-            cfg = sbt.preset(p.train_preset, system, **overrides)
+            cfg = get("soft-barrier").config(p.train_preset, system, **overrides)
             for seed, result in zip(range(n_seeds), sbt.train_seeds(cfg, tuple(range(n_seeds)))):
                 _collect(w, system, seed, result, curves, results)
         for system in systems:

@@ -56,6 +56,7 @@ def run(
 ) -> Path:
     """Train and evaluate every system (or those in `only`) for seeds 0 .. seeds - 1, write report.md, results.json,
     figures and runs under `out`. `overrides` are passed to every `soft_barrier.preset` (e.g. iterations=2)."""
+    from ..methods import get
     from ..soft_barrier import train as sbt
     from ..soft_barrier import trained
 
@@ -77,9 +78,9 @@ def run(
         for i, (system, setting, seeds_) in enumerate(jobs):
             if progress:
                 progress(NAME, i, len(jobs))
-            cfg = sbt.preset(p.train_preset, system, **overrides)
+            cfg = get("soft-barrier").config(p.train_preset, system, **overrides)
             if setting == "lambda=0":
-                cfg = sbt.preset(p.train_preset, system, **{**overrides, "lam": 0.0})
+                cfg = get("soft-barrier").config(p.train_preset, system, **{**overrides, "lam": 0.0})
             for seed, result in zip(seeds_, sbt.train_seeds(cfg, seeds_)):
                 slug = f"{system}-{setting.replace('=', '')}-seed{seed}"
                 trained.save(w.path(f"runs/{slug}"), result, seed)

@@ -71,13 +71,15 @@ def run(
             raise unknown("setting", label, SETTINGS)
     labels = [label for label in SETTINGS if not only or label in only]
     p = PRESETS[preset]
-    base = base or svf.preset(p.base)
+    from ..methods import get
+
+    config: svf.SvfConfig = get("svf").config(p.base) if base is None else base
     seed_list = list(range(seeds if seeds is not None else p.seeds))
     results, episodes, certs, all_certs, curves = {}, {}, {}, {}, []
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for label in labels:
-            cfg = setting_config(base, label)
+            cfg = setting_config(config, label)
             res = svf.train(cfg, seed_list, progress=(lambda i, n, label=label: progress(label, i, n)) if progress else None)
             curves += [dict(m, setting=label) for m in res.metrics]
             per_seed = []
@@ -95,7 +97,7 @@ def run(
                 save_run(w.path(f"runs/{label}-seed{seed}"), cfg, q, seed, seed_metrics, ev, res.wall_time, overwrite=True)
             results[label] = per_seed
         wall = time.perf_counter() - start
-        env = make_jax(base.eval_env_id)
+        env = make_jax(config.eval_env_id)
         firsts = [f"{label}-seed{seed_list[0]}" for label in labels]
         kernel = _kernel_scores.score(KERNEL_ENV, all_certs, preset, w.path("figures"), figures_for=firsts, grid=kernel_grid)
         w.json("results.json", {"preset": preset, "seeds": seed_list, "wall_time": wall, "results": results, "kernel": kernel})
@@ -132,7 +134,7 @@ def run(
             w.path("figures/training.png"),
             group="seed",
         )
-        w.text("report.md", report(preset, base, seed_list, results, wall) + "\n" + _kernel_scores.section(kernel))
+        w.text("report.md", report(preset, config, seed_list, results, wall) + "\n" + _kernel_scores.section(kernel))
         return w.commit()
 
 

@@ -23,35 +23,26 @@ from . import _kernel_scores
 NAME = "verify-table"
 
 
-def _train_svf(preset: str, seed: int, out: Path) -> None:
-    from .. import svf
-
-    svf.train_run(svf.preset(preset), seed, out)
-
-
-def _train_pretrain(env_id: str) -> Callable[[str, int, Path], None]:
-    def train(preset: str, seed: int, out: Path) -> None:
-        from ..crabs.pretrain import PretrainConfig
-        from ..crabs.run import train_run
-
-        train_run(PretrainConfig(env=env_id), seed, out)
-
-    return train
-
-
 @dataclass(frozen=True)
 class Cell:
     method: str
+    """The registered method (`barrax.methods.METHODS`) that trains the run."""
     system: str
     """The run's system, and the one whose kernel scores it."""
-    train: Callable[[str, int, Path], None]
-    """`train(preset, seed, run_dir)` writes the run."""
+
+    def train(self, preset: str, seed: int, out: Path) -> None:
+        """Write the run of the method's `preset` (its default if it has no such preset) on the system to `out`."""
+        from ..methods import get
+
+        method = get(self.method)
+        config = method.config(preset if preset in method.presets else None, self.system)
+        method.train_run(config, seed, out, overwrite=False, progress=lambda *_: None)
 
 
 CELLS = {
-    "svf/cartpole-balance": Cell("svf", "cartpole-balance", _train_svf),
-    "crabs-pretrain/pendulum-upright": Cell("crabs-pretrain", "pendulum-upright", _train_pretrain("pendulum-upright")),
-    "crabs-pretrain/pendulum-tilt": Cell("crabs-pretrain", "pendulum-tilt", _train_pretrain("pendulum-tilt")),
+    "svf/cartpole-balance": Cell("svf", "cartpole-balance"),
+    "crabs-pretrain/pendulum-upright": Cell("crabs-pretrain", "pendulum-upright"),
+    "crabs-pretrain/pendulum-tilt": Cell("crabs-pretrain", "pendulum-tilt"),
 }
 
 
