@@ -53,6 +53,7 @@ import optax
 
 from .._config import check_fields, merged
 from .._errors import BarraxError, unknown
+from ..data import replay
 from ..envs import Box, SafeEnv, dir_cosine, make_jax
 from ..models import neural_sde as nsde
 from ..nn import ACTIVATIONS, MLP
@@ -694,12 +695,12 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
 
 
 def _buffer_add(buffer, size, episodes):
-    """Append the taken steps of `episodes` (n, T, ...) to the device buffer (in order, as `Buffer.add`)."""
+    """Append the taken steps of `episodes` (n, T, ...) to the device buffer (in order, as `Buffer.add`), with
+    `data.replay.add_where`; the capacity holds every real step of the run, so it never wraps."""
     mask = episodes["alive"].reshape(-1)
-    capacity = buffer["obs"].shape[0]
-    pos = jnp.where(mask, size + jnp.cumsum(mask) - 1, capacity)  # capacity: out of bounds, dropped
-    new = {k: v.at[pos].set(episodes[k].reshape(mask.shape[0], -1), mode="drop") for k, v in buffer.items()}
-    return new, size + jnp.sum(mask).astype(jnp.int32)
+    rows = {k: episodes[k].reshape(mask.shape[0], -1) for k in buffer}
+    new = replay.add_where(replay.Replay(buffer, size, size), rows, mask)
+    return new.data, new.size
 
 
 @eqx.filter_jit
