@@ -14,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from ._errors import BarraxError
 from .envs import SafeEnv, run_episodes
@@ -22,13 +23,13 @@ from .envs import SafeEnv, run_episodes
 class Episodes(NamedTuple):
     """Per-episode results; `states` and `alive` (N, T, ...) are filled when `record_states=True`."""
 
-    length: jax.Array  # (N,) steps taken
-    ret: jax.Array  # (N,) undiscounted return
-    violations: jax.Array  # (N,) steps that entered the unsafe set (0 or 1: a violation ends the episode)
-    interventions: jax.Array  # (N,) steps where the filter replaced the nominal action
-    nonfinite: jax.Array  # (N,) True if the dynamics produced NaN or inf
-    states: jax.Array | None = None  # (N, T, d) the state at the start of each step
-    alive: jax.Array | None = None  # (N, T) whether step t was taken
+    length: Int[Array, " N"]  # steps taken
+    ret: Float[Array, " N"]  # undiscounted return
+    violations: Int[Array, " N"]  # steps that entered the unsafe set (0 or 1: a violation ends the episode)
+    interventions: Int[Array, " N"]  # steps where the filter replaced the nominal action
+    nonfinite: Bool[Array, " N"]  # True if the dynamics produced NaN or inf
+    states: Float[Array, "N T d"] | None = None  # the state at the start of each step
+    alive: Bool[Array, "N T"] | None = None  # whether step t was taken
 
 
 def _no_filter(key, obs, action):
@@ -38,11 +39,11 @@ def _no_filter(key, obs, action):
 def rollout(
     env: SafeEnv,
     policy: Callable,
-    key: jax.Array,
+    key: PRNGKeyArray,
     num_episodes: int,
     safety_filter: Callable | None = None,
     record_states: bool = False,
-    initial_states: jax.Array | None = None,
+    initial_states: Float[Array, "N d"] | None = None,
 ) -> Episodes:
     """Run `num_episodes` episodes of `policy(key, obs, t)`, optionally through `safety_filter`, in parallel.
 
