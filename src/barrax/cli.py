@@ -118,7 +118,9 @@ def _progress():
 
 @dataclass(frozen=True)
 class Envs:
-    """List every safe system: state and action spaces, horizon, dt, initial set and unsafe set."""
+    """List every safe system (shipped, registered in Python, or a package's `barrax.envs` entry point, named in its kind):
+    state and action spaces, horizon, dt, initial set and unsafe set. Every `--env` also takes an import path,
+    `my_pkg.robot:make` or `path/to/file.py:make`."""
 
 
 def run_envs(cmd: Envs) -> None:
@@ -212,13 +214,13 @@ class VerifyKernel:
     """The viability kernel of a system (hj-reachability on a grid, cached), its figure and its rollout cross-check."""
 
     env_id: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="ENV_ID")]
-    """The system (JAX dynamics, 2-D or 4-D)."""
+    """The system (JAX dynamics, 2-D or 4-D): an id of `barrax envs` or an import path module:factory."""
     grid: tuple[int, ...] = ()
     """Grid points per state coordinate (default: the system's)."""
     recompute: bool = False
     """Ignore the cache."""
     out: Path | None = None
-    """Where to write the figure and summary (default: runs/kernels/ENV_ID)."""
+    """Where to write the figure and summary (default: runs/kernels/ENV_ID, an import path's ':' and '/' as '_')."""
     seed: int = 0
     """Seed of the rollout cross-check."""
 
@@ -309,7 +311,7 @@ def run_verify_kernel(cmd: VerifyKernel) -> None:
     with console.status(f"viability kernel of {cmd.env_id}"):
         k = kern.viability_kernel(env, tuple(cmd.grid) or None, recompute=cmd.recompute)
         check = kern.cross_check(env, k, jax.random.key(cmd.seed))
-    out = cmd.out or Path("runs/kernels") / cmd.env_id
+    out = cmd.out or Path("runs/kernels") / re.sub(r"[^A-Za-z0-9._-]+", "_", cmd.env_id).strip("_.")
     kern.kernel_figure(k, env, out / "kernel.png")
     summary = {
         "env": cmd.env_id,

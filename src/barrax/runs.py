@@ -73,18 +73,22 @@ def eval_seed(seed: int, stream: int = 0) -> int:
 
 
 def record(method: str, config, seed: int, **extra: Any) -> dict:
-    """A run's `config.json` record: format, method, seed, the whole config (every field) and the versions it was made
-    with, plus `extra` (a method's own fields); `RunWriter.commit` adds the checkpoints' checksums."""
+    """A run's `config.json` record: format, method, seed, the whole config (every field), how its system was made
+    (`env_source`, see `barrax.envs.registry.source`) and the versions it was made with, plus `extra` (a method's own
+    fields); `RunWriter.commit` adds the checkpoints' checksums."""
     import platform
 
     from . import __version__
     from ._config import to_dict
+    from .envs.registry import source
 
+    env = getattr(config, "env", None)
     return {
         "format": FORMAT_VERSION,
         "method": method,
         "seed": seed,
         "config": to_dict(config),
+        **({"env_source": source(env)} if isinstance(env, str) else {}),
         **extra,
         "barrax_version": __version__,
         "jax_version": jax.__version__,
@@ -425,10 +429,15 @@ def read_checkpoint(run_dir: Path, skeleton, name: str = "checkpoint.eqx"):
 
 def load(run_dir: Path | str):
     """Restore a run: an object with `.certificate(obs)`, `.policy(obs)`, `.filter(key, obs, a)` and `.env_id`."""
+    from .envs.registry import check_recipe
     from .methods import get  # the registry imports every method, which import this module
 
     record = read_record(run_dir)
-    return get(record["method"], "method in config.json").restore(Path(run_dir), record)
+    method = get(record["method"], "method in config.json")
+    env = record["config"].get("env") if isinstance(record["config"], dict) else None
+    if isinstance(env, str):  # one clear error if this process cannot make the run's system
+        check_recipe(env, record.get("env_source"))
+    return method.restore(Path(run_dir), record)
 
 
 class Run:

@@ -10,7 +10,7 @@ from .gym_episodes import GymSteps, run_episodes
 from .inverted_pendulum import InvertedPendulum
 from .mujoco import GymSystem
 from .pendulum import Pendulum
-from .registry import env_ids, make, make_gym_system, make_jax, summaries
+from .registry import env_ids, make, make_gym_system, make_jax, register, summaries, unregister
 from .sde2d import Sde2d
 
 __all__ = [
@@ -34,6 +34,8 @@ __all__ = [
     "make",
     "make_gym_system",
     "make_jax",
+    "register",
     "run_episodes",
     "summaries",
+    "unregister",
 ]
