@@ -37,6 +37,7 @@ nav:
   - Development: development.md
   - Results:
       - Overview: results/index.md
+      - crabs-fig2 (quick): results/crabs-fig2-quick.md
       - softbarrier-table1 (quick): results/softbarrier-table1-quick.md
       - svf-cartpole-ablation (quick): results/svf-cartpole-ablation-quick.md
       - verify-table (quick): results/verify-table-quick.md
