@@ -21,6 +21,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, Shaped
 
 from ._batch import over_leading_axes
 from ._errors import BarraxError
@@ -468,7 +469,7 @@ class Run:
             raise BarraxError(f"{self.env_id} observations have shape {want}, got shape {o.shape}")
         return o
 
-    def certificate(self, obs) -> jax.Array:
+    def certificate(self, obs: ArrayLike) -> Float[Array, "*batch"]:
         """h(obs) >= 0 means certified safe; batched over leading axes (an empty batch gives an empty result).
 
         Raises:
@@ -476,7 +477,7 @@ class Run:
         """
         return self._h(self._observations(obs))
 
-    def policy(self, obs) -> jax.Array:
+    def policy(self, obs: ArrayLike) -> Shaped[Array, "..."]:
         """The run's policy (its action); batched over leading axes.
 
         Raises:
@@ -484,7 +485,9 @@ class Run:
         """
         return self._pi(self._observations(obs))
 
-    def filter(self, key, obs, nominal_action):
+    def filter(
+        self, key: PRNGKeyArray, obs: ArrayLike, nominal_action: ArrayLike
+    ) -> tuple[Shaped[Array, "*action"], dict[str, Array]]:
         """`(action, info)` for one observation: the nominal action unless the run's fail-closed filter rejects it
         (see its `safety_filter` and `barrax.filters`).
 
