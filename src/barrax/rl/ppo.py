@@ -196,6 +196,113 @@ def _set_lr(opt_state, lr):
     return opt_state
 
 
+@eqx.filter_jit
+def _score(net, obs, action, succ):
+    """(log-probs of `action`, values of `obs`, values of `succ`) under `net`, batched."""
+    return jax.vmap(net.log_prob)(obs, action), jax.vmap(net.value)(obs), jax.vmap(net.value)(succ)
+
+
+class _Rollouts:
+    """The real env's host-side state across rollouts (the current observation, the running normalisers, the
+    episode's returns, the counts) and the rollouts themselves."""
+
+    def __init__(self, env: gymnasium.Env, space: gymnasium.spaces.Box, cfg: PPOConfig, seed: int, obs_dim: int):
+        self.env, self.space, self.cfg, self.seed = env, space, cfg, seed
+        self.rng = np.random.default_rng(seed)
+        self.norm = Normaliser(np.zeros(obs_dim), np.ones(obs_dim), 1e-4)
+        self.ret_norm, self.disc_return = Normaliser(np.zeros(()), np.ones(()), 1e-4), 0.0
+        self.raw, _ = env.reset(seed=seed)
+        self.norm = self.norm.update(self.raw)
+        self.counts: dict[str, Any] = {"steps": 0, "episodes": 0, "violations": 0}
+        self.ep_return, self.episode = 0.0, 0
+
+    def collect(self, net: ActorCritic) -> tuple[dict[str, np.ndarray], list[float]]:
+        """`cfg.num_steps` real steps of `net`'s Gaussian policy: the (num_steps, .) arrays obs, action, scaled
+        reward, term, end and succ (the normalised successor at an episode end), and the finished episodes' returns.
+
+        Acting is a numpy forward pass of the small actor: no device dispatch per real step."""
+        cfg, obs_dim, act_dim = self.cfg, self.norm.mean.shape[0], net.log_std.shape[0]
+        weights = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in net.actor.layers]
+        std = np.exp(np.asarray(net.log_std))
+        names = ("obs", "action", "reward", "term", "end", "succ")
+        roll = {
+            n: np.zeros((cfg.num_steps, obs_dim if n in ("obs", "succ") else act_dim if n == "action" else 1), np.float32)
+            for n in names
+        }
+        finished = []
+        for t in range(cfg.num_steps):
+            o = self.norm(self.raw, cfg.clip_obs)
+            x = o
+            for w, b in weights[:-1]:
+                x = np.tanh(w @ x + b)
+            a = (weights[-1][0] @ x + weights[-1][1] + std * self.rng.standard_normal(act_dim)).astype(np.float32)
+            self.raw, r, term, trunc, info = self.env.step(np.clip(a, self.space.low, self.space.high))
+            roll["obs"][t], roll["action"][t], roll["reward"][t] = o, a, self._record(r, info)
+            roll["term"][t], roll["end"][t] = float(term), float(term or trunc)
+            if term or trunc:
+                roll["succ"][t] = self.norm(self.raw, cfg.clip_obs)  # bootstrapped through a truncation, not a termination
+                finished.append(self.ep_return)
+                self._next_episode()
+        return roll, finished
+
+    def _record(self, r, info) -> float:
+        """Count a real step (and its violation), update the returns and the normalisers; the scaled reward."""
+        cfg = self.cfg
+        self.counts["steps"] += 1
+        self.counts["violations"] += int(bool(info.get("unsafe", False)))
+        self.ep_return += float(r)
+        self.disc_return = self.disc_return * cfg.gamma + float(r)
+        self.ret_norm = self.ret_norm.update(np.asarray(self.disc_return))
+        scaled = float(np.clip(np.asarray(r) / math.sqrt(float(self.ret_norm.var) + 1e-8), -cfg.clip_reward, cfg.clip_reward))
+        self.norm = self.norm.update(self.raw)
+        return scaled
+
+    def _next_episode(self) -> None:
+        """Count the finished episode and reset the env (seeded by the episode's index)."""
+        self.counts["episodes"] += 1
+        self.episode += 1
+        self.ep_return, self.disc_return = 0.0, 0.0
+        self.raw, _ = self.env.reset(seed=self.seed + self.episode)
+        self.norm = self.norm.update(self.raw)
+
+
+def _device_batch(net: ActorCritic, roll: dict[str, np.ndarray], last_obs: np.ndarray) -> tuple[dict, jax.Array]:
+    """The update's batch of a host rollout (with its log-probs and values under `net`) and the value of `last_obs`,
+    the normalised observation after it."""
+    obs_dim, act_dim = roll["obs"].shape[1], roll["action"].shape[1]
+    logp, values, succ_values = _score(net, jnp.asarray(roll["obs"]), jnp.asarray(roll["action"]), jnp.asarray(roll["succ"]))
+    last = _score(net, jnp.asarray(last_obs)[None], jnp.zeros((1, act_dim)), jnp.zeros((1, obs_dim)))[1][0]
+    batch = {
+        "obs": jnp.asarray(roll["obs"]),
+        "action": jnp.asarray(roll["action"]),
+        "logp": logp,
+        "value": values,
+        "next_value": succ_values,
+        "reward": jnp.asarray(roll["reward"][:, 0]),
+        "term": jnp.asarray(roll["term"][:, 0]),
+        "end": jnp.asarray(roll["end"][:, 0]),
+    }
+    return batch, last
+
+
+def _check_finite(_, m) -> None:
+    """`run_chunks`' check: the update's losses are finite."""
+    if not np.all(np.isfinite(m["losses"])):
+        raise BarraxError(f"PPO diverged at real step {m['steps']}: losses {m['losses']}")
+
+
+def _frozen_policy(net: ActorCritic, norm: Normaliser, cfg: PPOConfig, space: gymnasium.spaces.Box) -> PPOPolicy:
+    """The deterministic policy of `net` with the observation normaliser frozen at its final statistics."""
+    return PPOPolicy(
+        net,
+        jnp.asarray(norm.mean, jnp.float32),
+        jnp.asarray(np.sqrt(norm.var + 1e-8), jnp.float32),
+        float(cfg.clip_obs),
+        jnp.asarray(space.low, jnp.float32),
+        jnp.asarray(space.high, jnp.float32),
+    )
+
+
 def train(
     make_env: Callable[[], gymnasium.Env],
     cfg: PPOConfig,
@@ -220,94 +327,28 @@ def train(
     net = ActorCritic(obs_dim, act_dim, cfg.hidden, key=k)
     opt, update = _update_fn(cfg)
     opt_state = opt.init(eqx.filter(net, eqx.is_array))
-
-    @eqx.filter_jit
-    def score(net, obs, action, succ):
-        return jax.vmap(net.log_prob)(obs, action), jax.vmap(net.value)(obs), jax.vmap(net.value)(succ)
-
-    rng = np.random.default_rng(seed)
-    norm = Normaliser(np.zeros(obs_dim), np.ones(obs_dim), 1e-4)
-    ret_norm, disc_return = Normaliser(np.zeros(()), np.ones(()), 1e-4), 0.0
-    raw, _ = env.reset(seed=seed)
-    norm = norm.update(raw)
-    counts: dict[str, Any] = {"steps": 0, "episodes": 0, "violations": 0}
-    curve, ep_return, episode = [], 0.0, 0
-    updates = cfg.total_steps // cfg.num_steps
+    host = _Rollouts(env, space, cfg, seed, obs_dim)
+    curve, updates = [], cfg.total_steps // cfg.num_steps
     start = time.perf_counter()
 
     def rollout_and_update(learner, u):
-        """Rollout `u` on the real system (its host-side state is this closure's), then one jitted update."""
-        nonlocal raw, norm, ret_norm, disc_return, ep_return, episode
+        """Rollout `u` on the real system (its host-side state is `host`'s), then one jitted update."""
         net, opt_state, key = learner
         lr = cfg.lr * (1.0 - u / updates) if cfg.anneal_lr else cfg.lr
-        # acting is a numpy forward pass of the small actor: no device dispatch per real step
-        weights = [(np.asarray(layer.weight), np.asarray(layer.bias)) for layer in net.actor.layers]
-        std = np.exp(np.asarray(net.log_std))
-        names = ("obs", "action", "reward", "term", "end", "succ")
-        roll = {
-            n: np.zeros((cfg.num_steps, obs_dim if n in ("obs", "succ") else act_dim if n == "action" else 1), np.float32)
-            for n in names
-        }
-        finished = []
-        for t in range(cfg.num_steps):
-            o = norm(raw, cfg.clip_obs)
-            x = o
-            for w, b in weights[:-1]:
-                x = np.tanh(w @ x + b)
-            a = (weights[-1][0] @ x + weights[-1][1] + std * rng.standard_normal(act_dim)).astype(np.float32)
-            raw, r, term, trunc, info = env.step(np.clip(a, space.low, space.high))
-            counts["steps"] += 1
-            counts["violations"] += int(bool(info.get("unsafe", False)))
-            ep_return += float(r)
-            disc_return = disc_return * cfg.gamma + float(r)
-            ret_norm = ret_norm.update(np.asarray(disc_return))
-            scaled = float(np.clip(np.asarray(r) / math.sqrt(float(ret_norm.var) + 1e-8), -cfg.clip_reward, cfg.clip_reward))
-            norm = norm.update(raw)
-            roll["obs"][t], roll["action"][t], roll["reward"][t] = o, a, scaled
-            roll["term"][t], roll["end"][t] = float(term), float(term or trunc)
-            if term or trunc:
-                roll["succ"][t] = norm(raw, cfg.clip_obs)  # bootstrapped through a truncation, not a termination
-                finished.append(ep_return)
-                counts["episodes"] += 1
-                episode += 1
-                ep_return, disc_return = 0.0, 0.0
-                raw, _ = env.reset(seed=seed + episode)
-                norm = norm.update(raw)
-        logp, values, succ_values = score(net, jnp.asarray(roll["obs"]), jnp.asarray(roll["action"]), jnp.asarray(roll["succ"]))
-        last = score(net, jnp.asarray(norm(raw, cfg.clip_obs))[None], jnp.zeros((1, act_dim)), jnp.zeros((1, obs_dim)))[1][0]
-        batch = {
-            "obs": jnp.asarray(roll["obs"]),
-            "action": jnp.asarray(roll["action"]),
-            "logp": logp,
-            "value": values,
-            "next_value": succ_values,
-            "reward": jnp.asarray(roll["reward"][:, 0]),
-            "term": jnp.asarray(roll["term"][:, 0]),
-            "end": jnp.asarray(roll["end"][:, 0]),
-        }
+        roll, finished = host.collect(net)
+        batch, last = _device_batch(net, roll, host.norm(host.raw, cfg.clip_obs))
         key, k = jax.random.split(key)
         net, opt_state, losses = update(net, opt_state, batch, last, jnp.asarray(lr, jnp.float32), k)
-        return (net, opt_state, key), {"losses": losses, "steps": counts["steps"], "finished": np.asarray(finished)}
-
-    def check(_, m):
-        if not np.all(np.isfinite(m["losses"])):
-            raise BarraxError(f"PPO diverged at real step {m['steps']}: losses {m['losses']}")
+        return (net, opt_state, key), {"losses": losses, "steps": host.counts["steps"], "finished": np.asarray(finished)}
 
     def add_to_curve(_, __, m):
         if m["finished"].size:
             curve.append({"steps": int(m["steps"]), "return": float(np.mean(m["finished"]))})
 
     (net, opt_state, key), _ = run_chunks(
-        rollout_and_update, (net, opt_state, key), updates, check=check, on_chunk=add_to_curve, progress=progress
+        rollout_and_update, (net, opt_state, key), updates, check=_check_finite, on_chunk=add_to_curve, progress=progress
     )
+    counts = host.counts
     counts["wall_s"] = time.perf_counter() - start
     counts["curve"] = curve
-    policy = PPOPolicy(
-        net,
-        jnp.asarray(norm.mean, jnp.float32),
-        jnp.asarray(np.sqrt(norm.var + 1e-8), jnp.float32),
-        float(cfg.clip_obs),
-        jnp.asarray(space.low, jnp.float32),
-        jnp.asarray(space.high, jnp.float32),
-    )
-    return policy, counts
+    return _frozen_policy(net, host.norm, cfg, space), counts
