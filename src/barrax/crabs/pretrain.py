@@ -153,6 +153,88 @@ def _near(key: jax.Array, focus: jax.Array, n: int, jitter: float, low: jax.Arra
     return jnp.clip(near + jax.random.normal(k_n, near.shape) * scale * (high - low), low, high)
 
 
+def _pool(
+    config: PretrainConfig,
+    env: SafeEnv,
+    k_pool: jax.Array,
+    k_jit: jax.Array,
+    focus: jax.Array | None,
+    extra_states: np.ndarray | None,
+) -> jax.Array:
+    """The states to label: `config.samples` box states, as many near `focus` (if any), and the counterexamples
+    `extra_states` (if any) with 32 jittered copies of each."""
+    low, high = jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
+    pool = env.spec.sample_box(k_pool, config.samples)
+    if focus is not None:  # as many labelled states again near the focus, where the viable set's boundary is
+        near = _near(jax.random.fold_in(k_pool, 1), focus, config.samples, config.focus_jitter, low, high)
+        pool = jnp.concatenate([pool, near])
+    if extra_states is not None and len(extra_states):
+        extra = jnp.asarray(extra_states, jnp.float32)
+        noise = jax.random.normal(k_jit, (32,) + extra.shape) * config.jitter * (high - low)
+        jittered = jnp.clip((extra[None] + noise).reshape(-1, extra.shape[-1]), low, high)
+        pool = jnp.concatenate([pool, extra, jittered])
+    return pool
+
+
+def _draw_fresh(key, focus, spec, config: PretrainConfig, low, high) -> jax.Array:
+    """A batch of fresh invariance states: uniform in the box, half of them near `focus` instead if given."""
+    k_u, k_n = jax.random.split(key)
+    fresh = spec.sample_box(k_u, config.batch)
+    if focus is None:
+        return fresh
+    half = config.batch // 2
+    return jnp.concatenate([_near(k_n, focus, half, config.focus_jitter, low, high), fresh[half:]])
+
+
+def _loss(h, idx, fresh, pool, labels, nxt, system, config: PretrainConfig):
+    """(loss, (pos, neg, inv)): the label hinges on the pool batch `idx` and the one-step invariance hinge on it and
+    on `fresh` (module docstring)."""
+    eps = config.eps
+    s, y = pool[idx], labels[idx]
+    hs = jax.vmap(h)(s)
+    pos = jnp.sum(jnp.where(y, jax.nn.relu(eps - hs), 0.0)) / jnp.maximum(jnp.sum(y), 1)
+    neg = jnp.sum(jnp.where(y, 0.0, jax.nn.relu(eps + hs))) / jnp.maximum(jnp.sum(~y), 1)
+    # The invariance condition needs no label: check it on the pool batch and on fresh uniform states.
+    n_all = jnp.concatenate([nxt[idx], _closed_loop(system, fresh)])
+    hs_all = jnp.concatenate([hs, jax.vmap(h)(fresh)])
+    hn_all = jnp.min(jax.vmap(jax.vmap(h))(n_all), axis=1)  # the worst successor
+    # Averaged over the violating states only (as CRABS does), so that a few counterexamples are not diluted.
+    hinge = jax.nn.relu(jnp.minimum(eps + hs_all, eps - hn_all))
+    inv = jnp.sum(hinge) / jnp.maximum(jnp.sum(hinge > 0), 1)
+    return pos + neg + config.invariance_coef * inv, (pos, neg, inv)
+
+
+def _trainable(barrier: Barrier):
+    """(params, static): only f is trained; s0 and the input scaling are constants of the certificate."""
+    trainable = jax.tree.map(lambda _: False, barrier)
+    trainable = eqx.tree_at(lambda b: b.f, trainable, replace=jax.tree.map(eqx.is_inexact_array, barrier.f))
+    return eqx.partition(barrier, trainable)
+
+
+def _chunk_fn(config: PretrainConfig, env: SafeEnv, static, opt: optax.GradientTransformation, n: int, chunk_len: int):
+    """The jitted `chunk(params, opt_state, key, pool, labels, nxt, focus, system)`: `chunk_len` Adam steps on
+    batches of the `n` pool states and fresh states; returns the new params and state and the mean loss parts."""
+    low, high = jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
+
+    @eqx.filter_jit
+    def chunk(params, opt_state, key, pool, labels, nxt, focus, system):
+        def step(carry, k):
+            params, opt_state = carry
+            k1, k2 = jax.random.split(k)
+            idx = jax.random.randint(k1, (config.batch,), 0, n)
+            fresh = _draw_fresh(k2, focus, env.spec, config, low, high)
+            (loss, parts), grads = jax.value_and_grad(
+                lambda p: _loss(eqx.combine(p, static), idx, fresh, pool, labels, nxt, system, config), has_aux=True
+            )(params)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), (loss, *parts)
+
+        (params, opt_state), stats = jax.lax.scan(step, (params, opt_state), jax.random.split(key, chunk_len))
+        return params, opt_state, jax.tree.map(jnp.mean, stats)
+
+    return chunk
+
+
 def fit(
     config: PretrainConfig,
     env: SafeEnv,
@@ -167,75 +249,18 @@ def fit(
     k_init, k_pool, k_jit, k_train = jax.random.split(key, 4)
     s0 = env.reset(jax.random.key(0)).s
     barrier = init if init is not None else Barrier(env.spec, s0, config.hidden, key=k_init)
-    low, high = jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
     focus_states = None if focus is None or not len(focus) else jnp.asarray(focus, jnp.float32)
-    pool = env.spec.sample_box(k_pool, config.samples)
-    if focus_states is not None:  # as many labelled states again near the focus, where the viable set's boundary is
-        near = _near(jax.random.fold_in(k_pool, 1), focus_states, config.samples, config.focus_jitter, low, high)
-        pool = jnp.concatenate([pool, near])
-    if extra_states is not None and len(extra_states):
-        extra = jnp.asarray(extra_states, jnp.float32)
-        width = jnp.asarray(env.spec.box_high) - jnp.asarray(env.spec.box_low)
-        noise = jax.random.normal(k_jit, (32,) + extra.shape) * config.jitter * width
-        jittered = jnp.clip(
-            (extra[None] + noise).reshape(-1, extra.shape[-1]), jnp.asarray(env.spec.box_low), jnp.asarray(env.spec.box_high)
-        )
-        pool = jnp.concatenate([pool, extra, jittered])
+    pool = _pool(config, env, k_pool, k_jit, focus_states, extra_states)
     labels = viable_labels(env, policy, pool, config.label_margin, config.reach_steps, config.reach_radius, config.label_horizon)
     # The system and the policy are traced arguments, not closed-over constants: XLA embeds constants in the program
     # (a 40k-element boolean constant alone took 32 s to lower).
     system = (env, policy)
     nxt = _successors(system, pool)
-    eps = config.eps
-
-    def draw_fresh(key, focus):
-        k_u, k_n = jax.random.split(key)
-        fresh = env.spec.sample_box(k_u, config.batch)
-        if focus is None:
-            return fresh
-        half = config.batch // 2
-        return jnp.concatenate([_near(k_n, focus, half, config.focus_jitter, low, high), fresh[half:]])
-
-    def loss_fn(h, idx, fresh, pool, labels, nxt, system):
-        s, y = pool[idx], labels[idx]
-        hs = jax.vmap(h)(s)
-        pos = jnp.sum(jnp.where(y, jax.nn.relu(eps - hs), 0.0)) / jnp.maximum(jnp.sum(y), 1)
-        neg = jnp.sum(jnp.where(y, 0.0, jax.nn.relu(eps + hs))) / jnp.maximum(jnp.sum(~y), 1)
-        # The invariance condition needs no label: check it on the pool batch and on fresh uniform states.
-        n_all = jnp.concatenate([nxt[idx], _closed_loop(system, fresh)])
-        hs_all = jnp.concatenate([hs, jax.vmap(h)(fresh)])
-        hn_all = jnp.min(jax.vmap(jax.vmap(h))(n_all), axis=1)  # the worst successor
-        # Averaged over the violating states only (as CRABS does), so that a few counterexamples are not diluted.
-        hinge = jax.nn.relu(jnp.minimum(eps + hs_all, eps - hn_all))
-        inv = jnp.sum(hinge) / jnp.maximum(jnp.sum(hinge > 0), 1)
-        return pos + neg + config.invariance_coef * inv, (pos, neg, inv)
-
-    schedule = optax.cosine_decay_schedule(config.lr, config.steps, alpha=0.01)
-    opt = optax.adam(schedule)
-    # Only f is trained: s0 and the input scaling are constants of the certificate.
-    trainable = jax.tree.map(lambda _: False, barrier)
-    trainable = eqx.tree_at(lambda b: b.f, trainable, replace=jax.tree.map(eqx.is_inexact_array, barrier.f))
-    params, static = eqx.partition(barrier, trainable)
+    opt = optax.adam(optax.cosine_decay_schedule(config.lr, config.steps, alpha=0.01))
+    params, static = _trainable(barrier)
     opt_state = opt.init(params)
-    n = pool.shape[0]
-
-    @eqx.filter_jit
-    def chunk(params, opt_state, key, pool, labels, nxt, focus, system):
-        def step(carry, k):
-            params, opt_state = carry
-            k1, k2 = jax.random.split(k)
-            idx = jax.random.randint(k1, (config.batch,), 0, n)
-            fresh = draw_fresh(k2, focus)
-            (loss, parts), grads = jax.value_and_grad(
-                lambda p: loss_fn(eqx.combine(p, static), idx, fresh, pool, labels, nxt, system), has_aux=True
-            )(params)
-            updates, opt_state = opt.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), (loss, *parts)
-
-        (params, opt_state), stats = jax.lax.scan(step, (params, opt_state), jax.random.split(key, chunk_len))
-        return params, opt_state, jax.tree.map(jnp.mean, stats)
-
     chunk_len = min(500, config.steps)
+    chunk = _chunk_fn(config, env, static, opt, pool.shape[0], chunk_len)
     rows, t0 = [], time.perf_counter()
     for i, k in enumerate(jax.random.split(k_train, -(-config.steps // chunk_len))):
         params, opt_state, (loss, pos, neg, inv) = chunk(params, opt_state, k, pool, labels, nxt, focus_states, system)
