@@ -230,6 +230,75 @@ def audit(h, model, policy, key, low, high, s0, eps, n_box: int, n_roll: int, ho
     return states, mask
 
 
+class _Pool:
+    """A fixed-capacity ring of states with an activity mask: its arrays keep their shapes, so `_chunk` compiles once."""
+
+    def __init__(self, capacity: int, fill: jax.Array):
+        self.s = np.tile(np.asarray(fill, np.float32), (capacity, 1))
+        self.on = np.zeros(capacity, bool)
+        self.pos = 0
+
+    def add(self, states: np.ndarray) -> None:
+        states = states[-self.s.shape[0] :]
+        idx = (self.pos + np.arange(len(states))) % self.s.shape[0]
+        self.s[idx], self.on[idx] = states, True
+        self.pos = int((self.pos + len(states)) % self.s.shape[0])
+
+    def arrays(self) -> tuple[jax.Array, jax.Array]:
+        return jnp.asarray(self.s), jnp.asarray(self.on)
+
+
+def _search_box(h, k, keep: bool, chains: mala.MalaState, low, high, cfg: BarrierConfig):
+    """(low, high, chains): the chains' box for `h` and the chains re-drawn in it (all of them, or those outside it if
+    `keep`), at states of the certified set (where the counterexamples are) if `box_enlarge` is set."""
+    if not cfg.box_enlarge:
+        return low, high, mala.reinit_outside(chains, k, jnp.full(chains.s.shape[0], keep), low, high)
+    b_low, b_high = state_box(h, jax.random.fold_in(k, 1), low, high, chains.s, cfg.box_samples, cfg.box_enlarge)
+    inside = jnp.all((chains.s >= b_low) & (chains.s <= b_high), axis=1) if keep else jnp.zeros(chains.s.shape[0], bool)
+    fresh = certified_draw(h, jax.random.fold_in(k, 2), b_low, b_high, cfg.box_samples, chains.s.shape[0])
+    return b_low, b_high, mala.reinit_outside(chains, k, inside, b_low, b_high, fresh)
+
+
+class _Streak:
+    """Algorithm 1's acceptance test across chunks: iterations so far, their counterexample counts, the clean streak
+    and the phase (confirming after `success_iters` clean iterations)."""
+
+    def __init__(self):
+        self.counts: list[int] = []
+        self.clean, self.confirming, self.it = 0, False, 0
+
+    def advance(self, counts: np.ndarray, cfg: BarrierConfig) -> str | None:
+        """Take a chunk's per-iteration counts up to its first event: "confirm" (the first phase ended: re-draw the
+        chains; the rest of the chunk ran on the old ones), "audit" (confirmed: audit h) or None (no event)."""
+        for c in counts:
+            self.it += 1
+            self.counts.append(int(c))
+            self.clean = self.clean + 1 if c == 0 else 0
+            if not self.confirming and self.clean >= cfg.success_iters:
+                self.confirming, self.clean = True, 0
+                return "confirm"
+            if self.confirming and c > 0:
+                self.confirming = False
+            if self.confirming and self.clean >= cfg.confirm_iters:
+                return "audit"
+        return None
+
+
+def _check_finite(params, it: int, chunk: int) -> None:
+    """Refuse NaN or infinite weights after the chunk of iterations `it`..`it + chunk`."""
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params)):
+        raise BarraxError(f"certificate training diverged (NaN weights) within iterations {it}-{it + chunk}")
+
+
+def _restart_at(found: jax.Array, chains: mala.MalaState, pool: _Pool, cfg: BarrierConfig) -> mala.MalaState:
+    """The audit's counterexamples (the chains missed them) join the pool (if `audit_pool`) and become chain states."""
+    if cfg.audit_pool:
+        pool.add(np.asarray(found))
+    n = min(found.shape[0], chains.s.shape[0])
+    s = chains.s.at[:n].set(found[:n])
+    return chains._replace(s=s, logp=chains.logp.at[:n].set(-jnp.inf))
+
+
 def train_barrier(
     h: Barrier,
     h_ref: Barrier,
@@ -250,88 +319,28 @@ def train_barrier(
     cfg.validate()
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)
     k_burn, k_loop, k_box = jax.random.split(key, 3)
-
-    def search_box(h, k, keep: bool):
-        """The chains' box for `h` and the chains re-drawn in it (all of them, or those outside it if `keep`), at
-        states of the certified set (where the counterexamples are) if `box_enlarge` is set."""
-        if not cfg.box_enlarge:
-            return low, high, mala.reinit_outside(chains, k, jnp.full(chains.s.shape[0], keep), low, high)
-        b_low, b_high = state_box(h, jax.random.fold_in(k, 1), low, high, chains.s, cfg.box_samples, cfg.box_enlarge)
-        inside = jnp.all((chains.s >= b_low) & (chains.s <= b_high), axis=1) if keep else jnp.zeros(chains.s.shape[0], bool)
-        fresh = certified_draw(h, jax.random.fold_in(k, 2), b_low, b_high, cfg.box_samples, chains.s.shape[0])
-        return b_low, b_high, mala.reinit_outside(chains, k, inside, b_low, b_high, fresh)
-
-    b_low, b_high, chains = search_box(h, k_box, keep=True)
+    b_low, b_high, chains = _search_box(h, k_box, True, chains, low, high, cfg)
     if cfg.burn_in:
         params = (h, model, policy, jnp.float32(cfg.eps))
         chains, _ = mala.run(chains, k_burn, adversarial.chain_objective, params, b_low, b_high, mcfg, cfg.burn_in)
     params, static = _split(h)
     opt_state = optimizer(cfg.lr, cfg.weight_decay).init(params)
-    hyper = _hyper(cfg)
-    counts_all, clean, confirming, it = [], 0, False, 0
-    pool = _Pool(max(cfg.audit_pool, 1), h.s0)
+    hyper, streak, pool = _hyper(cfg), _Streak(), _Pool(max(cfg.audit_pool, 1), h.s0)
     for k in jax.random.split(k_loop, -(-cfg.max_iters // cfg.chunk)):
-        params, opt_state, chains, counts = _chunk(
-            params,
-            static,
-            opt_state,
-            h_ref,
-            model,
-            policy,
-            chains,
-            pool.arrays(),
-            k,
-            b_low,
-            b_high,
-            hyper,
-            cfg.max_counterexamples,
-            mcfg,
-            cfg.chunk,
-        )
+        args = (params, static, opt_state, h_ref, model, policy, chains, pool.arrays(), k, b_low, b_high, hyper)
+        params, opt_state, chains, counts = _chunk(*args, cfg.max_counterexamples, mcfg, cfg.chunk)
         counts = np.asarray(counts)
-        if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params)):
-            raise BarraxError(f"certificate training diverged (NaN weights) within iterations {it}-{it + cfg.chunk}")
-        for c in counts:
-            it += 1
-            counts_all.append(int(c))
-            clean = clean + 1 if c == 0 else 0
-            if not confirming and clean >= cfg.success_iters:
-                confirming, clean = True, 0
-                b_low, b_high, chains = search_box(eqx.combine(params, static), jax.random.fold_in(k, it), keep=False)
-                break  # the rest of this chunk ran on the old chains: restart counting on the new ones
-            if confirming and c > 0:
-                confirming = False
-            if confirming and clean >= cfg.confirm_iters:
-                found = _audit(eqx.combine(params, static), model, policy, jax.random.fold_in(k, 1_000_000 + it), low, high, cfg)
-                if found is None:
-                    return BarrierResult(eqx.combine(params, static), chains, True, it, np.asarray(counts_all))
-                # the chains missed these: restart them there, keep them in the loss, and keep training
-                if cfg.audit_pool:
-                    pool.add(np.asarray(found))
-                n = min(found.shape[0], chains.s.shape[0])
-                s = chains.s.at[:n].set(found[:n])
-                chains = chains._replace(s=s, logp=chains.logp.at[:n].set(-jnp.inf))
-                confirming, clean = False, 0
-                break
-    return BarrierResult(h_ref, chains, False, it, np.asarray(counts_all))
-
-
-class _Pool:
-    """A fixed-capacity ring of states with an activity mask: its arrays keep their shapes, so `_chunk` compiles once."""
-
-    def __init__(self, capacity: int, fill: jax.Array):
-        self.s = np.tile(np.asarray(fill, np.float32), (capacity, 1))
-        self.on = np.zeros(capacity, bool)
-        self.pos = 0
-
-    def add(self, states: np.ndarray) -> None:
-        states = states[-self.s.shape[0] :]
-        idx = (self.pos + np.arange(len(states))) % self.s.shape[0]
-        self.s[idx], self.on[idx] = states, True
-        self.pos = int((self.pos + len(states)) % self.s.shape[0])
-
-    def arrays(self) -> tuple[jax.Array, jax.Array]:
-        return jnp.asarray(self.s), jnp.asarray(self.on)
+        _check_finite(params, streak.it, cfg.chunk)
+        event, h_now = streak.advance(counts, cfg), eqx.combine(params, static)
+        if event == "confirm":
+            b_low, b_high, chains = _search_box(h_now, jax.random.fold_in(k, streak.it), False, chains, low, high, cfg)
+        elif event == "audit":
+            found = _audit(h_now, model, policy, jax.random.fold_in(k, 1_000_000 + streak.it), low, high, cfg)
+            if found is None:
+                return BarrierResult(h_now, chains, True, streak.it, np.asarray(streak.counts))
+            chains = _restart_at(found, chains, pool, cfg)  # restart them there, keep them in the loss, keep training
+            streak.confirming, streak.clean = False, 0
+    return BarrierResult(h_ref, chains, False, streak.it, np.asarray(streak.counts))
 
 
 def _audit(h, model, policy, key, low, high, cfg: BarrierConfig) -> jax.Array | None:
