@@ -435,22 +435,15 @@ def practical_bound(
     Remark 2 is a heuristic, not a theorem: the bound holds for the system only insofar as the retrained barrier
     is a supermartingale and Delta covers the model error (both are checked on samples only).
     """
-    if isinstance(n_trajectories, bool) or not isinstance(n_trajectories, int) or n_trajectories < 1:
-        raise BarraxError(f"n_trajectories must be an integer >= 1, got {n_trajectories!r}")
+    _check_count("n_trajectories", n_trajectories)
     horizon = spec.horizon if horizon is None else horizon
     cfg.validate()
-    if isinstance(unsafe_samples, bool) or not isinstance(unsafe_samples, int) or unsafe_samples < 1:
-        raise BarraxError(f"unsafe_samples must be an integer >= 1, got {unsafe_samples!r}")
-    if isinstance(n_next, bool) or not isinstance(n_next, int) or n_next < 1:
-        raise BarraxError(f"n_next must be an integer >= 1, got {n_next!r}")
+    _check_count("unsafe_samples", unsafe_samples)
+    _check_count("n_next", n_next)
     k_init, k_pair, k_barrier, k_fit, k_unsafe, k_slack = jax.random.split(key, 6)
     s0 = jax.vmap(spec.sample_initial)(jax.random.split(k_init, n_trajectories))
     coords = spec.unsafe_coords if coords is None else coords
-    delta_state, model_traj, system_traj = paired_deviation(model, system, policy, s0, k_pair, horizon)
-    delta = delta_state
-    if coords is not None:
-        gap = (model_traj - system_traj)[..., jnp.asarray(tuple(coords))]
-        delta = jnp.max(jnp.sqrt(jnp.sum(gap**2, axis=-1)))
+    delta, delta_state, model_traj = _model_deviation(model, system, policy, s0, k_pair, horizon, coords)
     unsafe = enlarged_unsafe(spec, delta, box=box, distance=distance, resolution=resolution)
     if barrier is None:
         barrier = init(k_barrier, spec, cfg)
@@ -464,19 +457,43 @@ def practical_bound(
             0.0, float(delta), float(delta_state), 1.0, 0.0, 0.0, math.inf, math.inf, barrier, unsafe, {"error": str(e)}
         )
     b_max = float(_max_on(barrier, model_traj))
-    k_box, k_host = jax.random.split(k_unsafe)
-    draws = spec.sample_box(k_box, unsafe_samples)
-    c_box = min(1.0, float(_min_on_unsafe(barrier, unsafe, draws)))  # 1 if no draw is in S_u'
-    c = c_box
-    if coords is not None:  # S_u' at the states the model trajectories visit (see the docstring)
-        flat = model_traj.reshape(-1, model_traj.shape[-1])
-        hosts = flat[jax.random.randint(k_host, (unsafe_samples,), 0, flat.shape[0])]
-        idx = jnp.asarray(tuple(coords))
-        c = min(1.0, float(_min_on_unsafe(barrier, unsafe, hosts.at[:, idx].set(draws[:, idx]))))
+    c, c_box = _unsafe_level(barrier, unsafe, spec, model_traj, k_unsafe, unsafe_samples, coords)
     eps_t = np.asarray(_slack_per_step(barrier, model, policy, unsafe, model_traj, k_slack, n_next))
     slack, slack_total = float(np.max(eps_t)), float(np.sum(np.maximum(eps_t, 0.0)))
     bound = 1.0 - min(1.0, (b_max + slack_total) / c) if c > 0 else 0.0
     return PracticalBound(bound, float(delta), float(delta_state), b_max, c, c_box, slack, slack_total, barrier, unsafe, metrics)
+
+
+def _check_count(name: str, value: Any) -> None:
+    """Refuse a `value` that is not an integer >= 1 (`name` in the message)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise BarraxError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def _model_deviation(model, system, policy, s0, key, horizon: int, coords) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(Delta over the coordinates `coords` (None: all), Delta over the whole state, the model trajectories) of the
+    paired model and system trajectories from `s0` (`paired_deviation`)."""
+    delta_state, model_traj, system_traj = paired_deviation(model, system, policy, s0, key, horizon)
+    delta = delta_state
+    if coords is not None:
+        gap = (model_traj - system_traj)[..., jnp.asarray(tuple(coords))]
+        delta = jnp.max(jnp.sqrt(jnp.sum(gap**2, axis=-1)))
+    return delta, delta_state, model_traj
+
+
+def _unsafe_level(B, unsafe, spec: SafetySpec, model_traj, key, n: int, coords) -> tuple[float, float]:
+    """(c, c_box), each at most 1: min B over `n` states of `unsafe` at the model trajectories' states with their
+    `coords` replaced by uniform box draws' (c_box if `coords` is None), and over the uniform box draws (c_box)."""
+    k_box, k_host = jax.random.split(key)
+    draws = spec.sample_box(k_box, n)
+    c_box = min(1.0, float(_min_on_unsafe(B, unsafe, draws)))  # 1 if no draw is in S_u'
+    c = c_box
+    if coords is not None:  # S_u' at the states the model trajectories visit (see `practical_bound`)
+        flat = model_traj.reshape(-1, model_traj.shape[-1])
+        hosts = flat[jax.random.randint(k_host, (n,), 0, flat.shape[0])]
+        idx = jnp.asarray(tuple(coords))
+        c = min(1.0, float(_min_on_unsafe(B, unsafe, hosts.at[:, idx].set(draws[:, idx]))))
+    return c, c_box
 
 
 @eqx.filter_jit
