@@ -912,50 +912,58 @@ def cross_check(
     else:  # compiled once per env and candidate set
         rollouts = _cached_rollout_fns(env, tuple(np.asarray(actions).ravel().tolist()), np.asarray(actions).shape)
     out: dict[str, Any] = {"env_id": env.id, "horizon": env.spec.horizon, "margin": margin, "drawn": drawn}
+    out["inside"] = _inside_report(env, kernel, actions, rollouts, k_in, inside, num_random, n_in, drawn)
+    out["outside"] = _outside_report(env, kernel, actions, rollouts, k_out, outside, num_random, n_out, drawn)
+    return out
 
-    def value(states):
-        return np.nan_to_num(np.asarray(kernel.value(states)), nan=-np.inf) if len(states) else np.zeros(0)
 
-    if len(inside):
-        safe, _, v_first = _try_all(env, kernel, actions, rollouts, k_in, inside, num_random)
-        assert v_first is not None  # the closed-loop families always include v_greedy
-        fail = ~np.any(np.stack(list(safe.values())), axis=0)
-        v_in = value(inside)
-        out["inside"] = {
-            "n": int(len(inside)),
-            "failures": int(fail.sum()),
-            "fraction": float(fail.mean()),
-            "v_greedy_failures": int((v_first >= 0).sum()),
-            "v_greedy_fraction": float((v_first >= 0).mean()),
-            "box_fraction": n_in / drawn,
-            "examples": _examples(inside[fail], v_in[fail], {"v_greedy_unsafe_at_step": [int(x) for x in v_first[fail]]}),
-        }
-    else:
-        out["inside"] = {
+def _kernel_values(kernel: Kernel, states: np.ndarray) -> np.ndarray:
+    """V at `states` (-inf off the grid)."""
+    return np.nan_to_num(np.asarray(kernel.value(states)), nan=-np.inf) if len(states) else np.zeros(0)
+
+
+def _inside_report(env, kernel, actions, rollouts, key, inside, num_random: int, n_in: int, drawn: int) -> dict[str, Any]:
+    """`cross_check`'s (a): of the states with V > margin, those that no policy kept safe (and the V-greedy one)."""
+    if not len(inside):
+        return {
             "n": 0, "failures": 0, "fraction": 0.0, "v_greedy_failures": 0, "v_greedy_fraction": 0.0, "box_fraction": 0.0,
             "examples": [],
         }  # fmt: skip
+    safe, _, v_first = _try_all(env, kernel, actions, rollouts, key, inside, num_random)
+    assert v_first is not None  # the closed-loop families always include v_greedy
+    fail = ~np.any(np.stack(list(safe.values())), axis=0)
+    v_in = _kernel_values(kernel, inside)
+    return {
+        "n": int(len(inside)),
+        "failures": int(fail.sum()),
+        "fraction": float(fail.mean()),
+        "v_greedy_failures": int((v_first >= 0).sum()),
+        "v_greedy_fraction": float((v_first >= 0).mean()),
+        "box_fraction": n_in / drawn,
+        "examples": _examples(inside[fail], v_in[fail], {"v_greedy_unsafe_at_step": [int(x) for x in v_first[fail]]}),
+    }
 
-    if len(outside):
-        safe, safe_in_box, _ = _try_all(env, kernel, actions, rollouts, k_out, outside, num_random)
-        kept = np.any(np.stack(list(safe.values())), axis=0)
-        kept_in_box = np.any(np.stack(list(safe_in_box.values())), axis=0)
-        out["outside"] = {
-            "n": int(len(outside)),
-            "kept_safe": int(kept.sum()),
-            "fraction": float(kept.mean()),
-            "kept_safe_in_box": int(kept_in_box.sum()),
-            "fraction_in_box": float(kept_in_box.mean()),
-            "box_fraction": n_out / drawn,
-            "kept_safe_by": {k: int(v.sum()) for k, v in safe.items()},
-            "examples": _examples(outside[kept], value(outside)[kept], {}),
-        }
-    else:
-        out["outside"] = {
+
+def _outside_report(env, kernel, actions, rollouts, key, outside, num_random: int, n_out: int, drawn: int) -> dict[str, Any]:
+    """`cross_check`'s (b): of the safe states with V < -margin, those that some policy kept safe (and in the box)."""
+    if not len(outside):
+        return {
             "n": 0, "kept_safe": 0, "fraction": 0.0, "kept_safe_in_box": 0, "fraction_in_box": 0.0, "box_fraction": 0.0,
             "kept_safe_by": {}, "examples": [],
         }  # fmt: skip
-    return out
+    safe, safe_in_box, _ = _try_all(env, kernel, actions, rollouts, key, outside, num_random)
+    kept = np.any(np.stack(list(safe.values())), axis=0)
+    kept_in_box = np.any(np.stack(list(safe_in_box.values())), axis=0)
+    return {
+        "n": int(len(outside)),
+        "kept_safe": int(kept.sum()),
+        "fraction": float(kept.mean()),
+        "kept_safe_in_box": int(kept_in_box.sum()),
+        "fraction_in_box": float(kept_in_box.mean()),
+        "box_fraction": n_out / drawn,
+        "kept_safe_by": {k: int(v.sum()) for k, v in safe.items()},
+        "examples": _examples(outside[kept], _kernel_values(kernel, outside)[kept], {}),
+    }
 
 
 # ---------------------------------------------------------------------------------------------------- compare
