@@ -477,7 +477,7 @@ class Run:
         """
         return self._h(self._observations(obs))
 
-    def policy(self, obs: ArrayLike) -> Shaped[Array, "..."]:
+    def policy(self, obs: ArrayLike) -> Shaped[Array, "*batch_and_action"]:
         """The run's policy (its action); batched over leading axes.
 
         Raises:
