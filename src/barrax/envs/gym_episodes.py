@@ -117,8 +117,23 @@ def run_episodes(
 
     Why: the one reset/step loop of every black-box caller, so they all count steps and violations the same way.
     """
-    batched = not isinstance(env, gymnasium.Env)
-    if batched:
+    envs, episodes = _plan(env, episodes, seed, max_steps, total_steps)
+    stepper = _Stepper(envs, record, require_unsafe, stop_on_nonfinite, max_steps)
+
+    def act(obs, t):
+        out = policy(obs, t)
+        return (out[0], out[1]) if isinstance(out, tuple) else (out, None)
+
+    if not isinstance(env, gymnasium.Env):
+        _lockstep(stepper, act, _seeds(seed, episodes))
+    else:
+        _one_after_another(stepper, act, _seeds(seed, episodes), episodes, total_steps)
+    return _gather(stepper.rows, record is not None)
+
+
+def _plan(env, episodes, seed, max_steps, total_steps) -> tuple[list[gymnasium.Env], int | None]:
+    """The envs to step and the number of episodes (None: until `total_steps`), the arguments checked."""
+    if not isinstance(env, gymnasium.Env):
         envs = list(env)
         if episodes is not None and episodes != len(envs):
             raise BarraxError(f"{len(envs)} envs run {len(envs)} lockstep episodes, not episodes={episodes}")
@@ -134,65 +149,61 @@ def run_episodes(
     for name, n in (("episodes", episodes), ("max_steps", max_steps), ("total_steps", total_steps)):
         if n is not None and n < (0 if name == "episodes" else 1):
             raise BarraxError(f"{name} must be >= {0 if name == 'episodes' else 1}, got {n}")
-    seed_of = _seeds(seed, episodes)
-    rows: list[list[tuple]] = []
+    return envs, episodes
 
-    def step(i: int, e: int, t: int, obs, action, flag) -> tuple[Any, bool]:
+
+class _Stepper:
+    """Steps the envs and keeps one row per step, per episode (`rows[e]`)."""
+
+    def __init__(self, envs, record, require_unsafe: bool, stop_on_nonfinite: bool, max_steps: int | None):
+        self.envs, self.record, self.require_unsafe = envs, record, require_unsafe
+        self.stop_on_nonfinite, self.max_steps = stop_on_nonfinite, max_steps
+        self.rows: list[list[tuple]] = []
+
+    def step(self, i: int, e: int, t: int, obs, action, flag) -> tuple[Any, bool]:
         """Step env `i` in episode `e`; returns the next observation and whether the episode ended."""
-        kept = record(envs[i]) if record is not None else None
-        nxt, reward, terminated, truncated, info = envs[i].step(action)
+        kept = self.record(self.envs[i]) if self.record is not None else None
+        nxt, reward, terminated, truncated, info = self.envs[i].step(action)
         nxt = np.array(nxt)  # a copy: an env may reuse its observation buffer
-        if require_unsafe and "unsafe" not in info:
+        if self.require_unsafe and "unsafe" not in info:
             raise BarraxError("the env's info has no 'unsafe': wrap it in barrax.envs.SafetyWrapper(env, is_unsafe)")
         nonfinite = not np.all(np.isfinite(nxt))
-        rows[e].append(
-            (
-                obs,
-                action,
-                float(reward),
-                nxt,
-                bool(terminated),
-                bool(truncated),
-                bool(info.get("unsafe", False)),
-                bool(info.get("intervened", False)),
-                nonfinite,
-                flag,
-                t,
-                kept,
-            )
-        )
-        end = terminated or truncated or (stop_on_nonfinite and nonfinite) or (max_steps is not None and t + 1 >= max_steps)
-        return nxt, bool(end)
+        unsafe, intervened = bool(info.get("unsafe", False)), bool(info.get("intervened", False))
+        row = (obs, action, float(reward), nxt, bool(terminated), bool(truncated), unsafe, intervened, nonfinite, flag, t, kept)
+        self.rows[e].append(row)
+        cut = self.max_steps is not None and t + 1 >= self.max_steps
+        return nxt, bool(terminated or truncated or (self.stop_on_nonfinite and nonfinite) or cut)
 
-    def act(obs, t):
-        out = policy(obs, t)
-        return (out[0], out[1]) if isinstance(out, tuple) else (out, None)
 
-    if batched:
-        rows = [[] for _ in envs]
-        obs = [np.array(e_.reset(seed=seed_of(i))[0]) for i, e_ in enumerate(envs)]
-        alive = np.ones(len(envs), bool)
-        t = 0
-        while alive.any():
-            action, flag = act(np.stack(obs), t)
-            action = np.asarray(action)
-            flags = np.zeros(len(envs), bool) if flag is None else np.asarray(flag)
-            for i in np.flatnonzero(alive):
-                obs[i], ended = step(int(i), int(i), t, obs[i], action[i], bool(flags[i]))
-                alive[i] = not ended
-            t += 1
-    else:
-        taken, e = 0, 0
-        while (episodes is None or e < episodes) and (total_steps is None or taken < total_steps):
-            rows.append([])
-            obs = np.array(envs[0].reset(seed=seed_of(e))[0])
-            t, ended = 0, False
-            while not ended and (total_steps is None or taken < total_steps):
-                action, flag = act(obs, t)
-                obs, ended = step(0, e, t, obs, np.asarray(action), bool(flag) if flag is not None else False)
-                t, taken = t + 1, taken + 1
-            e += 1
-    return _gather(rows, record is not None)
+def _lockstep(stepper: _Stepper, act, seed_of) -> None:
+    """One episode per env, all stepped together: one batched policy call per step while any runs."""
+    envs = stepper.envs
+    stepper.rows = [[] for _ in envs]
+    obs = [np.array(e_.reset(seed=seed_of(i))[0]) for i, e_ in enumerate(envs)]
+    alive = np.ones(len(envs), bool)
+    t = 0
+    while alive.any():
+        action, flag = act(np.stack(obs), t)
+        action = np.asarray(action)
+        flags = np.zeros(len(envs), bool) if flag is None else np.asarray(flag)
+        for i in np.flatnonzero(alive):
+            obs[i], ended = stepper.step(int(i), int(i), t, obs[i], action[i], bool(flags[i]))
+            alive[i] = not ended
+        t += 1
+
+
+def _one_after_another(stepper: _Stepper, act, seed_of, episodes: int | None, total_steps: int | None) -> None:
+    """Episodes of the one env in turn, until `episodes` of them or `total_steps` steps in all."""
+    taken, e = 0, 0
+    while (episodes is None or e < episodes) and (total_steps is None or taken < total_steps):
+        stepper.rows.append([])
+        obs = np.array(stepper.envs[0].reset(seed=seed_of(e))[0])
+        t, ended = 0, False
+        while not ended and (total_steps is None or taken < total_steps):
+            action, flag = act(obs, t)
+            obs, ended = stepper.step(0, e, t, obs, np.asarray(action), bool(flag) if flag is not None else False)
+            t, taken = t + 1, taken + 1
+        e += 1
 
 
 def _gather(rows: list[list[tuple]], recorded: bool) -> GymSteps:
