@@ -3,7 +3,7 @@
 Every report committed under `results/<experiment>-<preset>/` (its `report.md`, `results.json` and `figures/`, as
 `barrax experiment NAME --preset PRESET --out DIR` wrote them, without `runs/`) becomes
 `docs/results/<experiment>-<preset>.md`: a header with the experiment, the command, commit, hardware, date and wall
-time from the report's `provenance` (`barrax.runs.provenance`), then the report's own text, its figure links pointing
+time from the report's `provenance` (`barrax.provenance.provenance`), then the report's own text, its figure links pointing
 at copies of the figures under `docs/results/figures/<experiment>-<preset>/`. `docs/results/index.md` lists them and
 names the experiments with no committed report yet. `docs/results/` is entirely generated: never edit it by hand.
 

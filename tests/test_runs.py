@@ -222,6 +222,8 @@ def test_a_committed_report_records_its_provenance_and_a_run_does_not(tmp_path, 
         w.commit()
     assert "provenance" not in json.loads((tmp_path / "run" / "config.json").read_text())
 
-    monkeypatch.setattr(runs, "__file__", str(tmp_path / "runs.py"))  # a package outside any git checkout
+    from barrax import provenance
+
+    monkeypatch.setattr(provenance, "HERE", tmp_path)  # a package outside any git checkout
     monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))
     assert runs.provenance(0.0, 1.5)["git"] is None and runs.provenance(0.0, 1.5)["wall_time_s"] == 1.5

@@ -25,6 +25,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, Shaped
 
 from ._batch import over_leading_axes
 from ._errors import BarraxError
+from .provenance import provenance
 
 FORMAT_VERSION = 1
 
@@ -146,93 +147,6 @@ def check_out(out: Path | str, overwrite: bool = False) -> Path:
                 "--overwrite replaces only those: choose another --out or remove it yourself"
             )
     return out
-
-
-def provenance(started: float, finished: float | None = None) -> dict:
-    """Where, how and with what an experiment report was made: the `provenance` key of its `results.json`.
-
-    `started` and `finished` are `time.time()` values (`finished` defaults to now). Never raises: a field that cannot
-    be read is None. The keys (all always present):
-
-    - `barrax_version`, `jax_version`, `python`: versions.
-    - `git`: `{"commit": HEAD, "dirty": bool}` of the checkout holding this barrax package (`git rev-parse HEAD` and
-      `git status --porcelain` run in its directory; dirty counts untracked, non-ignored files too), or None when
-      the package is not in a git checkout or git is missing.
-    - `command`: the command line, `sys.argv` shell-quoted and joined, its program shown as `barrax` when it is the
-      barrax CLI (`barrax` or `python -m barrax`), else by its base name (e.g. `pytest` in a test).
-    - `hardware`: `machine` (platform), `cpu_model` (/proc/cpuinfo `model name`), `cpu_count` (logical CPUs),
-      `cpus_usable` (those this process may run on, e.g. 1 under `taskset -c 0`), `memory_total_bytes`
-      (/proc/meminfo `MemTotal`), `jax_backend` and `jax_devices` (the sorted distinct device kinds).
-    - `started`, `finished`: UTC ISO 8601 times; `wall_time_s`: finished - started, seconds.
-    """
-    import datetime
-    import platform
-    import shlex
-    import subprocess
-    import sys
-    import time
-
-    from . import __version__
-
-    finished = time.time() if finished is None else finished
-    here = Path(__file__).resolve().parent
-
-    def git(*args: str) -> str | None:
-        try:
-            done = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=30)
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return done.stdout if done.returncode == 0 else None
-
-    commit = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain") if commit else None
-    program = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python"
-    if program == "barrax" or (program == "__main__.py" and Path(sys.argv[0]).resolve().parent == here):
-        program = "barrax"
-    argv = [program, *sys.argv[1:]] if not program.startswith("-") else ["python", *sys.argv]  # python -c / -m
-
-    def proc_field(path: str, key: str) -> str | None:
-        try:
-            for line in Path(path).read_text().splitlines():
-                name, _, value = line.partition(":")
-                if name.strip() == key:
-                    return value.strip()
-        except OSError:
-            pass
-        return None
-
-    mem = proc_field("/proc/meminfo", "MemTotal")  # "16314744 kB"
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        usable = None
-    try:
-        backend, kinds = jax.default_backend(), sorted({d.device_kind for d in jax.devices()})
-    except Exception:  # provenance never fails a finished report
-        backend, kinds = None, None
-
-    def iso(t: float) -> str:
-        return datetime.datetime.fromtimestamp(t, datetime.UTC).isoformat(timespec="seconds")
-
-    return {
-        "barrax_version": __version__,
-        "jax_version": jax.__version__,
-        "python": platform.python_version(),
-        "git": {"commit": commit.strip(), "dirty": bool(status and status.strip())} if commit else None,
-        "command": shlex.join(argv),
-        "hardware": {
-            "machine": platform.machine() or None,
-            "cpu_model": proc_field("/proc/cpuinfo", "model name"),
-            "cpu_count": os.cpu_count(),
-            "cpus_usable": usable,
-            "memory_total_bytes": int(mem.split()[0]) * 1024 if mem and mem.split()[0].isdigit() else None,
-            "jax_backend": backend,
-            "jax_devices": kinds,
-        },
-        "started": iso(started),
-        "finished": iso(finished),
-        "wall_time_s": round(finished - started, 3),
-    }
 
 
 def _stamp_report(directory: Path, started: float) -> None:
