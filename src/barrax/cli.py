@@ -132,6 +132,44 @@ def run_envs(cmd: Envs) -> None:
     tables.show("barrax systems", headers, [[r[h] for h in headers] for r in rows], _out())
 
 
+# --- barrax check-env ENV -----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CheckEnv:
+    """Check a system, in the spirit of gymnasium's check_env: the spec, reset/observe/step shapes and dtypes, the
+    dynamics jittable, vmappable and finite on the state box, the initial set inside the box and outside the unsafe set,
+    and margin > 1 exactly on unsafe states (a gymnasium system: gymnasium's own checks and barrax's wrapped env).
+    Prints the checks passed; exits 2 with one `error:` line per failure."""
+
+    env: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="ENV")]
+    """A system id (`barrax envs`) or an import path, my_pkg.robot:make or path/to/file.py:make."""
+    samples: int = 256
+    """Box states, actions and initial draws per sampled check."""
+    seed: int = 0
+    """The seed of the samples."""
+    cheap: bool = False
+    """Only the checks that compile nothing (the ones `barrax.make` runs on a user's system)."""
+
+
+def run_check_env(cmd: CheckEnv) -> None:
+    import jax
+
+    from .envs import EnvCheckError, check_env
+    from .report import tables
+
+    try:
+        passed = check_env(cmd.env, samples=cmd.samples, key=jax.random.key(cmd.seed), cheap=cmd.cheap)
+    except EnvCheckError as e:
+        for failure in e.failures:
+            print(f"error: {failure}", file=sys.stderr)
+        for note in e.notes:
+            print(note, file=sys.stderr)
+        raise BarraxError(f"{str(e).splitlines()[0].rstrip(':')} ({len(e.passed)} passed)") from None
+    rows = [p.split(": ", 1) for p in passed]
+    tables.show(f"barrax check-env {cmd.env}: {len(rows)} checks passed", ["check", "what"], rows, _out())
+
+
 # --- barrax train METHOD -----------------------------------------------------------------------------------------
 
 
@@ -619,6 +657,7 @@ barrax: learn, use and verify barrier certificates for safe reinforcement learni
 
 commands:
   envs          list the safe systems
+  check-env     check a system's spec, shapes, dynamics, initial set and margin (`barrax check-env ENV`)
   train         train a certificate (`barrax train --help`)
   eval          re-evaluate a run on the true dynamics
   verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
@@ -645,6 +684,7 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     commands = {
         "envs": lambda a: run_envs(_parse(Envs, a, "barrax envs")),
+        "check-env": lambda a: run_check_env(_parse(CheckEnv, a, "barrax check-env")),
         "train": run_train,
         "eval": lambda a: run_eval(_parse(Eval, a, "barrax eval")),
         "verify": run_verify,

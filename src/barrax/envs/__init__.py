@@ -6,6 +6,7 @@ from ._margin import box_obstacle_margin, interval_barrier
 from ._rigid_body import dir_cosine
 from ._spaces import Box, Discrete
 from .cartpole import CartPole
+from .check import EnvCheckError, check_env
 from .gym_episodes import GymSteps, run_episodes
 from .inverted_pendulum import InvertedPendulum
 from .mujoco import GymSystem
@@ -17,6 +18,7 @@ __all__ = [
     "dir_cosine",
     "Box",
     "CartPole",
+    "EnvCheckError",
     "Discrete",
     "EnvState",
     "GymSteps",
@@ -29,6 +31,7 @@ __all__ = [
     "SafetyWrapper",
     "Sde2d",
     "box_obstacle_margin",
+    "check_env",
     "env_ids",
     "interval_barrier",
     "make",

@@ -191,6 +191,10 @@ def make(env_id: str) -> SafeEnv | GymSystem:
             raise BarraxError(
                 f"env {env_id!r}: its factory returned {type(env).__name__} {env!r:.80}, not a barrax SafeEnv or GymSystem"
             )
+        if env_id in _REGISTERED or env_id not in _REGISTRY:  # a user's system: the cheap checks, once (shipped: tests)
+            from .check import check_made
+
+            check_made(env_id, env)
         _CACHE[env_id] = env
     return _CACHE[env_id]
 
