@@ -19,7 +19,7 @@ SVF = ("train", "svf", *T)
 # (case id, argv, substrings the single error line must contain: the bad value and what is allowed)
 CASES = [
     # unknown names
-    ("command", ("nope",), ["'nope'", "allowed: data, envs"]),
+    ("command", ("nope",), ["'nope'", "allowed: check-env, data, envs"]),
     ("method", ("train", "nope"), ["'nope'", "allowed: crabs"]),
     ("svf-env", (*SVF, "--env", "nope"), ["'nope'", "allowed: cartpole-balance"]),
     ("svf-continuous-env", (*SVF, "--env", "pendulum-upright"), ["pendulum-upright", "allowed: cartpole-balance"]),
