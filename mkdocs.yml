@@ -31,6 +31,7 @@ nav:
       - Verification: methods/verification.md
   - Safety filters: filters.md
   - Systems: systems.md
+  - Your own system: your-own-system.md
   - API reference: api.md
   - Design decisions: design-decisions.md
   - Benchmarks: benchmarks.md
