@@ -540,7 +540,7 @@ def evaluate(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState,
     the shielded mean actor (the mean actor on `sac`), or the safe controller before a certificate is accepted."""
     plain = task.config.variant == "sac"
     policy = (_mean if plain else _shielded_mean) if state.certified else task.still
-    params = (state.learner.sac.actor, state.safeguard, state.h, state.model)
+    params = _params(state)
     ev = _episodes(task, policy, params, key, task.config.eval_episodes)
     buffer, counts, row = _collect(state.buffer, state.counts, ev, "eval")
     row["eval_shield_rate"] = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
@@ -548,9 +548,14 @@ def evaluate(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState,
     return dataclasses.replace(state, buffer=buffer, counts=counts, trajectory=trajectory), row
 
 
+def _params(state: CrabsState) -> tuple:
+    """What an action rule reads: (actor, safeguard, h, model)."""
+    return state.learner.sac.actor, state.safeguard, state.h, state.model
+
+
 def _explore(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, dict]:
     """Algorithm 3's guarded episodes (the noisy safe controller's before a certificate is accepted)."""
-    params = (state.learner.sac.actor, state.safeguard, state.h, state.model)
+    params = _params(state)
     buffer, counts, row, guard = state.buffer, state.counts, {}, []
     for i, (phase, num, act) in enumerate(task.rules if state.certified else task.fallback_rules):
         tr = _episodes(task, act, params, jax.random.fold_in(key, i), num)

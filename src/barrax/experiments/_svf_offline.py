@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .._config import differing_fields
 from .._errors import BarraxError, unknown
+from ..methods import get
 from ..report import tables
 from ..runs import eval_seed, read_record
 from ..svf import datasets, offline
@@ -59,8 +60,6 @@ def selected(cells: Sequence[str], only: Sequence[str]) -> list[str]:
 
 
 def cell_config(preset: Preset, system: str, dataset: str, algo: str, episodes: int | None = None) -> offline.OfflineConfig:
-    from ..methods import get
-
     cfg = get("svf-offline").config(preset.offline, system, dataset=dataset, algo=algo)
     return replace(cfg, eval_episodes=episodes or preset.episodes)
 

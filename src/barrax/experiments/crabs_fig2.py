@@ -24,6 +24,7 @@ from .._errors import BarraxError, unknown
 from ..crabs import cotrain
 from ..crabs.trained import certified_sets, save
 from ..envs import make_jax
+from ..methods import get
 from ..report import tables
 from ..report.figures import plt, save_figure
 from ..runs import InPlaceWriter, RunWriter, read_metrics, read_record
@@ -58,8 +59,6 @@ def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
 
 def config_for(preset: str, task: str, variant: str, epochs: int | None = None) -> cotrain.CrabsConfig:
     """The CRABS preset on `task` for `variant` (optionally with fewer epochs), from the method registry."""
-    from ..methods import get
-
     return get("crabs").config(preset, task, variant=variant, **({"epochs": epochs} if epochs else {}))
 
 

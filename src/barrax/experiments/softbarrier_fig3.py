@@ -16,6 +16,7 @@ from pathlib import Path
 
 from .._errors import unknown
 from ..envs import make_jax
+from ..methods import get
 from ..report import tables
 from ..runs import RunWriter
 from .softbarrier_table1 import LABELS, SYSTEMS
@@ -45,7 +46,6 @@ def run(
     **overrides,
 ) -> Path:
     """One run per system (or those in `only`) and seed, its figures, report.md and results.json under `out`."""
-    from ..methods import get
     from ..soft_barrier import train as sbt
     from ..soft_barrier import trained
 

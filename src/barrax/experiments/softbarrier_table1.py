@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .._errors import unknown
+from ..methods import get
 from ..report import tables
 from ..runs import RunWriter
 
@@ -56,7 +57,6 @@ def run(
 ) -> Path:
     """Train and evaluate every system (or those in `only`) for seeds 0 .. seeds - 1, write report.md, results.json,
     figures and runs under `out`. `overrides` are passed to every `soft_barrier.preset` (e.g. iterations=2)."""
-    from ..methods import get
     from ..soft_barrier import train as sbt
     from ..soft_barrier import trained
 

@@ -13,6 +13,7 @@ import jax
 from .. import svf
 from .._errors import unknown
 from ..envs import make_jax
+from ..methods import get
 from ..report import figures, tables
 from ..runs import RunWriter, eval_seed
 from ..svf.certificate import ValueCertificate
@@ -71,8 +72,6 @@ def run(
             raise unknown("setting", label, SETTINGS)
     labels = [label for label in SETTINGS if not only or label in only]
     p = PRESETS[preset]
-    from ..methods import get
-
     config: svf.SvfConfig = get("svf").config(p.base) if base is None else base
     seed_list = list(range(seeds if seeds is not None else p.seeds))
     results, episodes, certs, all_certs, curves = {}, {}, {}, {}, []

@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 
 from .._errors import unknown
+from ..methods import get
 from ..report import tables
 from ..runs import RunWriter, load
 from . import _kernel_scores
@@ -32,8 +33,6 @@ class Cell:
 
     def train(self, preset: str, seed: int, out: Path) -> None:
         """Write the run of the method's `preset` (its default if it has no such preset) on the system to `out`."""
-        from ..methods import get
-
         method = get(self.method)
         config = method.config(preset if preset in method.presets else None, self.system)
         method.train_run(config, seed, out, overwrite=False, progress=lambda *_: None)
