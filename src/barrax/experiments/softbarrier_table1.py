@@ -216,8 +216,8 @@ system trajectories of Remark 2 and the evaluation episodes):
 ## How the numbers are made, and where we deviate from the paper
 
 - **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
-  `soft_barrier.paired_deviation`): it is the model's pathwise error, not the noise (with independent noise Delta
-  was 0.47 on sde2d even for the true system as its own model). The paper does not say how it pairs them.
+  `soft_barrier.paired_deviation`): it is the model's pathwise error, not the noise (with independent noise it is
+  large even for the true system as its own model; docs/design-decisions.md). The paper does not say how it pairs them.
 - **The bound** (column 1 - eta) is 1 - (max B + sum_t eps_t) / c over the {cfg.bound_trajectories} model
   trajectories, B retrained on S_u + Delta (closed-form Minkowski sums: sde2d's box, cart-pole's half-space, the
   cylinders), c = min B sampled on S_u + Delta (Lemma 1 at level c, since a sigmoid only approaches 1), eps_t the
