@@ -21,9 +21,9 @@ from .._errors import BarraxError
 from ._base import EulerMaruyamaStep, SafeEnv, SafetySpec
 from ._spaces import Box, Discrete
 
-Dynamics = Callable[[Float[Array, " d"], Shaped[Array, "*action"]], Float[Array, " d"]]
-Reward = Callable[[Float[Array, " d"], Shaped[Array, "*action"], Float[Array, " d"]], Float[Array, ""]]
-Diffusion = Callable[[Float[Array, " d"]], Float[Array, "d m"]]
+Dynamics = Callable[[Array, Array], Array]  # (s (d,), a) -> s_next (d,)
+Reward = Callable[[Array, Array, Array], Array]  # (s, a, s_next) -> scalar
+Diffusion = Callable[[Array], Array]  # s (d,) -> G (d, m)
 DEFAULT_REWARD_DESCRIPTION = "0 per step (no task reward)"
 
 
