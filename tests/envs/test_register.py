@@ -112,7 +112,7 @@ BAD = [
     (f"{HERE}/missing.py:make", f"file '{HERE}/missing.py' not found"),
     (f"{FILE}:broken", "its factory raised RuntimeError: the rail is bent"),
     (f"{FILE}:not_a_system", "its factory returned int 42"),
-    (f"{FILE}:", "an import path is module:factory or path/to/file.py:factory"),
+    (f"{FILE}:", "an import path is module:attr or path/to/file.py:attr"),
 ]
 
 

@@ -16,15 +16,14 @@ A factory takes no arguments and returns a `SafeEnv` or a `GymSystem`; `make` ca
 from __future__ import annotations
 
 import functools
-import hashlib
 import importlib
 import importlib.metadata
 import importlib.util
 import sys
 from collections.abc import Callable
-from pathlib import Path
 
 from .._errors import BarraxError, unknown
+from .._imports import import_callable, is_import_path
 from ._base import SafeEnv
 from .cartpole import make_cartpole_balance
 from .cartpole_sde import make_cartpole_sde
@@ -63,11 +62,6 @@ _CACHE: dict[str, SafeEnv | GymSystem] = {}
 def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
     """The installed packages' `barrax.envs` entry points by id (read from their metadata; none is loaded)."""
     return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
-
-
-def is_import_path(env_id: str) -> bool:
-    """Whether `env_id` names its factory by import path (`module:factory`, `path/to/file.py:factory`)."""
-    return ":" in env_id
 
 
 def env_ids() -> list[str]:
@@ -111,52 +105,6 @@ def unregister(env_id: str) -> None:
     _CACHE.pop(env_id, None)
 
 
-def _file_module(path: str, env_id: str):
-    """The module of the Python file `path` (outside any package), under a stable name derived from its path."""
-    file = Path(path).expanduser()
-    if not file.is_file():
-        raise BarraxError(f"env {env_id!r}: file {path!r} not found (from {Path.cwd()})")
-    resolved = file.resolve()
-    name = f"barrax_env_{resolved.stem}_{hashlib.sha1(str(resolved).encode()).hexdigest()[:10]}"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, resolved)
-    if spec is None or spec.loader is None:
-        raise BarraxError(f"env {env_id!r}: cannot import {path!r} as a Python file")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # before running it, so that its dataclasses and pickles find it
-    try:
-        spec.loader.exec_module(module)
-    except Exception as e:
-        del sys.modules[name]
-        raise BarraxError(f"env {env_id!r}: importing {path!r} raised {type(e).__name__}: {e}") from e
-    return module
-
-
-def _import_factory(env_id: str) -> Callable[[], object]:
-    """The factory an import path names."""
-    target, _, attr = env_id.rpartition(":")
-    if not target or not attr:
-        raise BarraxError(f"env {env_id!r}: an import path is module:factory or path/to/file.py:factory")
-    if target.endswith(".py") or "/" in target or "\\" in target:
-        module = _file_module(target, env_id)
-    else:
-        try:
-            module = importlib.import_module(target)
-        except ModuleNotFoundError as e:
-            raise BarraxError(f"env {env_id!r}: module {e.name or target!r} not found") from e
-        except Exception as e:
-            raise BarraxError(f"env {env_id!r}: importing {target!r} raised {type(e).__name__}: {e}") from e
-    obj = module
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            raise BarraxError(f"env {env_id!r}: {target!r} has no attribute {attr!r}")
-        obj = getattr(obj, part)
-    if not callable(obj):
-        raise BarraxError(f"env {env_id!r}: {target}:{attr} is not callable (a {type(obj).__name__})")
-    return obj
-
-
 def _factory(env_id: str) -> Callable[[], object]:
     if env_id in _REGISTERED:
         return _REGISTERED[env_id]
@@ -169,7 +117,7 @@ def _factory(env_id: str) -> Callable[[], object]:
         except Exception as e:
             raise BarraxError(f"env {env_id!r}: loading entry point {ep.value!r} raised {type(e).__name__}: {e}") from e
     if is_import_path(env_id):
-        return _import_factory(env_id)
+        return import_callable(env_id, "env")
     raise BarraxError(f"{unknown('env', env_id, env_ids())}; or {IMPORT_PATH}")
 
 
