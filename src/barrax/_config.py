@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import types
 import typing
 from typing import Any
 
@@ -48,6 +49,11 @@ def _coerce(tp, value, where, complete=False):
     if dataclasses.is_dataclass(tp):
         return from_dict(tp, value, where, complete)
     origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):  # X | None
+        if value is None:
+            return None
+        (inner, *_) = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _coerce(inner, value, where, complete)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise BarraxError(f"{where} must be a list, got {value!r}")

@@ -12,6 +12,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from . import tuning
 from ._config import merged
 from ._errors import unknown
 from .crabs import cotrain
@@ -125,7 +126,7 @@ METHODS: dict[str, Method] = {
             summary="soft barrier with a neural SDE model (Algorithm 1), safety-probability bound",
             config_type=soft_barrier_train.SoftBarrierConfig,
             presets=soft_barrier_train.PRESET_NAMES,
-            preset=lambda name, env: soft_barrier_train.preset(name or "quick", env or "sde2d"),
+            preset=lambda name, env: soft_barrier_train.preset(name or "quick", env or tuning.soft_barrier.DEFAULT_ENV),
             module=soft_barrier_trained,
             default_out="runs/soft-barrier",
         ),

@@ -11,6 +11,7 @@ import pytest
 
 import barrax
 from barrax import BarraxError
+from barrax.envs.controllers import rocket_pd
 from barrax.soft_barrier import train as sbt
 from barrax.soft_barrier import trained
 
@@ -157,13 +158,13 @@ def test_initial_policies_are_the_codes_gains_and_the_pd_controllers():
     rocket = barrax.envs.make_jax("rocket")
     pol = sbt.init_policy(jax.random.key(0), rocket)
     s = rocket.reset(jax.random.key(0)).s
-    np.testing.assert_allclose(pol(s), jnp.clip(sbt._rocket_pd(s), -20, 20), rtol=1e-6)  # zero MLP residual
+    np.testing.assert_allclose(pol(s), jnp.clip(rocket_pd(s), -20, 20), rtol=1e-6)  # zero MLP residual
 
 
 @pytest.mark.parametrize(
     "kwargs,message",
     [
-        ({"env": "nope"}, "unknown env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
+        ({"env": "nope"}, "unknown env 'nope'; allowed: cartpole-balance"),
         ({"name": "huge"}, "unknown soft-barrier preset 'huge'; allowed: paper, quick, standard"),
         ({"lam": -1.0}, "bad soft-barrier config value lam=-1.0; allowed: a finite number >= 0"),
         ({"gamma": 0.0}, "bad soft-barrier config value gamma=0.0; allowed: a number in (0, 1]"),
@@ -187,13 +188,13 @@ def test_model_dt_must_be_the_systems():
     bad = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dt=0.1))
     with pytest.raises(BarraxError, match=r"model.dt=0.1; allowed: 0.06 \(sde2d's dt\)"):
         bad.validate()
-    with pytest.raises(BarraxError, match="unknown env 'pendulum-upright'"):
-        sbt.SoftBarrierConfig(env="pendulum-upright").validate()
+    with pytest.raises(BarraxError, match="needs a continuous action box; cartpole-balance has Discrete"):
+        sbt.SoftBarrierConfig(env="cartpole-balance").validate()
 
 
 def test_cli_rejects_an_unknown_env_and_preset_in_one_line(cli):
     for args, message in (
-        (["--env", "nope"], "unknown env 'nope'; allowed: cartpole-sde, rocket, sde2d, uav"),
+        (["--env", "nope"], "unknown env 'nope'; allowed: cartpole-balance"),
         (["--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick, standard"),
     ):
         proc = cli("train", "soft-barrier", *args, check=False)

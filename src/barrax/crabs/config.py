@@ -2,38 +2,41 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from .. import tuning
 from .._config import check_fields, integer, merged
-from .._errors import unknown
+from .._errors import BarraxError, unknown
 from ..envs import make, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
 from . import mala
 from .certify import BarrierConfig
-from .controllers import safe_controller
+from .controllers import BLACK_BOX, safe_controller, twin
 from .grow import GrowConfig
 from .lyapunov import LyapunovConfig
 
 VARIANTS = ("crabs", "handcrafted", "sac")
 INITIAL = ("auto", "labels", "lyapunov")
-BLACK_BOX = "-mujoco"
-
-
-def twin(env_id: str) -> str:
-    """The JAX system whose safety spec a black-box task uses (`cartpole-move-mujoco` -> `cartpole-move`)."""
-    return env_id.removesuffix(BLACK_BOX)
 
 
 @dataclass(frozen=True)
 class CrabsConfig:
     """CRABS on one task (defaults: the original code's `_task_train_policy`, i.e. the `paper` preset)."""
 
-    env: str = "pendulum-upright"
-    """Task with a shipped safe controller: pendulum-upright, pendulum-tilt, cartpole-move, cartpole-swing, or
-    cartpole-move-mujoco / cartpole-swing-mujoco (the real MuJoCo system as a black box: only its transitions are
-    used; the JAX twin gives the task's safety set, box and start state)."""
+    env: str = tuning.crabs.DEFAULT_ENV
+    """The task: a system with known JAX dynamics and a `Box` action space (shipped: pendulum-upright, pendulum-tilt,
+    cartpole-move, cartpole-swing; or a user's own), or cartpole-move-mujoco / cartpole-swing-mujoco (the real MuJoCo
+    system as a black box: only its transitions are used; the JAX twin gives the task's safety set, box and start
+    state)."""
+    controller: str = "auto"
+    """The initial safe policy CRABS starts from: `auto` (the shipped task's, `barrax.tuning.crabs.CONTROLLERS`),
+    `lqr` (the LQR of the dynamics linearised about `lqr_state`, Bryson's rule for the costs) or an import path
+    `module:attr` / `path/to/file.py:attr` naming a JAX function s -> action that is safe from the start state."""
+    lqr_state: tuple[float, ...] | None = None
+    """The state `controller="lqr"` regulates to (default: the origin); it must be an equilibrium."""
     variant: str = "crabs"
     """`crabs`; `handcrafted` (the paper's ablation: h fixed to 1 - log 2 - B_safe, never trained, i.e. Algorithm 2
     without line 5, the current policy as safeguard); `sac` (the baseline: the same start and SAC updates, no shield,
@@ -44,7 +47,7 @@ class CrabsConfig:
     """Episodes of the noisy safe controller that make the initial data (10k steps for the pendulum)."""
     init_noise: float | None = None
     """Gaussian action noise of the initial data, as a fraction of the action half-range (None: the task's
-    `controllers.safe_noise`, 0.3, or 0.2 on Move, whose tight angle limit 0.3 violates once in 100 episodes)."""
+    `barrax.tuning.crabs.SAFE_NOISE`, else 0.3)."""
     bc_steps: int = 2000
     """Behaviour-cloning steps of the actor's mean onto the safe controller."""
     model: ens.EnsembleConfig = field(default_factory=lambda: ens.EnsembleConfig(nll_beta=0.5))
@@ -57,8 +60,9 @@ class CrabsConfig:
     initial: str = "auto"
     """The first fit of the initial certificate, before Algorithm 1: `labels` (`pretrain.fit` on model-rollout labels),
     `lyapunov` (`barrax.crabs.lyapunov`: h* = 1 - softplus(F_c (V/c)^p) - B_safe for a quadratic Lyapunov function V of
-    the model's closed loop and the largest level c free of sampled counterexamples), or `auto`: `lyapunov` on the
-    cart-pole tasks, `labels` on the pendulum ones. Why: docs/design-decisions.md."""
+    the model's closed loop and the largest level c free of sampled counterexamples), or `auto`: the task's
+    `barrax.tuning.crabs.INITIAL_FIT` (`lyapunov` on the cart-pole tasks), else `labels`. Why:
+    docs/design-decisions.md."""
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
     """The Lyapunov-shaped first fit (`initial`) and the candidates of `reshape`."""
     reshape: bool = True
@@ -117,8 +121,8 @@ class CrabsConfig:
 
     def validate(self) -> None:
         make(self.env)
-        make_jax(twin(self.env))
-        safe_controller(twin(self.env))
+        check_lqr_state(twin(self.env), self.lqr_state)
+        safe_controller(twin(self.env), self.controller, self.lqr_state)
         if self.variant not in VARIANTS:
             raise unknown("variant", self.variant, VARIANTS)
         if self.initial not in INITIAL:
@@ -177,10 +181,9 @@ BUDGETS: dict[str, dict[str, Any]] = {
 """Each preset's changes to `CrabsConfig`'s defaults (the original code's, i.e. `paper`): `quick` takes minutes per
 pendulum task on 2 cores, `standard` has the quick networks with 3x the epochs and larger per-epoch budgets."""
 
-TASKS: dict[str, dict[str, Any]] = {"cartpole-swing": {"sac": {"reward_scale": 100.0}}}
-"""What every preset changes on a task (and on its black-box twin). cartpole-swing: the critics' reward scaled 100
-times, because its theta^2 reward is O(0.01) per step and the entropy term outweighs it at scale 1
-(docs/design-decisions.md)."""
+TASKS: dict[str, dict[str, Any]] = tuning.crabs.TASKS
+"""What every preset changes on a task (and on its black-box twin), `barrax.tuning.crabs.TASKS`; a task not named
+there gets the budget's settings alone."""
 
 TASK_SAC: dict[str, dict] = {task: changes["sac"] for task, changes in TASKS.items() if "sac" in changes}
 """The SAC part of `TASKS` (the experiments' reports state it)."""
@@ -199,11 +202,31 @@ def preset(name: str, env: str | None = None) -> CrabsConfig:
     return merged(CrabsConfig(), BUDGETS[name], TASKS.get(twin(env), {}), {"env": env})
 
 
+def check_lqr_state(env_id: str, lqr_state: tuple[float, ...] | None) -> None:
+    """Raises BarraxError if `lqr_state` is given and is not one finite number per state of the JAX system `env_id`."""
+    dim = make_jax(env_id).spec.dim
+    if lqr_state is not None and (len(lqr_state) != dim or not all(math.isfinite(x) for x in lqr_state)):
+        raise BarraxError(f"bad lqr_state {lqr_state}; allowed: {dim} finite numbers, one per state of {env_id}")
+
+
 def initial_fit(config: CrabsConfig) -> str:
-    """`config.initial` with `auto` resolved: `lyapunov` on the cart-pole tasks, `labels` on the others."""
+    """`config.initial` with `auto` resolved: the task's `tuning.crabs.INITIAL_FIT`, else `labels`."""
     if config.initial != "auto":
         return config.initial
-    return "lyapunov" if twin(config.env).startswith("cartpole") else "labels"
+    return tuning.crabs.INITIAL_FIT.get(twin(config.env), "labels")
 
 
-__all__ = ["BUDGETS", "INITIAL", "PRESETS", "TASKS", "TASK_SAC", "VARIANTS", "CrabsConfig", "initial_fit", "preset", "twin"]
+__all__ = [
+    "BLACK_BOX",
+    "BUDGETS",
+    "INITIAL",
+    "PRESETS",
+    "TASKS",
+    "TASK_SAC",
+    "VARIANTS",
+    "CrabsConfig",
+    "check_lqr_state",
+    "initial_fit",
+    "preset",
+    "twin",
+]

@@ -345,9 +345,9 @@ class Task:
         env = make_jax(twin(config.env))
         if not isinstance(env.action_space, Box):
             raise BarraxError(f"CRABS needs a continuous action box; {config.env} has {env.action_space}")
-        controller = safe_controller(twin(config.env))
+        controller = safe_controller(twin(config.env), config.controller, config.lqr_state)
         low_a, high_a = (jnp.asarray(x, jnp.float32) for x in (env.action_space.low, env.action_space.high))
-        init_noise = safe_noise(config.env) if config.init_noise is None else config.init_noise
+        init_noise = safe_noise(twin(config.env)) if config.init_noise is None else config.init_noise
         noisy = _noisy_controller(controller, low_a, high_a, init_noise)
         if config.variant == "sac":  # the same number of episodes, all from the actor's own noise, unshielded
             rules = [("explore", config.explore_noisy + config.explore_uniform, _sampled(1.0))]
@@ -488,6 +488,8 @@ def _initial_certificate(task: Task, model, actor, data_states, chains, k: dict)
     else:
         label_cfg = PretrainConfig(
             env=twin(cfg.env),
+            controller=cfg.controller,
+            lqr_state=cfg.lqr_state,
             hidden=cfg.barrier.hidden,
             steps=cfg.label_steps,
             samples=cfg.label_samples,

@@ -23,10 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .. import tuning
 from .._config import check_fields, integer, widths
 from .._errors import BarraxError
 from ..envs import SafeEnv
 from .certificate import Barrier
+from .config import check_lqr_state
 from .controllers import safe_controller
 
 
@@ -34,8 +36,13 @@ from .controllers import safe_controller
 class PretrainConfig:
     """Fitting the certificate of a fixed controller on the true dynamics."""
 
-    env: str = "pendulum-upright"
-    """A system with JAX dynamics and a shipped safe controller."""
+    env: str = tuning.crabs.DEFAULT_ENV
+    """A system with JAX dynamics and a `Box` action space."""
+    controller: str = "auto"
+    """The controller whose certificate is fitted: `auto` (the shipped task's), `lqr` (about `lqr_state`) or an import
+    path naming a JAX function s -> action (`barrax.crabs.controllers.safe_controller`)."""
+    lqr_state: tuple[float, ...] | None = None
+    """The state `controller="lqr"` regulates to (default: the origin); it must be an equilibrium."""
     hidden: tuple[int, ...] = (32, 32)
     """Hidden widths of f (tanh)."""
     steps: int = 3000
@@ -65,7 +72,8 @@ class PretrainConfig:
     """States drawn near `focus` states: Gaussian noise of this fraction of the box width (x 1/4 to 4, see `_near`)."""
 
     def validate(self) -> None:
-        safe_controller(self.env)  # an env without a shipped safe controller is refused before any work
+        check_lqr_state(self.env, self.lqr_state)
+        safe_controller(self.env, self.controller, self.lqr_state)  # a system without a controller: refused before any work
         checks = {
             "steps": integer(self.steps),
             "batch": integer(self.batch),

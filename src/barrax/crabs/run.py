@@ -41,7 +41,7 @@ class PretrainRun(Run):
         self.refine_states = np.zeros((0, barrier.s0.shape[0]), np.float32) if refine_states is None else refine_states
         self.env_id = config.env
         self.env = make_jax(config.env)
-        self.controller = safe_controller(config.env)
+        self.controller = safe_controller(config.env, config.controller, config.lqr_state)
         self.safety_filter = _true_shield(self.env, barrier, self.controller)
         self._serve(barrier, self.controller, self.safety_filter, self.env.spec.dim)
 
@@ -112,7 +112,7 @@ def train_run(
     config.validate()
     with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
         env = make_jax(config.env)
-        controller = safe_controller(config.env)
+        controller = safe_controller(config.env, config.controller, config.lqr_state)
         t0 = time.perf_counter()
         barrier, rows = fit(config, env, controller, jax.random.key(seed), extra_states=extra_states, init=init)
         wall = time.perf_counter() - t0

@@ -119,7 +119,7 @@ def certified_sets(history, trajectories, env, path) -> Path:
 
     spec = env.spec
     names = list(spec.state_names)
-    i, j = (names.index("x"), names.index("theta")) if "x" in names else (0, 1)
+    i, j = (names.index("x"), names.index("theta")) if {"x", "theta"} <= set(names) else (0, 1)
     low, high = np.asarray(spec.box_low), np.asarray(spec.box_high)
     xi, xj = np.linspace(low[i], high[i], 161), np.linspace(low[j], high[j], 161)
     gi, gj = np.meshgrid(xi, xj)

@@ -51,10 +51,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .. import tuning
 from .._config import check_fields, merged
 from .._errors import BarraxError, unknown
+from .._imports import IMPORT_PATH, import_callable, is_import_path
 from ..data import replay
-from ..envs import Box, SafeEnv, dir_cosine, make_jax
+from ..envs import Box, SafeEnv, make_jax
 from ..models import neural_sde as nsde
 from ..nn import ACTIVATIONS, MLP
 from . import barrier as _barrier
@@ -62,34 +64,10 @@ from . import bound as _bound
 from .barrier import BarrierConfig, SoftBarrier, fit_barrier
 from .bound import PracticalBound, eta_star, paired_deviation, practical_bound
 
-SYSTEMS = ("sde2d", "cartpole-sde", "rocket", "uav")
 _TRACES: list[str] = []  # appended each time a jitted body of this module is traced (tests check "compile once")
 
 
 # --- initial policies ------------------------------------------------------------------------------------------
-
-G = 10.0
-
-
-def _rocket_pd(s):
-    """Translational PD descent to the origin (kp = 1, kd = 2) by body-frame thrust T = C_BI (a_d - g), g = -10 e_x."""
-    a_d = -s[:3] - 2 * s[3:6]
-    return dir_cosine(s[6:10]) @ (a_d - jnp.asarray([-G, 0.0, 0.0]))
-
-
-def _uav_pd(s):
-    """Geometric PD flight to the origin: thrust along b3 from a PD force, attitude by b3 x b3_desired, rotor mixer."""
-    q, w = s[6:10], s[10:13]
-    force = -s[:3] - 2 * s[3:6] + jnp.asarray([0.0, 0.0, G])
-    c_bi = dir_cosine(q)
-    b3 = c_bi.T[:, 2]
-    thrust = force @ b3
-    moment = 20 * c_bi @ jnp.cross(b3, force / jnp.linalg.norm(force)) - 8 * w
-    s13, s24 = (thrust + moment[2] / 0.01) / 2, (thrust - moment[2] / 0.01) / 2
-    return jnp.stack([s13 - moment[1] / 0.5, s24 - moment[0] / 0.5, s13 + moment[1] / 0.5, s24 + moment[0] / 0.5]) / 2
-
-
-NOMINALS: dict[str, Callable | None] = {"none": None, "rocket-pd": _rocket_pd, "uav-pd": _uav_pd}
 
 
 @dataclass(frozen=True)
@@ -99,17 +77,28 @@ class InitialPolicy:
     gain: tuple[float, ...]
     """Initial K (row-major, act_dim x state dim), or () for K = 0 and not trained."""
     nominal: str
-    """A fixed feedback added to the output (`NOMINALS`)."""
+    """A fixed feedback added to the output (`nominal_feedback`)."""
     hidden: tuple[int, ...]
     """Hidden widths of the MLP residual (zero last layer), () for none."""
 
 
-INITIAL_POLICIES = {
-    "sde2d": InitialPolicy((-1.0, -1.0), "none", ()),  # code l1.py: u = K s, K init [-1, -1], no bias
-    "cartpole-sde": InitialPolicy((-0.0652, -0.2577, -1.3080, -0.6947), "none", ()),  # code cartpole.py init
-    "rocket": InitialPolicy((), "rocket-pd", (64, 64)),  # code: MLP 13 -> 64 -> 64 -> 3; ours: + PD nominal
-    "uav": InitialPolicy((), "uav-pd", (64, 64)),  # code: MLP 13 -> 64 -> 64 -> 4; ours: + PD nominal
-}
+INITIAL_POLICIES = {env: InitialPolicy(**c) for env, c in tuning.soft_barrier.INITIAL_POLICIES.items()}
+"""The shipped systems' input policies (`barrax.tuning.soft_barrier`)."""
+GENERIC_INITIAL = InitialPolicy(**tuning.soft_barrier.GENERIC_INITIAL)
+
+
+def nominal_feedback(name: str) -> Callable | None:
+    """The fixed feedback `name` names: `none`, a shipped one (`tuning.soft_barrier.NOMINALS`) or an import path.
+
+    Raises:
+        BarraxError: an unknown name, or an import path that does not import or is not callable."""
+    if name == "none":
+        return None
+    if name in tuning.soft_barrier.NOMINALS:
+        return tuning.soft_barrier.NOMINALS[name]
+    if is_import_path(name):
+        return import_callable(name, "nominal")
+    raise unknown("nominal", name, ["none", *tuning.soft_barrier.NOMINALS, IMPORT_PATH])
 
 
 class Policy(eqx.Module):
@@ -126,7 +115,7 @@ class Policy(eqx.Module):
     def __call__(self, s: jax.Array) -> jax.Array:
         s = jnp.asarray(s, jnp.float32)
         a = jnp.zeros_like(self.low)
-        fn = NOMINALS[self.nominal]
+        fn = nominal_feedback(self.nominal)
         if fn is not None:
             a = a + fn(s)
         if self.gain is not None:
@@ -136,10 +125,16 @@ class Policy(eqx.Module):
         return jnp.clip(a, jax.lax.stop_gradient(self.low), jax.lax.stop_gradient(self.high))
 
 
-def init_policy(key: jax.Array, env: SafeEnv, activation: str = "relu") -> Policy:
-    """The system's initial policy (`INITIAL_POLICIES`); the MLP residual's last layer is zero."""
-    ip = INITIAL_POLICIES[env.id]
-    assert isinstance(env.action_space, Box)  # the systems of INITIAL_POLICIES have continuous actions
+def init_policy(key: jax.Array, env: SafeEnv, activation: str = "relu", nominal: str = "auto") -> Policy:
+    """The system's initial policy (`INITIAL_POLICIES`, else `GENERIC_INITIAL`), with the feedback `nominal` unless
+    `auto` (the system's own); the MLP residual's last layer is zero.
+
+    Raises:
+        BarraxError: the system's actions are not a `Box`."""
+    ip = INITIAL_POLICIES.get(env.id, GENERIC_INITIAL)
+    ip = ip if nominal == "auto" else dataclasses.replace(ip, nominal=nominal)
+    if not isinstance(env.action_space, Box):
+        raise BarraxError(f"the soft barrier needs a continuous action box; {env.id} has {env.action_space.describe()}")
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
     gain = jnp.asarray(ip.gain, jnp.float32).reshape(m, d) if ip.gain else None
     mlp = None
@@ -160,8 +155,12 @@ def init_policy(key: jax.Array, env: SafeEnv, activation: str = "relu") -> Polic
 class SoftBarrierConfig:
     """Algorithm 1 on one system. "paper" = the paper gives it, "code" = the original code, "ours" otherwise."""
 
-    env: str = "sde2d"
-    """The system: sde2d, cartpole-sde, rocket or uav."""
+    env: str = tuning.soft_barrier.DEFAULT_ENV
+    """The system: a JAX system with a `Box` action space, stochastic or not (shipped: sde2d, cartpole-sde, rocket, uav;
+    or a user's own, with the generic settings of `barrax.tuning.soft_barrier`)."""
+    nominal: str = "auto"
+    """A fixed feedback s -> action added to the policy's output: `auto` (the shipped system's, e.g. the rocket's PD;
+    none elsewhere), `none`, or an import path `module:attr` / `path/to/file.py:attr` naming a JAX function."""
     iterations: int = 10
     """N of Algorithm 1: outer iterations (ours; the code runs 100-500 outer epochs)."""
     real_episodes: int = 16
@@ -207,8 +206,11 @@ class SoftBarrierConfig:
 
     def validate(self) -> None:
         """Raise `BarraxError` naming the first bad value and what is allowed."""
-        if self.env not in SYSTEMS:
-            raise unknown("env", self.env, SYSTEMS)
+        env = make_jax(self.env)
+        if not isinstance(env.action_space, Box):
+            raise BarraxError(f"the soft barrier needs a continuous action box; {self.env} has {env.action_space.describe()}")
+        if self.nominal != "auto":
+            nominal_feedback(self.nominal)
 
         def pos_int(x):
             return isinstance(x, int) and not isinstance(x, bool) and x >= 1
@@ -295,30 +297,10 @@ and the barrier's `paper` presets, 100 iterations; hours per system)."""
 
 PRESET_NAMES = tuple(BUDGETS)
 
-PER_SYSTEM: dict[str, dict[str, Any]] = {
-    "sde2d": {"lam": 3.0, "loop_margin": 0.1, "eta_over": "max", "model": {"diffusion_floor": 1e-2}},
-    "cartpole-sde": {"lam": 3.0, "loop_margin": 0.2, "eta_over": "max", "model": {"diffusion_floor": 1e-3}},
-    "rocket": {"lam": 10.0, "loop_margin": 0.0, "eta_over": "mean", "model": {"diffusion_floor": 3e-3}},
-    "uav": {"lam": 30.0, "loop_margin": 1.0, "eta_over": "mean", "model": {"diffusion_floor": 1e-3}},
-}
-"""What every preset changes on a system (ours; the paper gives none of them): lambda about 3x the initial policy's
-reward per step, loop_margin a few times the model error Delta seen without it, eta_over the mean where the max made
-the policy flee, and the neural SDE's diffusion floor (docs/design-decisions.md)."""
-
-_CHEAP = {
-    "model": {"steps": 400},
-    "policy_rollouts": 64,
-    "bound_barrier": {"steps": 6000, "rollouts": 256, "decrease_batch": 512},
-}
-QUICK_PER_SYSTEM: dict[str, dict[str, Any]] = {
-    "sde2d": {**_CHEAP, "iterations": 12},
-    "cartpole-sde": _CHEAP,
-    "rocket": {"final_model_steps": 6000},
-    "uav": {"policy_lr": 1e-3, "final_model_steps": 1500},
-}
-"""What the `quick` preset also changes on a system (docs/design-decisions.md): on sde2d and cart-pole (cheap steps)
-shorter model fits, more policy rollouts and larger bound-barrier fits; sde2d 12 iterations; the UAV's policy step
-size 1e-3; the 13-D bodies' longer final model fits."""
+PER_SYSTEM: dict[str, dict[str, Any]] = tuning.soft_barrier.PER_SYSTEM
+"""What every preset changes on a system (`barrax.tuning.soft_barrier`; `GENERIC` for a system not named there)."""
+QUICK_PER_SYSTEM: dict[str, dict[str, Any]] = tuning.soft_barrier.QUICK_PER_SYSTEM
+"""What the `quick` preset also changes on a system (`GENERIC_QUICK` for a system not named there)."""
 
 # `PER_SYSTEM` by field (the experiments' reports state them)
 LAMBDAS = {env: changes["lam"] for env, changes in PER_SYSTEM.items()}
@@ -327,19 +309,20 @@ ETA_OVER = {env: changes["eta_over"] for env, changes in PER_SYSTEM.items()}
 MODEL_FLOORS = {env: changes["model"]["diffusion_floor"] for env, changes in PER_SYSTEM.items()}
 
 
-def preset(name: str = "quick", env: str = "sde2d", **overrides: Any) -> SoftBarrierConfig:
+def preset(name: str = "quick", env: str = tuning.soft_barrier.DEFAULT_ENV, **overrides: Any) -> SoftBarrierConfig:
     """The `name` budget (`BUDGETS`) on `env` with its `PER_SYSTEM` (and for `quick` its `QUICK_PER_SYSTEM`)
-    changes and the system's dt, then top-level fields replaced by `overrides`, validated.
+    changes, or the generic ones for a system not named there (`barrax.tuning.soft_barrier`), and the system's dt,
+    then top-level fields replaced by `overrides`, validated.
 
     Raises:
         BarraxError: an unknown preset or system, naming the known ones; an unknown field; a bad value."""
     if name not in BUDGETS:
         raise unknown("soft-barrier preset", name, PRESET_NAMES)
-    if env not in SYSTEMS:
-        raise unknown("env", env, SYSTEMS)
-    on_budget = QUICK_PER_SYSTEM[env] if name == "quick" else {}
+    quick = tuning.soft_barrier.QUICK_PER_SYSTEM.get(env, tuning.soft_barrier.GENERIC_QUICK)
+    on_budget = quick if name == "quick" else {}
     system = {"env": env, "model": {"dt": float(make_jax(env).spec.dt)}}
-    cfg = merged(SoftBarrierConfig(), BUDGETS[name], PER_SYSTEM[env], on_budget, system)
+    per_system = tuning.soft_barrier.PER_SYSTEM.get(env, tuning.soft_barrier.GENERIC)
+    cfg = merged(SoftBarrierConfig(), BUDGETS[name], per_system, on_budget, system)
     try:
         cfg = dataclasses.replace(cfg, **overrides)
     except TypeError as e:
@@ -636,7 +619,7 @@ def _init_carry(seeds, env, config, capacity):
 
     def one(seed):
         k_pol, k_model, k_bar, key = jax.random.split(jax.random.key(seed), 4)
-        policy = init_policy(k_pol, env, config.policy_activation)
+        policy = init_policy(k_pol, env, config.policy_activation, config.nominal)
         model = nsde.init(k_model, d, m, config.model)
         buffer = {k: jnp.zeros((capacity, n), jnp.float32) for k, n in (("obs", d), ("action", m), ("next_obs", d))}
         carry = {
@@ -786,11 +769,11 @@ def _eta_star(B, model, policy, spec, key):
 __all__ = [
     "BUDGETS",
     "INITIAL_POLICIES",
-    "NOMINALS",
+    "nominal_feedback",
     "PER_SYSTEM",
     "PRESET_NAMES",
     "QUICK_PER_SYSTEM",
-    "SYSTEMS",
+    "GENERIC_INITIAL",
     "Policy",
     "SoftBarrierConfig",
     "SoftBarrierResult",

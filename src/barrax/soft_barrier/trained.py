@@ -20,6 +20,7 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
@@ -77,7 +78,7 @@ def _skeleton(config: SoftBarrierConfig):
     env = make_jax(config.env)
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
     k = jax.random.key(0)
-    policy = init_policy(k, env, config.policy_activation)
+    policy = init_policy(k, env, config.policy_activation, config.nominal)
     model = nsde.init(k, d, m, config.model)
     return (
         policy,
@@ -170,20 +171,26 @@ def _projection(env) -> tuple[int, int]:
 
 
 def _unsafe_outline(ax, env, i, j):
-    """The unsafe set on the (i, j) projection: sde2d's box, cart-pole's x <= -0.75, the cylinders' disk."""
-    from matplotlib.patches import Circle, Rectangle
+    """The unsafe set on the (i, j) projection: its box where the spec gives one, else `is_unsafe` on a grid of the
+    (i, j) plane through the first initial state."""
+    from matplotlib.patches import Rectangle
 
     spec = env.spec
     box = spec.unsafe_box
-    kw = {"color": "tab:red", "alpha": 0.25, "label": "unsafe set"}
+    kw = {"color": "tab:red", "alpha": 0.25}
     if box is not None:
         low, high = np.asarray(box[0]), np.asarray(box[1])
         lo_i, hi_i = float(max(low[i], spec.box_low[i])), float(min(high[i], spec.box_high[i]))
         lo_j, hi_j = float(max(low[j], spec.box_low[j])), float(min(high[j], spec.box_high[j]))
-        ax.add_patch(Rectangle((lo_i, lo_j), hi_i - lo_i, hi_j - lo_j, **kw))
-    elif env.id in ("rocket", "uav"):
-        mod = __import__(f"barrax.envs.{env.id}", fromlist=["UNSAFE_CENTRE"])
-        ax.add_patch(Circle(mod.UNSAFE_CENTRE, mod.UNSAFE_RADIUS, **kw))
+        ax.add_patch(Rectangle((lo_i, lo_j), hi_i - lo_i, hi_j - lo_j, label="unsafe set", **kw))
+        return
+    u, v = np.meshgrid(*(np.linspace(spec.box_low[k], spec.box_high[k], 201, dtype=np.float32) for k in (i, j)))
+    states = np.tile(np.asarray(spec.sample_initial(jax.random.key(0)), np.float32), (u.size, 1))
+    states[:, i], states[:, j] = u.ravel(), v.ravel()
+    unsafe = np.asarray(jax.vmap(spec.is_unsafe)(jnp.asarray(states))).reshape(u.shape)
+    if unsafe.any():
+        ax.contourf(u, v, unsafe.astype(float), levels=[0.5, 1.5], colors=[kw["color"]], alpha=kw["alpha"])
+        ax.fill([], [], label="unsafe set", **kw)  # the legend's entry
 
 
 def trajectories_figure(groups: dict[str, np.ndarray], env, path: Path, title: str | None = None) -> Path:

@@ -57,9 +57,9 @@ import jax.numpy as jnp
 import numpy as np
 from hj_reachability.finite_differences import upwind_first
 
-from .. import __version__
+from .. import __version__, tuning
 from .._errors import BarraxError
-from ..envs import Box, Discrete, SafeEnv
+from ..envs import Box, Discrete, SafeEnv, controllers
 from ..runs import write_atomic
 
 __all__ = [
@@ -87,17 +87,8 @@ __all__ = [
 
 FORMAT_VERSION = 1
 
-DEFAULT_SHAPES: dict[str, tuple[int, ...]] = {
-    "pendulum-upright": (201, 201),
-    "pendulum-tilt": (201, 201),
-    "sde2d": (201, 201),
-    "cartpole-balance": (31, 31, 31, 31),
-    "cartpole-balance-diverse": (31, 31, 31, 31),
-    "cartpole-move": (31, 31, 31, 31),
-    "cartpole-swing": (21, 21, 21, 21),
-}
-"""Default grid per env id, over the env's state box (about the finest that solves in a few minutes on 2 cores for
-the 4-D systems); edit it or pass `shape=` to override."""
+DEFAULT_SHAPES: dict[str, tuple[int, ...]] = tuning.kernel.SHAPES
+"""Default grid per env id, over the env's state box (`barrax.tuning.kernel`); pass `shape=` to override."""
 
 _SHAPE_BY_DIM = {1: (401,), 2: (201, 201), 3: (61, 61, 61), 4: (31, 31, 31, 31)}
 
@@ -152,19 +143,8 @@ class KernelSettings:
             )
 
 
-DEFAULT_SETTINGS: dict[str, KernelSettings] = {
-    # Control-affine systems with a 1-D action box: 5 candidate actions instead of 21, ~4x cheaper (on the pendulum at
-    # 101 x 101, 3, 5, 7 and 21 candidates give the same kernel node for node).
-    "pendulum-upright": KernelSettings(num_actions=5),
-    "pendulum-tilt": KernelSettings(num_actions=5),
-    "sde2d": KernelSettings(num_actions=5),
-    # dynamic programming on the discrete-time map: the upwind PDE does not converge in minutes here
-    # (docs/design-decisions.md)
-    "cartpole-move": KernelSettings(num_actions=5, scheme="discrete", max_time=60.0, stop="kernel", stable_time=2.0),
-    # stopped at 10 s, slightly optimistic: this kernel keeps shrinking slowly for a long time (docs/design-decisions.md)
-    "cartpole-swing": KernelSettings(num_actions=5, max_time=10.0),
-}
-"""Per-env solver settings used when `viability_kernel` gets none (default: `KernelSettings()`)."""
+DEFAULT_SETTINGS: dict[str, KernelSettings] = {env: KernelSettings(**c) for env, c in tuning.kernel.SETTINGS.items()}
+"""Per-env solver settings used when `viability_kernel` gets none (`barrax.tuning.kernel`; default: `KernelSettings()`)."""
 
 
 def default_cache_dir() -> Path:
@@ -844,33 +824,18 @@ def _try_all(env, kernel, actions, rollouts, key, states, num_random):
 
 
 def lqr_policy(env: SafeEnv, q: Sequence[float] | None = None, r: float = 0.1, state=None, action=None) -> Callable:
-    """A discrete-time LQR for a `Box`-action env: `env.dynamics` linearised at (`state`, `action`) (default: zeros
-    and the box centre, which should be an equilibrium), cost diag(`q`) (default 1s) and `r`, clipped to the box.
+    """A discrete-time LQR for a `Box`-action env (`barrax.envs.controllers.lqr`): `env.dynamics` linearised at
+    (`state`, `action`) (default: zeros and the box centre, which should be an equilibrium), cost diag(`q`) (default
+    1s) and `r`, clipped to the box. A stabiliser for `cross_check(policies=...)`.
 
-    A stabiliser for `cross_check(policies=...)`; the Riccati equation is solved in NumPy (structured doubling).
+    Raises:
+        BarraxError: the action space is not a `Box`.
     """
     if not isinstance(env.action_space, Box):
         raise BarraxError(f"lqr_policy needs a Box action space; {env.id} has {env.action_space.describe()}")
     lo, hi = np.asarray(env.action_space.low, np.float32), np.asarray(env.action_space.high, np.float32)
-    s0 = jnp.zeros(env.spec.dim, jnp.float32) if state is None else jnp.asarray(state, jnp.float32)
-    a0 = jnp.asarray((lo + hi) / 2) if action is None else jnp.asarray(action, jnp.float32)
-    a_mat = np.asarray(jax.jacobian(lambda s: env.dynamics(s, a0))(s0), np.float64)
-    b_mat = np.asarray(jax.jacobian(lambda a: env.dynamics(s0, a))(a0), np.float64).reshape(env.spec.dim, -1)
-    q_mat = np.diag(np.ones(env.spec.dim) if q is None else np.asarray(q, np.float64))
-    r_mat = np.eye(b_mat.shape[1]) * r
-    # the discrete algebraic Riccati equation by the structured doubling algorithm (quadratic convergence)
-    a_k, g_k, p = a_mat, b_mat @ np.linalg.solve(r_mat, b_mat.T), q_mat
-    eye = np.eye(env.spec.dim)
-    for _ in range(100):
-        w = np.linalg.inv(eye + g_k @ p)
-        a_k, g_k, p_next = a_k @ w @ a_k, g_k + a_k @ w @ g_k @ a_k.T, p + a_k.T @ p @ w @ a_k
-        done = np.max(np.abs(p_next - p)) <= 1e-10 * max(1.0, float(np.max(np.abs(p_next))))
-        p = p_next
-        if done:
-            break
-    gain = jnp.asarray(np.linalg.solve(r_mat + b_mat.T @ p @ b_mat, b_mat.T @ p @ a_mat), jnp.float32)
-    lo_j, hi_j = jnp.asarray(lo), jnp.asarray(hi)
-    return lambda s: jnp.clip(a0 - gain @ (jnp.asarray(s, jnp.float32) - s0), lo_j, hi_j)
+    a0 = (lo + hi) / 2 if action is None else action
+    return controllers.lqr(env, state, a0, np.ones(env.spec.dim) if q is None else q, r)
 
 
 def cross_check(
