@@ -23,12 +23,15 @@ class Uniform(eqx.Module):
 
 
 class BangBang(eqx.Module):
-    """The original SVF code's CartPole nominal policy: left (0) while t mod period < period/2, else right (1)."""
+    """The original SVF code's CartPole nominal policy, for any discrete actions: action `low` while
+    t mod period < period / 2, else `high` (CartPole's defaults 0 and 1: left, then right)."""
 
     period: int = eqx.field(static=True, default=400)
+    low: int = eqx.field(static=True, default=0)
+    high: int = eqx.field(static=True, default=1)
 
     def __call__(self, key, obs, t):
-        return jnp.where(t % self.period < self.period // 2, 0, 1).astype(jnp.int32)
+        return jnp.where(t % self.period < self.period // 2, self.low, self.high).astype(jnp.int32)
 
 
 class Deterministic(eqx.Module):

@@ -6,16 +6,18 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import tuning
 from .._config import check_fields, integer, merged
 from .._errors import BarraxError, unknown
-from ..envs import Discrete, SafeEnv, SafetySpec, env_ids, make, make_jax
+from ..envs import Box, Discrete, SafeEnv, SafetySpec, env_ids, make_jax
+from ..envs.discretised import discretised
 from ..evaluate import rollout, summarize
 from ..loop import run_chunks
 from ..policies import BangBang, Deterministic, Uniform
@@ -29,10 +31,14 @@ from .reward import zero_one
 class SvfConfig:
     """Online safe value function training and evaluation."""
 
-    env: str = "cartpole-balance"
-    """The system (discrete actions, JAX dynamics)."""
-    starts: str = "diverse"
-    """Training initial states: default (the system's) or diverse (`<env>-diverse`, the paper's x0 ~ U(-2, 2))."""
+    env: str = tuning.svf_online.DEFAULT_ENV
+    """The system: JAX dynamics with discrete actions, or a `Box` of actions seen through `box_actions`."""
+    box_actions: int = 5
+    """On a system with a `Box` of actions: the DQN chooses among this many evenly spaced values per action dimension,
+    bounds included (`barrax.envs.discretised`); the run's policy and filter then take these action indices."""
+    starts: str = "auto"
+    """Training initial states: default (the system's), diverse (`<env>-diverse`, e.g. CartPole's x0 ~ U(-2, 2), the
+    paper's) or auto (diverse where `<env>-diverse` exists, else default)."""
     supervised: bool = True
     """Add the supervised loss that pushes V to 0 on unsafe states drawn from the state box."""
     supervised_coef: float = 1.0
@@ -54,11 +60,17 @@ class SvfConfig:
 
     @property
     def train_env_id(self) -> str:
-        return f"{self.env}-diverse" if self.starts == "diverse" else self.env
+        diverse = self.starts == "diverse" or (self.starts == "auto" and f"{self.env}-diverse" in env_ids())
+        return f"{self.env}-diverse" if diverse else self.env
 
     @property
     def eval_env_id(self) -> str:
         return f"{self.env}-diverse" if f"{self.env}-diverse" in env_ids() else self.env
+
+    def system(self, env_id: str) -> SafeEnv:
+        """The JAX system `env_id` as the DQN sees it: discretised by `box_actions` if its actions are a `Box`."""
+        env = make_jax(env_id)
+        return discretised(env, self.box_actions) if isinstance(env.action_space, Box) else env
 
     @property
     def threshold(self) -> float:
@@ -66,10 +78,9 @@ class SvfConfig:
 
     def validate(self) -> None:
         env = make_jax(self.env)
-        if not isinstance(env.action_space, Discrete):
-            allowed = [i for i in env_ids() if isinstance(getattr(make(i), "action_space", None), Discrete)]
-            space = env.action_space.describe()
-            raise BarraxError(f"svf online (DQN) needs discrete actions; {self.env} has {space}; allowed: {', '.join(allowed)}")
+        if not isinstance(env.action_space, Discrete | Box):
+            raise BarraxError(f"svf online (DQN) needs Discrete or Box actions; {self.env} has {env.action_space!r}")
+        self.system(self.env)  # a bad box_actions is refused here
         if self.starts not in STARTS:
             raise unknown("starts", self.starts, STARTS)
         if self.starts == "diverse" and self.train_env_id not in env_ids():
@@ -96,7 +107,7 @@ class SvfConfig:
         self.dqn.validate()
 
 
-STARTS = ("default", "diverse")
+STARTS = ("auto", "default", "diverse")
 
 
 def threshold_sweep(config: SvfConfig, q: QNetwork, env: SafeEnv, key: jax.Array) -> list[dict]:
@@ -158,7 +169,7 @@ class TrainResult:
 
 
 def learner(config: SvfConfig) -> DQN:
-    env = make_jax(config.train_env_id)
+    env = config.system(config.train_env_id)
     aux = supervised_loss(env.spec, config.supervised_samples, config.supervised_coef) if config.supervised else None
     return DQN(zero_one(env), config.dqn, aux_loss=aux)
 
@@ -198,14 +209,14 @@ def evaluate(config: SvfConfig, q: QNetwork, key: jax.Array, record: bool = Fals
     Filtered episodes with a uniformly random and with the bang-bang nominal policy, the greedy policy's rollout
     length, coverage of the state box, and validity(alpha) on the random-filtered state distribution.
     """
-    env: SafeEnv = make_jax(config.eval_env_id)
+    env: SafeEnv = config.system(config.eval_env_id)
     cert = ValueCertificate(q, config.threshold)
     shield = cert.filter()
     k1, k2, k3, k4 = jax.random.split(key, 4)
     n = config.eval_episodes
     horizon = env.spec.horizon
     random_ep = rollout(env, Uniform(env.action_space), k1, n, shield, record_states=True)
-    bang_ep = rollout(env, BangBang(), k2, n, shield)
+    bang_ep = rollout(env, BangBang(high=cast(Discrete, env.action_space).n - 1), k2, n, shield)
     greedy_ep = rollout(env, Deterministic(q.safe_action), k3, n, record_states=True)
     assert random_ep.states is not None and random_ep.alive is not None  # record_states=True fills them
     states = random_ep.states.reshape(-1, env.spec.dim)

@@ -33,7 +33,7 @@ class SvfRun(Run):
 
     def closed_loop(self, alpha: float = 0.9):
         """The proof obligation: h = max_a Q - R with the greedy policy argmax_a Q on the true dynamics."""
-        env = make_jax(self.env_id)
+        env = self.config.system(self.env_id)
         spec = env.spec
         actions = env.action_space.candidates()
         return ClosedLoop(
@@ -52,7 +52,7 @@ def save(
     overwrite: bool = False,
 ) -> Path:
     """Write the run directory (atomically, as a whole): config, metrics, checkpoint, eval, figures, report."""
-    env = make_jax(config.eval_env_id)
+    env = config.system(config.eval_env_id)
     with writer(out, overwrite) as w:
         w.json("config.json", record("svf", config, seed))
         w.jsonl("metrics.jsonl", train_metrics)
