@@ -1,7 +1,8 @@
-"""A user's own system: a 1-D double integrator that must stay within |x| <= X_MAX (`examples/double_integrator.py:make`).
+"""A user's own system: a 1-D double integrator that must stay within |x| <= X_MAX (`examples/double_integrator.py:make`,
+and with a continuous action, `examples/double_integrator.py:make_continuous`).
 
-State s = (x, v), position [m] and velocity [m/s]. Actions 0, 1, 2 are the accelerations u = -A, 0, +A, integrated
-by explicit Euler with step H:
+State s = (x, v), position [m] and velocity [m/s]. Actions 0, 1, 2 are the accelerations u = -A, 0, +A (`make`), or
+u in [-A, A] (`make_continuous`), integrated by explicit Euler with step H:
 
     x' = x + H v,    v' = v + H u.
 
@@ -22,6 +23,10 @@ Then s is viable iff |x| <= X_MAX and p(x, v) <= X_MAX; for v < 0 mirror it (p(-
   [X_MAX - 2 H^2 A, X_MAX] near the wall, so far from -X_MAX (H^2 A = 0.0025 m). Brake to the peak and hold like
   this; if m = 1 and the peak is within H^2 A of -X_MAX, hold from the start instead (v is already a w_hi).
 
+With a continuous action the viable set is the same: braking is still what minimises every future position (so the
+same test is necessary), and it is sufficient since once 0 < v <= H A one action u = -v / H stops the point exactly,
+after which u = 0 holds it (the position update uses the old velocity, so the peak is p(x, v) again).
+
 On the state box (|v| <= 2) braking peaks within m <= 40 steps, so over a 200-step episode the viable set is the same.
 `viable(s)` implements it (numpy, float64, any leading batch shape).
 """
@@ -41,15 +46,18 @@ X_MAX, A, H = 1.0, 1.0, 0.05  # wall [m], acceleration [m/s^2], step [s]
 @dataclass(frozen=True)
 class DoubleIntegrator(SafeEnv):
     def dynamics(self, s, a):
-        u = A * (jnp.asarray(a, jnp.float32) - 1.0)  # action 0, 1, 2 -> -A, 0, +A
+        if isinstance(self.action_space, Discrete):
+            u = A * (jnp.asarray(a, jnp.float32) - 1.0)  # action 0, 1, 2 -> -A, 0, +A
+        else:
+            u = jnp.clip(jnp.asarray(a, jnp.float32)[0], -A, A)
         return jnp.stack([s[0] + H * s[1], s[1] + H * u])
 
     def reward(self, s, a, s_next):
         return jnp.float32(1.0)
 
 
-def make() -> DoubleIntegrator:
-    spec = SafetySpec(
+def _spec() -> SafetySpec:
+    return SafetySpec(
         state_names=("x", "v"),
         state_units=("m", "m/s"),
         is_unsafe=lambda s: jnp.abs(s[0]) > X_MAX,
@@ -64,13 +72,18 @@ def make() -> DoubleIntegrator:
         unsafe_coords=(0,),  # two half-planes, not a box: no unsafe_box
         unsafe_distance=lambda s: jnp.maximum(X_MAX - jnp.abs(s[0]), 0.0),
     )
-    return DoubleIntegrator(
-        id="double-integrator",
-        spec=spec,
-        action_space=Discrete(3),
-        observation_space=Box((-math.inf, -math.inf), (math.inf, math.inf)),
-        description="1 per step",
-    )
+
+
+def make() -> DoubleIntegrator:
+    """Three accelerations, -A, 0 and +A."""
+    unbounded = Box((-math.inf, -math.inf), (math.inf, math.inf))
+    return DoubleIntegrator("double-integrator", _spec(), Discrete(3), unbounded, "1 per step")
+
+
+def make_continuous() -> DoubleIntegrator:
+    """Any acceleration in [-A, A]."""
+    unbounded = Box((-math.inf, -math.inf), (math.inf, math.inf))
+    return DoubleIntegrator("double-integrator-continuous", _spec(), Box((-A,), (A,)), unbounded, "1 per step")
 
 
 def braking_peak(x, v):

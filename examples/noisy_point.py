@@ -1,4 +1,4 @@
-"""A user's own stochastic system from plain functions (`barrax.envs.function.from_function`): a noisy point in the
+"""A user's own stochastic system from plain functions (`barrax.envs.from_function`): a noisy point in the
 plane that must go around a disk obstacle to reach a goal (`examples/noisy_point.py:make`).
 
 State s = (x, y) [m]; action a = (vx, vy) in [-1, 1]^2 [m/s], a velocity command (clipped to the box). One step of
@@ -33,8 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from barrax.envs import Box, SafetySpec, box_obstacle_margin
-from barrax.envs.function import from_function
+from barrax.envs import Box, SafetySpec, box_obstacle_margin, from_function
 
 H, SIGMA = 0.1, 0.2  # step [s]; noise [m / sqrt(s)]
 CENTRE, R = (0.0, 0.0), 0.5  # the obstacle [m]

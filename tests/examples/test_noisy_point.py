@@ -33,7 +33,7 @@ def clean_registry(monkeypatch):
 
 
 def test_check_env_by_import_path_through_the_cli_exits_0():
-    cmd = [sys.executable, "-m", "barrax.cli", "check-env", "examples/noisy_point.py:make"]
+    cmd = [sys.executable, "-m", "barrax", "check-env", "examples/noisy_point.py:make"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "11 checks passed" in proc.stdout and "margin" in proc.stdout
