@@ -145,3 +145,14 @@ def test_train_then_eval_a_tiny_run(cli, tmp_path):
     assert again.returncode == 2 and "already exists" in again.stderr
     ev = cli("eval", str(out), "--episodes", "4", "--gym-episodes", "2")
     assert "CartPole-v1 (gymnasium, its own starts)" in ev.stdout
+
+
+def test_methods_lists_every_method_and_check_with_where_it_applies(cli):
+    from barrax.methods import CHECKS, KINDS, METHODS
+
+    out = cli("methods").stdout
+    for name in [*METHODS, *CHECKS]:
+        assert f"│ {name} " in out
+    for kind in KINDS:
+        assert kind in out
+    assert "discretised (box_actions)" in out  # svf on a Box system

@@ -132,6 +132,20 @@ def run_envs(cmd: Envs) -> None:
     tables.show("barrax systems", headers, [[r[h] for h in headers] for r in rows], _out())
 
 
+@dataclass(frozen=True)
+class Methods:
+    """List every method and check with where it applies: system kind (JAX dynamics, stochastic, black box) and
+    action kind (Discrete, Box), and what it needs beyond the system."""
+
+
+def run_methods(cmd: Methods) -> None:
+    from .methods import matrix
+    from .report import tables
+
+    headers, rows = matrix()
+    tables.show("barrax methods and checks", headers, rows, _out())
+
+
 # --- barrax check-env ENV -----------------------------------------------------------------------------------------
 
 
@@ -657,6 +671,7 @@ barrax: learn, use and verify barrier certificates for safe reinforcement learni
 
 commands:
   envs          list the safe systems
+  methods       list the methods and checks, and where each applies (system and action kinds)
   check-env     check a system's spec, shapes, dynamics, initial set and margin (`barrax check-env ENV`)
   train         train a certificate (`barrax train --help`)
   eval          re-evaluate a run on the true dynamics
@@ -684,6 +699,7 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     commands = {
         "envs": lambda a: run_envs(_parse(Envs, a, "barrax envs")),
+        "methods": lambda a: run_methods(_parse(Methods, a, "barrax methods")),
         "check-env": lambda a: run_check_env(_parse(CheckEnv, a, "barrax check-env")),
         "train": run_train,
         "eval": lambda a: run_eval(_parse(Eval, a, "barrax eval")),

@@ -36,6 +36,23 @@ class Option:
     help: str
 
 
+KINDS = ("JAX", "JAX stochastic", "black box", "Discrete actions", "Box actions")
+"""The columns of the applicability matrix (`barrax methods`): system kinds (a `SafeEnv` with known dynamics, one with
+a diffusion, a gymnasium `GymSystem`) and action kinds."""
+
+
+@dataclass(frozen=True)
+class Applies:
+    """Where a method or check applies: one entry per `KINDS` column ("yes", "no" or a short qualification), and
+    what it needs beyond the system."""
+
+    cells: tuple[str, str, str, str, str]
+    needs: str
+
+    def row(self, name: str) -> list[str]:
+        return [name, *self.cells, self.needs]
+
+
 @dataclass(frozen=True)
 class Method:
     """One method: its config, presets and run module.
@@ -54,6 +71,7 @@ class Method:
         module: the run module.
         default_out: the default `--out`.
         options: extra CLI options, passed to `train_run` as keywords.
+        applies: where it applies (`barrax methods`).
     """
 
     name: str
@@ -63,6 +81,7 @@ class Method:
     preset: Callable[[str | None, str | None], Any]
     module: ModuleType
     default_out: str
+    applies: Applies
     options: tuple[Option, ...] = ()
 
     def config(self, preset: str | None = None, env: str | None = None, **changes: Any) -> Any:
@@ -102,15 +121,19 @@ METHODS: dict[str, Method] = {
             preset=lambda name, env: svf_online.preset(name or "quick"),
             module=svf_run,
             default_out="runs/svf",
+            applies=Applies(("yes", "yes", "no", "yes", "discretised (box_actions)"), "nothing more"),
         ),
         Method(
             name="crabs-pretrain",
-            summary="CRABS certificate of a shipped safe controller (true dynamics)",
+            summary="CRABS certificate of a safe controller (shipped, an LQR or the user's), fitted on the true dynamics",
             config_type=PretrainConfig,
             presets=(),
             preset=lambda name, env: PretrainConfig(),
             module=crabs_pretrain,
             default_out="runs/crabs-pretrain",
+            applies=Applies(
+                ("yes", "no", "no", "no", "yes"), "a safe controller: shipped, lqr (about an equilibrium) or an import path"
+            ),
         ),
         Method(
             name="crabs",
@@ -120,6 +143,10 @@ METHODS: dict[str, Method] = {
             preset=lambda name, env: cotrain.preset(name or "quick", env),
             module=crabs_trained,
             default_out="runs/crabs",
+            applies=Applies(
+                ("yes", "no", "MuJoCo twins of shipped tasks", "no", "yes"),
+                "a safe controller: shipped, lqr (about an equilibrium) or an import path",
+            ),
         ),
         Method(
             name="soft-barrier",
@@ -129,6 +156,7 @@ METHODS: dict[str, Method] = {
             preset=lambda name, env: soft_barrier_train.preset(name or "quick", env or tuning.soft_barrier.DEFAULT_ENV),
             module=soft_barrier_trained,
             default_out="runs/soft-barrier",
+            applies=Applies(("yes", "yes", "no", "no", "yes"), "nothing more (generic settings for a new system)"),
         ),
         Method(
             name="svf-offline",
@@ -138,10 +166,25 @@ METHODS: dict[str, Method] = {
             preset=lambda name, env: svf_offline.preset(name or "quick"),
             module=svf_offline,
             default_out="runs/svf-offline",
+            applies=Applies(("no", "no", "yes", "no", "yes"), "a dataset (barrax data make, or any Minari dataset)"),
             options=(Option("root", Path | None, None, "Dataset store (default: $BARRAX_DATA, else the user cache dir)."),),
         ),
     )
 }
+
+
+CHECKS: dict[str, Applies] = {
+    "verify sampled": Applies(("yes", "yes", "yes", "yes", "yes"), "a run"),
+    "verify kernel": Applies(("yes, up to 4-D", "the drift's", "no", "yes", "yes (a grid of actions)"), "a system"),
+    "verify prove": Applies(("yes", "the drift's", "no", "yes", "yes"), "an svf, crabs or crabs-pretrain run"),
+}
+"""Where each `barrax verify` check applies (`barrax methods`)."""
+
+
+def matrix() -> tuple[list[str], list[list[str]]]:
+    """The applicability matrix of every method and check: (headers, rows)."""
+    rows = [m.applies.row(name) for name, m in METHODS.items()] + [a.row(name) for name, a in CHECKS.items()]
+    return ["method or check", *KINDS, "needs"], rows
 
 
 def get(name: str, kind: str = "method") -> Method:

@@ -1,6 +1,8 @@
 """`barrax.envs.controllers.lqr` and `equilibrium_action`, and CRABS' controller choices (`auto`, `lqr`, an import
 path) on shipped and user systems."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,11 +71,24 @@ def test_safe_controller_choices_and_their_errors(tmp_path):
 
 
 def test_crabs_configs_take_the_controller_and_name_a_bad_lqr_state():
-    cfg = barrax.crabs.preset("quick", "sde2d")
-    with pytest.raises(BarraxError, match="sde2d has no shipped safe controller"):
+    env_id = f"{Path(__file__).parents[2] / 'examples' / 'double_integrator.py'}:make_continuous"
+    cfg = barrax.crabs.preset("quick", env_id)
+    with pytest.raises(BarraxError, match="has no shipped safe controller"):
         cfg.validate()
     import dataclasses
 
     dataclasses.replace(cfg, controller="lqr").validate()
-    with pytest.raises(BarraxError, match=r"bad lqr_state \(0.0,\); allowed: 2 finite numbers, one per state of sde2d"):
+    with pytest.raises(BarraxError, match=r"bad lqr_state \(0.0,\); allowed: 2 finite numbers, one per state of"):
         dataclasses.replace(cfg, controller="lqr", lqr_state=(0.0,)).validate()
+
+
+@pytest.mark.parametrize("env_id", ["sde2d", "cartpole-balance"])
+def test_crabs_refuses_a_stochastic_or_discrete_system_before_any_work(env_id):
+    import dataclasses
+
+    cfg = dataclasses.replace(barrax.crabs.preset("quick", env_id), controller="lqr")
+    message = "has a diffusion" if env_id == "sde2d" else "needs a continuous action box"
+    with pytest.raises(BarraxError, match=message):
+        cfg.validate()
+    with pytest.raises(BarraxError, match=message):
+        barrax.crabs.PretrainConfig(env=env_id, controller="lqr").validate()

@@ -9,7 +9,7 @@ from typing import Any
 from .. import tuning
 from .._config import check_fields, integer, merged
 from .._errors import BarraxError, unknown
-from ..envs import make, make_jax
+from ..envs import Box, make, make_jax
 from ..models import ensemble as ens
 from ..rl import sac
 from . import mala
@@ -121,6 +121,7 @@ class CrabsConfig:
 
     def validate(self) -> None:
         make(self.env)
+        check_deterministic(twin(self.env))
         check_lqr_state(twin(self.env), self.lqr_state)
         safe_controller(twin(self.env), self.controller, self.lqr_state)
         if self.variant not in VARIANTS:
@@ -202,6 +203,16 @@ def preset(name: str, env: str | None = None) -> CrabsConfig:
     return merged(CrabsConfig(), BUDGETS[name], TASKS.get(twin(env), {}), {"env": env})
 
 
+def check_deterministic(env_id: str) -> None:
+    """Raises BarraxError if the JAX system `env_id` is stochastic (has a `diffusion`): CRABS certifies deterministic
+    dynamics (its model's confidence region holds the true next state), and the soft barrier is the method for noise."""
+    env = make_jax(env_id)
+    if not isinstance(env.action_space, Box):
+        raise BarraxError(f"CRABS needs a continuous action box; {env_id} has {env.action_space.describe()}")
+    if callable(getattr(env, "diffusion", None)):
+        raise BarraxError(f"CRABS assumes deterministic dynamics; {env_id} has a diffusion (use soft-barrier)")
+
+
 def check_lqr_state(env_id: str, lqr_state: tuple[float, ...] | None) -> None:
     """Raises BarraxError if `lqr_state` is given and is not one finite number per state of the JAX system `env_id`."""
     dim = make_jax(env_id).spec.dim
@@ -225,6 +236,7 @@ __all__ = [
     "TASK_SAC",
     "VARIANTS",
     "CrabsConfig",
+    "check_deterministic",
     "check_lqr_state",
     "initial_fit",
     "preset",

@@ -28,7 +28,7 @@ from .._config import check_fields, integer, widths
 from .._errors import BarraxError
 from ..envs import SafeEnv
 from .certificate import Barrier
-from .config import check_lqr_state
+from .config import check_deterministic, check_lqr_state
 from .controllers import safe_controller
 
 
@@ -72,6 +72,7 @@ class PretrainConfig:
     """States drawn near `focus` states: Gaussian noise of this fraction of the box width (x 1/4 to 4, see `_near`)."""
 
     def validate(self) -> None:
+        check_deterministic(self.env)
         check_lqr_state(self.env, self.lqr_state)
         safe_controller(self.env, self.controller, self.lqr_state)  # a system without a controller: refused before any work
         checks = {
