@@ -84,7 +84,7 @@ def test_import_path_by_module_and_by_file(tmp_path, monkeypatch):
     assert by_file.id == "rail" and barrax.make(FILE_ID) is by_file
     assert type(by_file).__module__ == type(barrax.make(f"{FILE}:make")).__module__  # one stable module per file
     SvfConfig(env=FILE_ID, starts="default").validate()
-    assert record("svf", SvfConfig(env=FILE_ID), 0)["env_source"] == "import path"
+    assert record("svf", SvfConfig(env=FILE_ID), 0)["env_source"] == f"import path {FILE.resolve()}:make"
 
 
 def test_entry_point_found_lazily_and_listed(tmp_path, monkeypatch):
@@ -130,10 +130,20 @@ def test_cli_run_on_a_file_system_loads_in_a_fresh_process_and_a_python_only_id_
     proc = cli("train", "svf", "--env", FILE_ID, "--out", str(out), *TINY_SVF)
     assert proc.returncode == 0 and (out / "report.md").is_file()
     rec = json.loads((out / "config.json").read_text())
-    assert rec["config"]["env"] == FILE_ID and rec["env_source"] == "import path"
+    assert rec["config"]["env"] == FILE_ID and rec["env_source"] == f"import path {FILE.resolve()}:make"
     code = f"import barrax; r = barrax.load({str(out)!r}); print(r.env_id, float(r.certificate([0.0, 0.0])))"
     fresh = fresh_python(code, tmp_path)
     assert fresh.returncode == 0 and fresh.stdout.startswith(FILE_ID), fresh.stderr
+
+    # the same run as if made by a relative file path in another directory: the error names the file it was made with
+    relative = tmp_path / "relative"
+    shutil.copytree(out, relative)
+    rec["config"]["env"] = "my_system.py:make"
+    (relative / "config.json").write_text(json.dumps(rec))
+    fresh = fresh_python(f"import barrax; barrax.load({str(relative)!r})", tmp_path)
+    last = fresh.stderr.strip().splitlines()[-1]
+    assert fresh.returncode == 1 and f"file 'my_system.py' not found from {tmp_path}" in last, last
+    assert f"the run was made with {FILE.resolve()}:make" in last
 
     # the same run as if made from an id registered in Python only
     python_only = tmp_path / "python-only"

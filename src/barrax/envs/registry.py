@@ -21,6 +21,7 @@ import importlib.metadata
 import importlib.util
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from .._errors import BarraxError, unknown
 from .._imports import import_callable, is_import_path
@@ -186,7 +187,15 @@ def source(env_id: str) -> str:
         return "shipped"
     if env_id in _entry_points():
         return f"entry point {_entry_points()[env_id].value}"
-    return "import path" if is_import_path(env_id) else "unknown"
+    if is_import_path(env_id):
+        target, _, attr = env_id.rpartition(":")
+        file = Path(target).expanduser()
+        return f"import path {file.resolve()}:{attr}" if _is_file_path(target) and file.is_file() else "import path"
+    return "unknown"
+
+
+def _is_file_path(target: str) -> bool:
+    return target.endswith(".py") or "/" in target or "\\" in target
 
 
 def importable(obj) -> str | None:
@@ -202,9 +211,18 @@ def importable(obj) -> str | None:
 
 def check_recipe(env_id: str, recorded: str | None = None) -> None:
     """Before a run of `env_id` is restored: a `BarraxError` saying what to import or register if this process cannot
-    make `env_id` (an id registered with `register` only in the process that made the run). `recorded` is the run's
-    `env_source`."""
-    if _known(env_id) or is_import_path(env_id):
+    make `env_id` (an id registered with `register` only in the process that made the run, or a relative file path
+    from another directory). `recorded` is the run's `env_source`."""
+    if is_import_path(env_id):
+        target = env_id.rpartition(":")[0]
+        made = (recorded or "").removeprefix("import path ")
+        if _is_file_path(target) and not Path(target).expanduser().is_file() and made != env_id and ":" in made:
+            raise BarraxError(
+                f"env {env_id!r}: file {target!r} not found from {Path.cwd()}; the run was made with {made}: run from "
+                f"the directory it was made in, or name the system by an absolute path or a module"
+            )
+        return
+    if _known(env_id):
         return
     hint = ""
     if recorded and recorded.startswith("python ") and ":" in recorded:
