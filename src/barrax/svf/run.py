@@ -9,7 +9,6 @@ from pathlib import Path
 import equinox as eqx
 import jax
 
-from ..envs import make_jax
 from ..report import figures, tables
 from ..rl import QNetwork
 from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
@@ -27,9 +26,11 @@ class SvfRun(Run):
     def __init__(self, run_dir: Path | None, config: SvfConfig, q: QNetwork, seed: int):
         self.run_dir, self.config, self.q, self.seed = run_dir, config, q, seed
         self.env_id = config.env
+        self.env = config.system(config.env)
+        """The system as the run's Q-network sees it (a `Box`-action system: discretised by `box_actions`)."""
         self.cert = ValueCertificate(q, config.threshold)
         self.safety_filter = self.cert.filter()
-        self._serve(self.cert, q.safe_action, self.safety_filter, make_jax(config.env).spec.dim)
+        self._serve(self.cert, q.safe_action, self.safety_filter, self.env.spec.dim)
 
     def closed_loop(self, alpha: float = 0.9):
         """The proof obligation: h = max_a Q - R with the greedy policy argmax_a Q on the true dynamics."""
