@@ -4,6 +4,7 @@ error."""
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -156,3 +157,13 @@ def test_methods_lists_every_method_and_check_with_where_it_applies(cli):
     for kind in KINDS:
         assert kind in out
     assert "discretised (box_actions)" in out  # svf on a Box system
+
+
+def test_the_docs_show_the_matrix_barrax_methods_prints():
+    from barrax.methods import matrix
+
+    page = (Path(__file__).parents[1] / "docs" / "your-own-system.md").read_text()
+    headers, rows = matrix()
+    assert "| " + " | ".join(headers) + " |" in page
+    for row in rows:
+        assert "| " + " | ".join([f"`{row[0]}`", *row[1:]]) + " |" in page

@@ -94,3 +94,7 @@ print(json.dumps({{"env": run.env_id, "plain": float(plain.violations.sum()), "s
     assert got["plain"] >= 100
     assert got["shielded"] <= got["plain"] / 4
     assert got["certified"] > 0.02 and got["sound"] >= 0.95
+    # the CLI's checks on the same run (by its import-path id)
+    assert "violations" in cli("eval", str(out), "--episodes", "20", "--gym-episodes", "0").stdout
+    sampled = cli("verify", "sampled", str(out), "--samples", "2000", "--episodes", "10").stdout
+    assert "filtered random policy (10 episodes): violations" in sampled

@@ -56,3 +56,6 @@ def test_soft_barrier_with_generic_settings_trains_on_a_users_stochastic_system(
     evaluation = json.loads((out / "eval.json").read_text())
     assert evaluation["eval_episodes"] == 20 and 0 <= evaluation["safe_rate"] <= 1
     _loads_in_a_fresh_process(out, NOISY_POINT)
+    sampled = cli("verify", "sampled", str(out), "--samples", "2000", "--episodes", "10").stdout
+    assert "filtered random policy (10 episodes): violations" in sampled
+    assert list((out / "verify").glob("sampled-alpha*.json"))
