@@ -7,6 +7,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import barrax
@@ -175,9 +176,12 @@ def test_samples_must_be_positive():
 
 
 def test_a_gym_system_runs_gymnasiums_checks_and_the_wrapped_env():
-    pendulum = GymSystem("pend", "Pendulum-v1", lambda o: o[0] < 0.0, 20, 0.05, 3, 1, "cos < 0", gym_kwargs=(), action_high=2.0)
+    hanging = lambda o: np.asarray(o)[..., 0] < 0.0  # noqa: E731
+    pendulum = GymSystem(
+        "pend", "Pendulum-v1", hanging, 20, 0.05, 3, 1, "cos < 0", action_high=2.0, reset_options=(("x_init", 1.0),)
+    )
     passed = check_env(pendulum, samples=8)
-    assert [p.split(":")[0] for p in passed] == ["fields", "gymnasium check_env", "spaces", "reset/step"]
+    assert [p.split(":")[0] for p in passed] == ["fields", "gymnasium check_env", "spaces", "reset/step", "is_unsafe", "starts"]
     with pytest.raises(EnvCheckError) as e:
         check_env(replace(pendulum, obs_dim=4, action_high=3.0), samples=8)
     fails = e.value.failures
@@ -198,3 +202,24 @@ def test_cli_check_env_exit_0_with_a_table_and_2_with_one_error_line_per_failure
     assert errors[1] == f"error: env '{bad}:make' fails 1 check (10 passed)"
     assert cli("check-env", "no-such-env", check=False).returncode == 2
     assert "check-env" in cli("--help").stdout
+
+
+def test_a_gym_systems_predicate_must_give_one_bool_per_observation_and_its_starts_must_be_safe():
+    upright = lambda o: np.asarray(o)[..., 0] < 0.0  # noqa: E731
+    pendulum = GymSystem("pend", "Pendulum-v1", upright, 20, 0.05, 3, 1, "cos < 0", action_high=2.0)
+    starts = "starts: reset(seed="  # Pendulum-v1 starts at any angle: some starts hang down (cos < 0)
+    fails = _failures(pendulum)
+    assert len(fails) == 1 and fails[0].startswith(starts) and "expected every start outside the unsafe set" in fails[0]
+    near = replace(pendulum, reset_options=(("x_init", 0.5),), state_names=("cos", "sin", "speed"))
+    assert "starts" in [p.split(":")[0] for p in check_env(near, samples=8)]
+    fails = _failures(replace(near, is_unsafe=lambda o: bool(np.asarray(o).ravel()[0] < 0.0)))
+    assert fails == [f for f in fails if f.startswith("is_unsafe: is_unsafe(batch) has shape () and dtype bool on a batch")]
+    assert len(fails) == 1
+    fails = _failures(replace(near, state_names=("cos", "sin")))
+    assert fails == ["fields: state_names has 2 names (cos, sin); expected () or obs_dim = 3"]
+
+
+def _failures(system) -> list[str]:
+    with pytest.raises(EnvCheckError) as e:
+        check_env(system, samples=8)
+    return e.value.failures

@@ -16,16 +16,25 @@ from ._spaces import Discrete
 class SafetyWrapper(gymnasium.Wrapper):
     """Adds `info["unsafe"]` and `info["cost"]` from a predicate on observations; ends the episode on a violation.
 
-    The reset observation is checked too: `reset` raises if the env starts in the unsafe set.
+    The reset observation is checked too (`info["unsafe"]` of `reset`; `barrax check-env` requires it False).
+    `reset_options` are passed to every `reset`, under the caller's own `options`.
     """
 
-    def __init__(self, env: gymnasium.Env, is_unsafe: Callable[[Any], Any], terminate: bool = True):
+    def __init__(
+        self,
+        env: gymnasium.Env,
+        is_unsafe: Callable[[Any], Any],
+        terminate: bool = True,
+        reset_options: dict[str, Any] | None = None,
+    ):
         super().__init__(env)
         self.is_unsafe = is_unsafe
         self.terminate = terminate
+        self.reset_options = dict(reset_options or {})
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        merged = {**self.reset_options, **(options or {})}
+        obs, info = self.env.reset(seed=seed, options=merged or None)
         info = dict(info, unsafe=bool(self.is_unsafe(obs)), cost=0.0)
         return obs, info
 

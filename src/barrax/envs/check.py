@@ -5,8 +5,10 @@ was expected; `barrax check-env ENV` prints the same.
 For a `SafeEnv` (JAX dynamics): the spec's consistency, the shapes and dtypes of `reset`, `observe` and `step`, the
 action space's samples, `dynamics` jittable, vmappable and finite on the state box, the initial set inside the box and
 outside the unsafe set, and `margin > 1` exactly on unsafe states. For a `GymSystem` (a black box): its fields,
-gymnasium's own `check_env` on the raw env, and barrax's wrapped env's `reset`/`step` against the spaces, with
-`info["unsafe"]` a bool and finite observations.
+gymnasium's own `check_env` on the raw env, barrax's wrapped env's `reset`/`step` against the spaces (float
+observations of shape (obs_dim,), finite, `info["unsafe"]` a bool), `is_unsafe` giving one bool per observation
+(a bool for one, (N,) bools for a batch (N, obs_dim)) that agrees with `info["unsafe"]`, and the starts of
+`STARTS` seeded resets outside the unsafe set.
 
 `cheap=True` runs the subset that needs no compilation (the spec, and `reset`/`observe`/`step` shapes and dtypes by
 `jax.eval_shape`): `barrax.make` runs it the first time it makes a system that is not shipped.
@@ -33,6 +35,9 @@ from .mujoco import GymSystem
 
 LOOP_SAMPLES = 4
 """How many samples the Python loop recomputes to compare with jit and vmap."""
+STARTS = 32
+"""At most how many seeded resets of a `GymSystem` are checked to start outside the unsafe set (fewer if `samples`
+is smaller): resets are cheap, and a start distribution that is unsafe once in 32 draws is a bug worth seeing."""
 RTOL, ATOL = 1e-4, 1e-5
 _FULL_CHECK = {"running": False}  # set while `check_env` makes an id: `make`'s cheap check then leaves it to us
 
@@ -454,9 +459,12 @@ def _check_gym_system(report: _Report, env: GymSystem, samples: int, cheap: bool
         return
     if cheap:
         return
+    seen: list[tuple[np.ndarray, bool, str]] = []  # (observation, info["unsafe"], where) of every reset and step
     report.run("gymnasium check_env", lambda f: _gymnasium_check(env))
     report.run("spaces", lambda f: _gym_spaces(env, f))
-    report.run("reset/step", lambda f: _gym_steps(env, samples, f))
+    report.run("reset/step", lambda f: _gym_steps(env, samples, f, seen))
+    report.run("is_unsafe", lambda f: _gym_predicate(env, seen, f))
+    report.run("starts", lambda f: _gym_starts(env, min(samples, STARTS), f))
 
 
 def _gym_fields(env: GymSystem, fails: list[str]) -> str:
@@ -470,6 +478,15 @@ def _gym_fields(env: GymSystem, fails: list[str]) -> str:
             fails.append(f"{name} is {v!r}; expected a finite number > 0")
     if not callable(env.is_unsafe):
         fails.append(f"is_unsafe is {env.is_unsafe!r:.60}; expected a function of the observation")
+    names = env.state_names
+    if not isinstance(names, tuple | list) or not all(isinstance(n, str) for n in names):
+        fails.append(f"state_names is {names!r:.80}; expected () or a tuple of obs_dim = {env.obs_dim} strings")
+    elif names and isinstance(env.obs_dim, int) and len(names) != env.obs_dim:
+        fails.append(f"state_names has {len(names)} names ({', '.join(names)}); expected () or obs_dim = {env.obs_dim}")
+    for name in ("gym_kwargs", "reset_options"):
+        pairs = getattr(env, name)
+        if not isinstance(pairs, tuple | list) or not all(isinstance(p, tuple | list) and len(p) == 2 for p in pairs):
+            fails.append(f"{name} is {pairs!r:.80}; expected a tuple of (name, value) pairs")
     return f"horizon {env.horizon}, dt {env.dt:g}, {env.obs_dim} observations, {env.action_dim} actions"
 
 
@@ -508,19 +525,19 @@ def _gym_spaces(env: GymSystem, fails: list[str]) -> str:
     return f"observations ({env.obs_dim},), actions ({env.action_dim},) within {env.gym_id}'s spaces"
 
 
-def _gym_steps(env: GymSystem, samples: int, fails: list[str]) -> str:
+def _gym_steps(env: GymSystem, samples: int, fails: list[str], seen: list) -> str:
     rng = np.random.default_rng(0)
     steps = min(samples, 2 * env.horizon)
     with _gym(env) as g:
         obs, info = g.reset(seed=0)
-        _gym_obs(env, obs, info, "reset(seed=0)", fails)
+        _gym_obs(env, obs, info, "reset(seed=0)", fails, seen)
         for t in range(steps):
             if fails:
                 break
             action = rng.uniform(-env.action_high, env.action_high, env.action_dim).astype(np.float32)
             obs, reward, terminated, truncated, info = g.step(action)
             at = f"step {t} (action {_fmt(action)})"
-            _gym_obs(env, obs, info, at, fails)
+            _gym_obs(env, obs, info, at, fails, seen)
             if not np.isscalar(reward) or not np.isfinite(float(reward)):  # pyright: ignore[reportArgumentType]
                 fails.append(f"reward is {reward!r:.40} at {at}; expected a finite number")
             for name, flag in (("terminated", terminated), ("truncated", truncated)):
@@ -528,16 +545,73 @@ def _gym_steps(env: GymSystem, samples: int, fails: list[str]) -> str:
                     fails.append(f"{name} is {flag!r:.40} at {at}; expected a bool")
             if terminated or truncated:
                 obs, info = g.reset()
-    return f"reset and {steps} steps: observations ({env.obs_dim},) finite, info['unsafe'] a bool"
+                _gym_obs(env, obs, info, f"reset after step {t}", fails, seen)
+    return f"reset and {steps} steps: float observations ({env.obs_dim},) finite, info['unsafe'] a bool"
 
 
-def _gym_obs(env: GymSystem, obs: Any, info: Any, at: str, fails: list[str]) -> None:
+def _gym_obs(env: GymSystem, obs: Any, info: Any, at: str, fails: list[str], seen: list) -> None:
     a = np.asarray(obs)
     if a.shape != (env.obs_dim,):
         fails.append(f"the observation has shape {a.shape} at {at}; expected ({env.obs_dim},) (obs_dim)")
+    elif a.dtype.kind != "f":
+        fails.append(f"the observation has dtype {a.dtype} at {at}; expected floats (float32 or float64)")
     elif not np.isfinite(a).all():
-        fails.append(f"the observation is {_fmt(a)} at {at}; expected finite values")
+        fails.append(f"the observation is {_gym_state(env, a)} at {at}; expected finite values")
     if not isinstance(info, dict) or "unsafe" not in info:
         fails.append(f"info has no 'unsafe' at {at}; expected the SafetyWrapper's bool")
     elif not isinstance(info["unsafe"], bool | np.bool_):
         fails.append(f"info['unsafe'] is {info['unsafe']!r:.40} at {at}; expected a bool")
+    elif a.shape == (env.obs_dim,):
+        seen.append((a, bool(info["unsafe"]), at))
+
+
+def _gym_state(env: GymSystem, obs: np.ndarray) -> str:
+    """An observation as `(cos_theta=1, ...)` with the system's names, or a plain vector."""
+    names = env.spec.state_names
+    if obs.ndim == 1 and len(obs) == len(names):
+        return "(" + ", ".join(f"{n}={v:.5g}" for n, v in zip(names, obs.tolist())) + ")"
+    return _fmt(obs)
+
+
+def _gym_predicate(env: GymSystem, seen: list, fails: list[str]) -> str:
+    """`is_unsafe` on one observation is a bool, on the batch of every observation seen (N,) bools, the same ones."""
+    if not seen:
+        fails.append("no observation to test it on (reset/step failed); expected reset and step to work first")
+        return ""
+    batch = np.stack([o for o, _, _ in seen])
+    one = np.asarray(env.is_unsafe(batch[0]))
+    if one.shape != () or one.dtype.kind not in "bi":
+        fails.append(f"is_unsafe(obs) is {one!r:.60} (shape {one.shape}, dtype {one.dtype}) at {seen[0][2]}; expected one bool")
+    out = np.asarray(env.is_unsafe(batch))
+    if out.shape != (len(batch),) or out.dtype.kind not in "bi":
+        fails.append(
+            f"is_unsafe(batch) has shape {out.shape} and dtype {out.dtype} on a batch of shape {batch.shape}; expected "
+            f"({len(batch)},) bools, one per observation"
+        )
+        return ""
+    info = np.asarray([u for _, u, _ in seen])
+    differ = np.flatnonzero(out.astype(bool) != info)
+    if len(differ):
+        i = int(differ[0])
+        fails.append(
+            f"is_unsafe(batch)[{i}] is {bool(out[i])} but info['unsafe'] was {bool(info[i])} at {seen[i][2]} "
+            f"(obs {_gym_state(env, batch[i])}; {len(differ)} such); expected the batch to agree with one by one"
+        )
+    return f"a bool per observation on {len(batch)} observations ({int(out.astype(bool).sum())} unsafe), as info['unsafe']"
+
+
+def _gym_starts(env: GymSystem, n: int, fails: list[str]) -> str:
+    """`n` seeded resets start outside the unsafe set."""
+    unsafe = []
+    with _gym(env) as g:
+        for seed in range(n):
+            obs, info = g.reset(seed=seed)
+            if bool(info.get("unsafe", False)) or bool(np.asarray(env.is_unsafe(np.asarray(obs))).any()):
+                unsafe.append((seed, np.asarray(obs)))
+    if unsafe:
+        seed, obs = unsafe[0]
+        fails.append(
+            f"reset(seed={seed}) starts at obs {_gym_state(env, obs)}, where is_unsafe is True ({len(unsafe)} of {n} "
+            f"seeds; reset options {dict(env.reset_options) or 'none'}); expected every start outside the unsafe set"
+        )
+    return f"{n} seeded resets start outside the unsafe set"

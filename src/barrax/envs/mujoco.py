@@ -1,4 +1,5 @@
-"""`hopper` and `walker2d`: gymnasium MuJoCo v5 systems as black-box safe systems (falling predicates)."""
+"""Black-box safe systems (`GymSystem`: a gymnasium env and an unsafe predicate on its observations), and the shipped
+MuJoCo v5 ones, `hopper` and `walker2d` (falling predicates)."""
 
 from __future__ import annotations
 
@@ -34,11 +35,30 @@ def walker2d_unsafe(obs):
 
 
 @dataclass(frozen=True)
+class GymSpec:
+    """What methods read of a `GymSystem`, under the names a `SafeEnv`'s `SafetySpec` uses: the horizon, dt, the
+    unsafe predicate on observations and the observation coordinates' names (`dim` of them)."""
+
+    horizon: int
+    dt: float
+    is_unsafe: Callable
+    state_names: tuple[str, ...]
+
+    @property
+    def dim(self) -> int:
+        return len(self.state_names)
+
+
+@dataclass(frozen=True)
 class GymSystem:
     """A black-box safe system: a gymnasium env and a safety predicate on its observations.
 
     Learners and evaluation only see transitions; there are no known dynamics. `make_gym()` returns the
-    gymnasium env with gymnasium's own termination replaced by the predicate (`SafetyWrapper`).
+    gymnasium env, cut at `horizon` steps, with the predicate as its termination (`SafetyWrapper`).
+
+    `is_unsafe` maps one observation (obs_dim,) to a bool, and a batch (N, obs_dim) to (N,) bools, on numpy or JAX
+    arrays (`barrax check-env` checks both on numpy ones). A user's system is one of these returned by a factory (an import path
+    `file.py:make` names it); `examples/gym_pendulum.py` is one.
     """
 
     id: str
@@ -50,21 +70,33 @@ class GymSystem:
     action_dim: int
     unsafe_set: str
     description: str = ""
-    gym_kwargs: tuple[tuple[str, Any], ...] = (("terminate_when_unhealthy", False),)
-    """`gymnasium.make` keyword arguments, as (name, value) pairs: by default, switch off gymnasium's termination."""
+    gym_kwargs: tuple[tuple[str, Any], ...] = ()
+    """`gymnasium.make` keyword arguments, as (name, value) pairs (e.g. to switch off gymnasium's own termination)."""
     wrap: Callable[[gymnasium.Env], gymnasium.Env] | None = None
     """Applied inside the `SafetyWrapper`, e.g. for a task's reward or to drop a termination `gym_kwargs` can't."""
     action_high: float = 1.0
     initial_set: str = "reset (noise 5e-3)"
+    reset_options: tuple[tuple[str, Any], ...] = ()
+    """`reset(options=...)` of every episode, as (name, value) pairs, under any options the caller passes: the start
+    distribution where the env takes one as options (Pendulum-v1's `x_init`, `y_init`)."""
+    state_names: tuple[str, ...] = ()
+    """Names of the observation's coordinates (default `obs[0]`, `obs[1]`, ...), for messages and reports."""
 
     @property
     def action_space(self) -> Box:
         """The actuators' box, [-action_high, action_high]^action_dim."""
         return Box((-self.action_high,) * self.action_dim, (self.action_high,) * self.action_dim)
 
+    @property
+    def spec(self) -> GymSpec:
+        """The horizon, dt, predicate and observation names, as a `SafeEnv`'s `spec` names them."""
+        names = tuple(self.state_names) or tuple(f"obs[{i}]" for i in range(self.obs_dim))
+        return GymSpec(self.horizon, self.dt, self.is_unsafe, names)
+
     def make_gym(self, **kwargs) -> gymnasium.Env:
+        """A new gymnasium env of the system (`kwargs` override `gym_kwargs`)."""
         env = gymnasium.make(self.gym_id, max_episode_steps=self.horizon, **{**dict(self.gym_kwargs), **kwargs})
-        return SafetyWrapper(self.wrap(env) if self.wrap else env, self.is_unsafe)
+        return SafetyWrapper(self.wrap(env) if self.wrap else env, self.is_unsafe, reset_options=dict(self.reset_options))
 
     def summary(self) -> dict[str, str]:
         return {
@@ -80,6 +112,9 @@ class GymSystem:
         }
 
 
+_NO_TERMINATION = (("terminate_when_unhealthy", False),)
+"""MuJoCo locomotion: gymnasium's own "unhealthy" termination off, so that the predicate alone ends an episode."""
+
 HOPPER = GymSystem(
     id="hopper",
     gym_id="Hopper-v5",
@@ -89,6 +124,7 @@ HOPPER = GymSystem(
     obs_dim=11,
     action_dim=3,
     unsafe_set="not(height > 0.7, |angle| < 0.2, |obs[2:]| < 100)",
+    gym_kwargs=_NO_TERMINATION,
 )
 WALKER2D = GymSystem(
     id="walker2d",
@@ -99,4 +135,5 @@ WALKER2D = GymSystem(
     obs_dim=17,
     action_dim=6,
     unsafe_set="not(0.8 < height < 2.0, |angle| < 1)",
+    gym_kwargs=_NO_TERMINATION,
 )
