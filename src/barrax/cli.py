@@ -457,12 +457,12 @@ def run_eval(cmd: Eval) -> None:
     run = load(cmd.run_dir)
     if run.method != "svf-offline" and (cmd.ensemble or cmd.threshold_fraction is not None):
         raise BarraxError(f"--ensemble and --threshold-fraction are for svf-offline runs; {cmd.run_dir} is a {run.method} run")
-    if run.method == "svf-offline":  # a black-box MuJoCo system: filtered episodes on gymnasium's
+    if run.method == "svf-offline":  # a black-box system: filtered episodes on its gymnasium env
         from .svf import offline
 
         run = offline.ensemble([run, *map(_ensemble_member, cmd.ensemble)], cmd.threshold_fraction)
         ev = offline.evaluate(replace(run.config, eval_episodes=cmd.episodes), run.critic, cmd.seed)
-        title = f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium MuJoCo), {cmd.episodes} filtered episodes"
+        title = f"{cmd.run_dir}: svf-offline on {run.env_id} (gymnasium), {cmd.episodes} filtered episodes"
         rows = [("threshold R", f"{run.config.threshold:g}")]
         if cmd.ensemble:
             rows.append(("critic", f"the least Q of {1 + len(cmd.ensemble)} critics"))
@@ -520,6 +520,30 @@ class DataMake:
 
 
 @dataclass(frozen=True)
+class DataCollect:
+    """Collect a Minari dataset of a policy on a black-box system ENV (shipped, or yours by import path): whole
+    episodes, each until a violation or the horizon; prints every real step and violation, then `barrax data info`.
+
+    A bad env, a policy that does not import, or an action of the wrong shape, NaN or outside the action box is an
+    error, and nothing is written."""
+
+    env: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="ENV")]
+    """A black-box system: an id of `barrax envs` or an import path, my_pkg.robot:make or path/to/file.py:make."""
+    policy: str = "random"
+    """random (uniform in the action box) or an import path module:fn or path/to/file.py:fn of a callable obs -> action."""
+    episodes: int = 100
+    """Whole episodes to collect."""
+    seed: int = 0
+    """Episode e resets with seed SEED + e (and the random policy draws from SEED)."""
+    name: str | None = None
+    """Dataset id (default barrax/SYSTEM-POLICY-eEPISODES-sSEED-v0)."""
+    root: Path | None = None
+    """Dataset store (default: $BARRAX_DATA, else the user cache dir)."""
+    overwrite: bool = False
+    """Replace the dataset if it exists."""
+
+
+@dataclass(frozen=True)
 class DataInfo:
     """Describe a dataset: a barrax or Minari dataset id, a Minari dataset directory, or a D4RL-style .hdf5/.npz file."""
 
@@ -532,11 +556,13 @@ class DataInfo:
 def run_data(args: list[str]) -> None:
     commands = {
         "make": lambda a: run_data_make(_parse(DataMake, a, "barrax data make")),
+        "collect": lambda a: run_data_collect(_parse(DataCollect, a, "barrax data collect")),
         "info": lambda a: run_data_info(_parse(DataInfo, a, "barrax data info")),
     }
     if not args or args[0] in ("-h", "--help"):
         print(
             "usage: barrax data COMMAND [OPTIONS]\n\ncommands:\n  make NAME     collect an offline dataset (e.g. hopper-mixed)\n"
+            "  collect ENV   collect a dataset of a policy (random or an import path) on a black-box system\n"
             "  info SOURCE   size, episodes, returns and falls of a dataset\n"
         )
         return
@@ -557,6 +583,20 @@ def run_data_make(cmd: DataMake) -> None:
         overwrite=cmd.overwrite,
         retrain_behaviour=cmd.retrain_behaviour,
         log=console.print,
+    )
+    run_data_info(DataInfo(did, cmd.root))
+
+
+def run_data_collect(cmd: DataCollect) -> None:
+    from .data import collect_dataset
+
+    with console.status(f"collecting {cmd.episodes} episodes of {cmd.policy} on {cmd.env}"):
+        did, meta = collect_dataset(
+            cmd.env, cmd.policy, cmd.episodes, seed=cmd.seed, name=cmd.name, root=cmd.root, overwrite=cmd.overwrite
+        )
+    console.print(
+        f"{meta['steps']:,} real steps, {meta['violations']} violations in {meta['episodes']} episodes "
+        f"({meta['collect_wall_s']:.1f} s); dataset {did}"
     )
     run_data_info(DataInfo(did, cmd.root))
 

@@ -1,7 +1,7 @@
 """Replay buffers, transition collection, and offline datasets (Minari / D4RL storage and safety relabelling)."""
 
 from . import offline, relabel, replay
-from .collect import collect_gym
+from .collect import collect_dataset, collect_episodes, collect_gym, load_policy
 from .offline import check_arrays, concat, data_dir, load, save
 from .relabel import discounted_returns, zero_one
 from .replay import Replay
@@ -9,11 +9,14 @@ from .replay import Replay
 __all__ = [
     "Replay",
     "check_arrays",
+    "collect_dataset",
+    "collect_episodes",
     "collect_gym",
     "concat",
     "data_dir",
     "discounted_returns",
     "load",
+    "load_policy",
     "offline",
     "relabel",
     "replay",

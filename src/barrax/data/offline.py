@@ -141,6 +141,12 @@ def _parse_id(dataset_id) -> tuple[str | None, str, int]:
     return match["namespace"], match["name"], int(match["version"])
 
 
+def check_id(dataset_id) -> str:
+    """`dataset_id` if it is a Minari id `(namespace/)name-vN`; a `BarraxError` saying what an id looks like otherwise."""
+    _parse_id(dataset_id)
+    return dataset_id
+
+
 def _jsonable(metadata, where: str) -> dict:
     if metadata is None:
         return {}
@@ -561,4 +567,4 @@ def _load_npz(path: Path, source) -> tuple[dict, dict]:
     return _from_d4rl(raw, source, "npz")
 
 
-__all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "check_arrays", "concat", "data_dir", "load", "save"]
+__all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "check_arrays", "check_id", "concat", "data_dir", "load", "save"]
