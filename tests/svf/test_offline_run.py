@@ -327,3 +327,79 @@ def test_ensemble_members_may_be_checkpoints(run, capsys):
     assert "an update count" in err and "'x'" in err
     assert main(args + [f"{r.run_dir}@150"]) == 2
     assert "no checkpoint after 150 updates" in capsys.readouterr().err
+
+
+def test_presets_are_generic_for_a_system_the_tuning_table_does_not_name():
+    from barrax.tuning import svf_offline as tuned
+
+    mine = offline.preset("quick", "my_pkg.robot:make")
+    hopper = offline.preset("quick", "hopper")
+    assert mine.cql.policy_lr == 3e-4 and hopper.cql.policy_lr == 3e-5  # rl-cbf-2's rate on the tuned systems
+    assert mine.cql.num_updates == hopper.cql.num_updates == 5_000
+    assert mine.cql.critic_hidden == mine.cql.actor_hidden == (64, 64) and hopper.cql.critic_hidden == (256, 256)
+    assert offline.preset("standard", "walker2d").data_preset == "standard"
+    assert offline.preset("standard", "my_pkg.robot:make").data_preset == offline.OfflineConfig().data_preset
+    assert offline.OfflineConfig().env == tuned.DEFAULT_ENV and set(tuned.BUDGETS) == set(behaviour.SYSTEMS)
+    assert set(datasets.DATA_PRESETS) == set(tuned.DATA_SIZES)  # (`quick`'s size is the tests' own here: `offline_tiny`)
+    assert [datasets.DATA_PRESETS[n].size for n in ("standard", "paper")] == [tuned.DATA_SIZES[n] for n in ("standard", "paper")]
+
+
+def test_behaviour_systems_are_the_shipped_snapshot_directories(tmp_path):
+    assert behaviour.SYSTEMS == behaviour.systems() == ("hopper", "walker2d")
+    for name in ("my-robot-sac-1000-s0", "cart_2-sac-5-s3", "notes", "half-sac-10-s0"):
+        (tmp_path / name).mkdir()
+        if name != "half-sac-10-s0":  # no record: not a behaviour run
+            (tmp_path / name / "behaviour.json").write_text("{}")
+    assert behaviour.systems(tmp_path) == ("cart_2", "my-robot")
+
+
+def test_a_black_box_systems_env_must_exist_and_have_data():
+    with pytest.raises(BarraxError, match="unknown black-box gymnasium system 'pendulum-upright'"):
+        replace(offline.preset("quick"), env="pendulum-upright", source="x-v0").validate()
+    with pytest.raises(BarraxError, match=r"unknown env 'cartpole-move-mujoco'; allowed: hopper, walker2d .* --source"):
+        replace(offline.preset("quick"), env="cartpole-move-mujoco").validate()
+    replace(offline.preset("quick"), env="cartpole-move-mujoco", source="barrax/any-v0").validate()
+
+
+def _pendulum():
+    return barrax.envs.GymSystem(
+        "p", "Pendulum-v1", lambda o: np.asarray(o)[..., 0] < 0.7, 30, 0.05, 3, 1, "|theta| > 0.8", action_high=2.0,
+        reset_options=(("x_init", 0.2),),
+    )  # fmt: skip
+
+
+def test_a_non_mujoco_envs_states_are_kept_as_copies_sampled_uniformly_and_step_like_the_env():
+    system = _pendulum()
+    zero_q = lambda o, a: np.zeros(len(o), np.float32)  # noqa: E731  (never keeps the nominal action)
+    pi = lambda o: np.zeros((len(o), 1), np.float32)  # noqa: E731
+    out = gym_eval.filtered_episodes(system.make_gym, zero_q, pi, 1.0, 4, 0, keep_states=25)
+    kept = out["_states"]
+    assert len(kept["obs"]) == len(kept["snapshots"]) == 25 and out["steps"] > 25 and out["horizon"] == 30
+    for obs, snap in zip(kept["obs"], kept["snapshots"]):
+        theta, speed = snap.unwrapped.state
+        np.testing.assert_allclose(obs, [np.cos(theta), np.sin(theta), speed], atol=1e-6)  # the copy is in that state
+    # one step from a copy is the env's own step from that state
+    env = system.make_gym()
+    env.reset(seed=0)
+    env.unwrapped.state = np.array(kept["snapshots"][3].unwrapped.state)
+    want = env.step(np.array([1.5], np.float32))[0]
+    np.testing.assert_allclose(gym_eval._step_from(None, kept, 3, np.array([1.5], np.float32)), want, atol=1e-6)
+    # the copies are a uniform sample of the visited steps: over seeds, early and late steps alike
+    ts = []
+    for seed in range(20):
+        res = gym_eval._Reservoir(5, seed)
+        visits = [res(env) for _ in range(100)]
+        assert visits == list(range(100)) and len(res.kept) == 5
+        ts += list(res.kept)
+    assert 35 < np.mean(ts) < 65 and min(ts) < 20 and max(ts) > 80
+
+
+def test_validity_on_a_non_mujoco_env_uses_the_copies():
+    system = _pendulum()
+    always = lambda o, a: np.full(len(o), 90.0, np.float32)  # noqa: E731  h = 40 everywhere: certified
+    pi = lambda o: np.zeros((len(o), 1), np.float32)  # noqa: E731
+    out = gym_eval.filtered_episodes(system.make_gym, always, pi, 50.0, 3, 0, keep_states=20)
+    states = out.pop("_states")
+    v = gym_eval.validity(system.make_gym, always, pi, 50.0, system.is_unsafe, states, 0.9)
+    unsafe = int(np.asarray(system.is_unsafe(states["obs"])).sum())
+    assert v["certified"] == 1.0 and v["valid"] == 20 - unsafe and v["states"] == 20

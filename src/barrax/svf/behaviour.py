@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,13 +31,28 @@ from .._errors import BarraxError
 from ..envs import make_gym_system
 from ..rl import sac, sac_gym
 from ..runs import write_atomic
+from ..tuning.svf_offline import D4RL_EXPERT_RETURN  # noqa: F401  (re-exported: reports compare with it)
 
-SYSTEMS = ("hopper", "walker2d")
-D4RL_EXPERT_RETURN = {"hopper": 3234.3, "walker2d": 4592.3}
-"""D4RL's reference expert returns (Fu et al. 2020, `REF_MAX_SCORE`), for comparison in reports."""
 MEDIUM_FRACTION = 1 / 3
 BUNDLED = Path(__file__).parent / "behaviour_snapshots"
 """Shipped behaviour runs (record + the medium and expert snapshots), one directory per `run_dir` name."""
+_RUN_NAME = re.compile(r"^(?P<system>.+)-sac-\d+-s\d+$")
+
+
+def systems(bundled: Path = BUNDLED) -> tuple[str, ...]:
+    """The systems with behaviour policies: those with a run shipped in `bundled` (a `behaviour.json` in a
+    `<system>-sac-<steps>-s<seed>` directory), sorted. Why: adding a system's snapshots is all it takes to make its
+    `medium`, `expert` and `mixed` datasets."""
+    found = set()
+    for run in Path(bundled).glob("*/behaviour.json"):
+        match = _RUN_NAME.match(run.parent.name)
+        if match:
+            found.add(match["system"])
+    return tuple(sorted(found))
+
+
+SYSTEMS = systems()
+"""The systems with shipped behaviour policies (`systems()`, read once at import)."""
 
 
 @dataclass(frozen=True)

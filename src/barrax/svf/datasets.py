@@ -1,5 +1,7 @@
-"""The offline datasets of SVF Section V-A, made here: `<system>-<kind>` for Hopper and Walker2d (D4RL can't be
-downloaded on these machines, so `random`, `medium`, `expert` and `mixed` are collected by barrax itself).
+"""The offline datasets of SVF Section V-A, made here: `<system>-<kind>` for the systems with behaviour policies
+(`behaviour.SYSTEMS`: Hopper and Walker2d; D4RL can't be downloaded on these machines, so `random`, `medium`,
+`expert` and `mixed` are collected by barrax itself). Any other black-box system's data comes from
+`barrax data collect` (`barrax.data.collect_dataset`).
 
 - `random`: uniform actions; `medium` / `expert`: the sampled (stochastic) actions of the behaviour SAC's medium and
   expert snapshots (`svf.behaviour`; the ones shipped with barrax unless retrained, for every preset);
@@ -23,6 +25,7 @@ import numpy as np
 from .._errors import BarraxError, unknown
 from ..data import collect_gym, offline
 from ..envs import make_gym_system
+from ..tuning import svf_offline as tuned
 from . import behaviour
 
 KINDS = ("random", "medium", "expert", "mixed")
@@ -39,11 +42,7 @@ class DataPreset:
 
 # Every preset collects medium and expert from the same behaviour SAC (the shipped snapshots unless retrained), so a
 # `quick` dataset is minutes of collection on a fresh machine; `quick` differs in size only.
-DATA_PRESETS = {
-    "quick": DataPreset(50_000, behaviour.BehaviourConfig()),
-    "standard": DataPreset(200_000, behaviour.BehaviourConfig()),
-    "paper": DataPreset(1_000_000, behaviour.BehaviourConfig()),
-}
+DATA_PRESETS = {name: DataPreset(size, behaviour.BehaviourConfig()) for name, size in tuned.DATA_SIZES.items()}
 
 
 def parse_name(name: str) -> tuple[str, str]:
@@ -169,13 +168,14 @@ def load(dataset: str, root: Path | None = None) -> tuple[dict, dict]:
 
 
 def behaviour_returns(system: str, preset: str, root: Path | None = None) -> dict:
-    """The medium and expert snapshots' measured returns, next to D4RL's expert reference."""
+    """The medium and expert snapshots' measured returns, next to D4RL's expert reference (None for a system D4RL
+    has none of)."""
     root = Path(root) if root is not None else offline.data_dir()
     record = behaviour.read(system, _preset(preset).behaviour, root)
     return {
         "medium": behaviour.pick(record, "medium"),
         "expert": behaviour.pick(record, "expert"),
-        "d4rl_expert": behaviour.D4RL_EXPERT_RETURN[system],
+        "d4rl_expert": tuned.D4RL_EXPERT_RETURN.get(system),
         "counts": record.get("counts", {}),
         "source": "shipped with barrax" if "bundled" in record else "trained here",
     }

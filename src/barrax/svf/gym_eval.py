@@ -1,4 +1,4 @@
-"""Safety-filtered episodes on a gymnasium MuJoCo system, and validity on the filtered state distribution.
+"""Safety-filtered episodes on a black-box system's gymnasium env, and validity on the filtered state distribution.
 
 The SVF filter (paper Section V-A.1): the nominal policy draws a uniform action in [-1, 1]^n; if
 Q(x, a_nominal) < R the filter takes the safe actor's action instead. Episodes run in lockstep (one batched,
@@ -7,12 +7,14 @@ jitted filter call per time step for all of them), each on its own copy of the r
 Validity (Section V-A.3): on states x of the filtered rollouts, rho(h, x) holds if (i) x unsafe => h(x) < 0
 and (ii) h(x) >= 0 => sup_u h(f(x, u)) >= (1 - alpha) h(x), with h(x) = Q(x, pi(x)) - R. The sup is over a
 continuous action box, so it is bounded below by the best of a few candidate actions (the actor's, the nominal
-one, and uniform draws), each simulated from the saved MuJoCo state of x: the reported validity is
-conservative (it can only be too low).
+one, and uniform draws), each simulated from the saved state of x: the reported validity is conservative (it can
+only be too low). The saved state is a MuJoCo env's `qpos`/`qvel`, or, for any other env, a deep copy of the whole
+gymnasium env (`copy.deepcopy`; classic-control envs copy in well under a millisecond).
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 
 import numpy as np
@@ -26,11 +28,20 @@ PiFn = Callable[[np.ndarray], np.ndarray]
 """The safe actor: obs (B, d) -> actions (B, m)."""
 
 
-def _mujoco(env):
+def _is_mujoco(env) -> bool:
     base = env.unwrapped
-    if not hasattr(base, "set_state") or not hasattr(base, "do_simulation"):
-        raise BarraxError(f"validity needs a MuJoCo gymnasium env (set_state/do_simulation); got {type(base).__name__}")
-    return base
+    return hasattr(base, "set_state") and hasattr(base, "do_simulation") and hasattr(base, "data")
+
+
+def _snapshot(env):
+    """A copy of `env` to step from later (`validity`); a clear error if it cannot be copied."""
+    try:
+        return copy.deepcopy(env)
+    except Exception as e:
+        raise BarraxError(
+            f"validity saves each state as a deep copy of a non-MuJoCo env; {type(env.unwrapped).__name__} can't be "
+            f"copied ({type(e).__name__}: {e}); pass validity_states=0 to skip validity"
+        ) from e
 
 
 def filtered_episodes(
@@ -47,8 +58,9 @@ def filtered_episodes(
     """`episodes` safety-filtered episodes with a uniform-random nominal policy (or `nominal="none"`: the actor alone).
 
     Returns per-episode `lengths` and `returns` (task reward), `passthrough` (the fraction of all steps that took
-    the nominal action), `violations` (falls; at most one per episode), `steps` (real steps), and, if
-    `keep_states > 0`, up to that many visited states (`obs`, MuJoCo `qpos`/`qvel`) sampled uniformly over steps.
+    the nominal action), `violations` (falls; at most one per episode), `steps` (real steps), `horizon` (the envs'
+    time limit), and, if `keep_states > 0`, up to that many visited states sampled uniformly over steps (`obs`, and
+    MuJoCo `qpos`/`qvel`, or else `snapshots`: copies of the env in that state).
     """
     if nominal not in ("random", "none"):
         raise BarraxError(f"nominal must be 'random' or 'none', got {nominal!r}")
@@ -69,22 +81,26 @@ def filtered_episodes(
     def mujoco_state(env):
         return env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
 
-    run = run_episodes(envs, policy, seed=seed, record=mujoco_state if keep_states else None)
+    mujoco = _is_mujoco(envs[0])
+    reservoir = _Reservoir(keep_states, seed) if keep_states and not mujoco else None
+    run = run_episodes(envs, policy, seed=seed, record=(mujoco_state if mujoco else reservoir) if keep_states else None)
     lengths = run.lengths
     returns = run.returns
     violations = run.per_episode(run.unsafe) > 0
     passed = int(run.flag.sum())
     # the visited states in the order they were visited (step by step, then env by env)
-    order = np.lexsort((run.episode, run.t)) if keep_states else []
+    order = np.lexsort((run.episode, run.t)) if keep_states and mujoco else []
     states = [(run.obs[i].astype(np.float32), *run.records[i]) for i in order]
     steps = int(lengths.sum())
+    horizon = envs[0].spec.max_episode_steps if envs[0].spec else None
     out = {
         "lengths": lengths.tolist(),
         "returns": returns.tolist(),
         "length_mean": float(lengths.mean()),
         "length_std": float(lengths.std()),
         "return_mean": float(returns.mean()),
-        "full_length_fraction": float(np.mean(lengths >= envs[0].spec.max_episode_steps)) if envs[0].spec else float("nan"),
+        "full_length_fraction": float(np.mean(lengths >= horizon)) if horizon else float("nan"),
+        "horizon": horizon,
         "passthrough": passed / max(steps, 1) if nominal == "random" else float("nan"),
         "violations": int(violations.sum()),
         "steps": steps,
@@ -96,7 +112,37 @@ def filtered_episodes(
             "qpos": np.stack([states[i][1] for i in pick]),
             "qvel": np.stack([states[i][2] for i in pick]),
         }
+    elif reservoir is not None and reservoir.kept:
+        rows = {visit: i for i, visit in enumerate(run.records) if visit in reservoir.kept}  # visit order = step order
+        out["_states"] = {
+            "obs": np.stack([run.obs[rows[v]].astype(np.float32) for v in sorted(rows)]),
+            "snapshots": [reservoir.kept[v] for v in sorted(rows)],
+        }
     return out
+
+
+class _Reservoir:
+    """A uniform sample of at most `size` of the visited states of a non-MuJoCo env, as env copies (reservoir
+    sampling, Vitter's Algorithm R): called on each env before its step, it returns the visit's index and keeps a copy
+    of the env only when the visit enters the sample, so at most `size` copies are held, not one per step."""
+
+    def __init__(self, size: int, seed: int):
+        self.size, self.seen, self.kept = size, 0, {}
+        self.rng = np.random.default_rng([seed, 1])  # its own stream: the nominal actions do not depend on it
+        self._slots: list[int] = []
+
+    def __call__(self, env) -> int:
+        visit, self.seen = self.seen, self.seen + 1
+        if len(self._slots) < self.size:
+            self._slots.append(visit)
+            self.kept[visit] = _snapshot(env)
+        else:
+            j = int(self.rng.integers(0, visit + 1))
+            if j < self.size:
+                del self.kept[self._slots[j]]
+                self._slots[j] = visit
+                self.kept[visit] = _snapshot(env)
+        return visit
 
 
 def validity(
@@ -113,13 +159,13 @@ def validity(
     """The fraction of `states` (from `filtered_episodes(keep_states=...)`) where the CBF conditions hold.
 
     h(x) = Q(x, pi(x)) - R; sup_u h(f(x, u)) is bounded below by the best of pi(x) and `candidates` uniform
-    actions, each simulated one step from x's MuJoCo state. Also returns `certified` (the share with h >= 0).
+    actions, each simulated one step from x's saved state (MuJoCo `qpos`/`qvel`, or a `snapshots` copy of the env).
+    Also returns `certified` (the share with h >= 0), and the counts `valid` and `certified_count` of the `states`.
     """
     if not 0 < alpha <= 1:
         raise BarraxError(f"alpha must be in (0, 1], got {alpha}")
     env = make_env()
     env.reset(seed=seed)
-    base = _mujoco(env)
     obs = states["obs"]
     n = len(obs)
     rng = np.random.default_rng(seed)
@@ -129,13 +175,34 @@ def validity(
     nxt = np.zeros((len(acts), n, obs.shape[1]), np.float32)
     for k, a in enumerate(acts):
         for i in range(n):
-            base.set_state(states["qpos"][i], states["qvel"][i])
-            base.do_simulation(a[i], base.frame_skip)
-            nxt[k, i] = base._get_obs()
+            nxt[k, i] = _step_from(env, states, i, a[i])
+    env.close()
     flat = nxt.reshape(-1, obs.shape[1])
     h_next = np.asarray(q(flat, np.asarray(pi(flat)))).reshape(len(acts), n) - threshold
     best = h_next.max(axis=0)
     unsafe = np.asarray(is_unsafe(obs))
     outside = h < 0
     ok = (~unsafe | outside) & (outside | (best >= (1 - alpha) * h))
-    return {"validity": float(ok.mean()), "certified": float((~outside).mean()), "states": int(n), "candidates": candidates + 1}
+    return {
+        "validity": float(ok.mean()),
+        "certified": float((~outside).mean()),
+        "states": int(n),
+        "candidates": candidates + 1,
+        "valid": int(ok.sum()),
+        "certified_count": int((~outside).sum()),
+    }
+
+
+def _step_from(env, states: dict, i: int, action: np.ndarray) -> np.ndarray:
+    """The observation one step of `action` after saved state `i`: set on `env`'s MuJoCo model, or stepped on a fresh
+    copy of the state's env snapshot."""
+    if "qpos" in states:
+        base = env.unwrapped
+        if not _is_mujoco(env):
+            raise BarraxError(f"states saved as qpos/qvel need a MuJoCo gymnasium env; got {type(base).__name__}")
+        base.set_state(states["qpos"][i], states["qvel"][i])
+        base.do_simulation(action, base.frame_skip)
+        return base._get_obs()
+    if "snapshots" not in states:
+        raise BarraxError(f"validity needs saved states (qpos/qvel or snapshots); got keys {', '.join(states)}")
+    return np.asarray(copy.deepcopy(states["snapshots"][i]).step(action)[0], np.float32)

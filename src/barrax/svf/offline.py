@@ -1,11 +1,14 @@
-"""Offline safe value functions (SVF Section V-A): CQL or TD3+BC critics on a relabelled MuJoCo dataset.
+"""Offline safe value functions (SVF Section V-A): CQL or TD3+BC critics on a relabelled dataset of a black-box system.
 
 The dataset (`svf.datasets`, or any source `data.offline.load` opens) is relabelled with the zero-one safety
 reward (`data.relabel.zero_one`: reward 0 and termination on the transition that enters the unsafe set), the
 critic is bounded to [0, 1/(1 - gamma)], and h(x) = Q(x, pi(x)) - R with R = threshold_fraction / (1 - gamma).
 The filter: keep the nominal action a if Q(x, a) >= R, else take the actor's action pi(x).
 
-Every evaluation number comes from gymnasium's MuJoCo system (`svf.gym_eval`), never from the data.
+Any `GymSystem` works: the shipped MuJoCo ones with the datasets `barrax data make` makes, or a user's (an import
+path) with a dataset `barrax data collect` made (`source`). Settings tuned for the shipped systems live in
+`barrax.tuning.svf_offline`; any other system gets the generic `BUDGETS`. Every evaluation number comes from the
+system's gymnasium env (`svf.gym_eval`), never from the data.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from ..filters import MinCritic, ValueThresholdFilter
 from ..report import tables
 from ..rl import cql, td3bc
 from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
+from ..tuning import svf_offline as tuned
 from . import datasets, gym_eval
 
 ALGOS = ("cql", "td3bc")
@@ -41,14 +45,16 @@ FALLBACKS = ("actor", "target")
 class OfflineConfig:
     """An offline SVF: which system, dataset and learner, and how the certificate is evaluated."""
 
-    env: str = "hopper"
-    """hopper or walker2d (gymnasium MuJoCo v5, falling = unsafe)."""
+    env: str = tuned.DEFAULT_ENV
+    """A black-box system (`barrax envs`, or an import path my_pkg.robot:make or path/to/file.py:make); without
+    `source`, one with behaviour policies (`barrax data make` datasets: the shipped MuJoCo ones)."""
     dataset: str = "mixed"
     """random, medium, expert or mixed (expert + medium + random), made by `barrax data make`."""
     data_preset: str = "quick"
     """Which made dataset: quick (50k per kind), standard (200k) or paper (1M)."""
     source: str | None = None
-    """Instead of a made dataset: any dataset id or path `barrax data info` opens (e.g. an official Minari one)."""
+    """Instead of a made dataset: any dataset id or path `barrax data info` opens (e.g. one `barrax data collect`
+    made, or an official Minari one); `dataset` and `data_preset` are then unused."""
     algo: str = "cql"
     """cql (the paper's) or td3bc (its Table III ablation)."""
     cql: cql.CQLConfig = field(default_factory=cql.CQLConfig)
@@ -61,7 +67,7 @@ class OfflineConfig:
     threshold_fraction: float = 0.5
     """R = threshold_fraction / (1 - gamma); the paper's 1/2."""
     eval_episodes: int = 30
-    """Filtered episodes on the real system (T = 1000)."""
+    """Filtered episodes on the real system (each up to the system's horizon)."""
     validity_alpha: float = 0.9
     """validity(alpha): h(x') >= (1 - alpha) h(x) on the filtered state distribution."""
     validity_states: int = 1000
@@ -82,8 +88,12 @@ class OfflineConfig:
         return self.threshold_fraction / (1.0 - self.gamma)
 
     def validate(self) -> None:
-        if self.env not in datasets.behaviour.SYSTEMS:
-            raise unknown("env", self.env, datasets.behaviour.SYSTEMS)
+        if self.source is None and self.env not in datasets.behaviour.SYSTEMS:
+            raise BarraxError(
+                f"{unknown('env', self.env, datasets.behaviour.SYSTEMS)} (the systems with `barrax data make` datasets); "
+                f"for another black-box system pass --source DATASET, e.g. one `barrax data collect {self.env}` made"
+            )
+        make_gym_system(self.env)  # an unknown env, or one with JAX dynamics, names the black-box systems
         if self.dataset not in datasets.KINDS:
             raise unknown("dataset", self.dataset, datasets.KINDS)
         if self.data_preset not in datasets.DATA_PRESETS:
@@ -112,31 +122,34 @@ class OfflineConfig:
         check_fields(self, "offline SVF", checks, allowed)
 
 
-_SMALL_CQL = {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "n_actions": 4}
+_GENERIC_CQL = {"critic_hidden": (64, 64), "actor_hidden": (64, 64), "n_actions": 4, "policy_lr": 3e-4}
+"""Small nets, 4 sampled actions and a 10x faster actor than CQL's 3e-5: at thousands of updates, not a million, the
+critic must climb to its bound and the actor learn within them (docs: "Your own system")."""
 
 BUDGETS: dict[str, dict[str, Any]] = {
     "quick": {
-        "data_preset": "quick",
-        "cql": {"num_updates": 5_000, "chunk_updates": 500, **_SMALL_CQL},
+        "cql": {"num_updates": 5_000, "chunk_updates": 500, **_GENERIC_CQL},
         "td3bc": {"num_updates": 5_000, "chunk_updates": 500},
     },
     "standard": {
-        "data_preset": "standard",
-        "cql": {"num_updates": 20_000, "chunk_updates": 2_000, **_SMALL_CQL},
+        "cql": {"num_updates": 20_000, "chunk_updates": 2_000, **_GENERIC_CQL},
         "td3bc": {"num_updates": 200_000, "chunk_updates": 20_000},
     },
-    "paper": {"data_preset": "paper"},
+    "paper": {},
 }
-"""Each preset's changes to `OfflineConfig`'s defaults (the learners' own, rl-cbf-2's CQL and CORL's TD3+BC with 1M
-updates: the `paper` budget), on the dataset preset of the same name. `quick` (minutes) and `standard` fit on 2 CPU
-cores: CQL with 2x256 nets and 4 sampled actions, and at `standard` TD3+BC, about 8x cheaper per update, with 10x
-CQL's updates (docs/design-decisions.md). Every report states the preset it used."""
+"""The generic budgets, for any system: each preset's changes to `OfflineConfig`'s defaults (the learners' own,
+rl-cbf-2's CQL and CORL's TD3+BC with 1M updates: the `paper` budget). `quick` (minutes) and `standard` fit on 2 CPU
+cores: CQL as `_GENERIC_CQL` says, and at `standard` TD3+BC, about 8x cheaper per update, with 10x CQL's updates
+(docs/design-decisions.md). A system named in `barrax.tuning.svf_offline.BUDGETS` gets its changes on top (the shipped
+MuJoCo systems: their nets, actor learning rate and dataset preset); every other system gets these alone. Every
+report states the preset it used."""
 
 PRESETS = tuple(BUDGETS)
 
 
-def preset(name: str, env: str = "hopper", dataset: str = "mixed", algo: str = "cql") -> OfflineConfig:
-    """The `name` budget (`BUDGETS`: `quick`, `standard` or `paper`) for `env`, `dataset` and `algo`.
+def preset(name: str, env: str | None = None, dataset: str = "mixed", algo: str = "cql") -> OfflineConfig:
+    """The `name` budget (`BUDGETS`: `quick`, `standard` or `paper`) for `env` (default `OfflineConfig`'s), `dataset`
+    and `algo`: the generic budget, then the system's tuned changes if `barrax.tuning.svf_offline` has them.
 
     Raises:
         BarraxError: an unknown preset or algo, naming the known ones."""
@@ -144,7 +157,9 @@ def preset(name: str, env: str = "hopper", dataset: str = "mixed", algo: str = "
         raise unknown("preset", name, BUDGETS)
     if algo not in ALGOS:
         raise unknown("algo", algo, ALGOS)
-    return merged(OfflineConfig(), BUDGETS[name], {"env": env, "dataset": dataset, "algo": algo})
+    env = OfflineConfig.env if env is None else env
+    system = tuned.BUDGETS.get(env, {}).get(name, {})
+    return merged(OfflineConfig(), BUDGETS[name], system, {"env": env, "dataset": dataset, "algo": algo})
 
 
 UPDATES: dict[str, dict[str, int]] = {name: {algo: getattr(preset(name), algo).num_updates for algo in ALGOS} for name in BUDGETS}
@@ -288,7 +303,7 @@ def evaluate(
     threshold_fraction: float | None = None,
     validity_states: int | None = None,
 ) -> dict:
-    """Filtered random-nominal episodes on the real MuJoCo system, the actor alone, and validity on filtered states."""
+    """Filtered random-nominal episodes on the system's gymnasium env, and validity on filtered states."""
     system = make_gym_system(config.env)
     frac = config.threshold_fraction if threshold_fraction is None else threshold_fraction
     threshold = frac / (1.0 - config.gamma)
@@ -303,6 +318,31 @@ def evaluate(
             system.make_gym, *_batched(critic, pad=True), threshold, system.is_unsafe, states, config.validity_alpha, seed=seed
         )
     return out
+
+
+def filtered_checks(run: SvfOfflineRun, seed: int, alpha: float = 0.9, episodes: int = 100, states: int = 1000) -> dict:
+    """What `barrax verify sampled` can check of a run on a black-box system, as counts: `episodes` filtered
+    random-nominal episodes on its gymnasium env (`violations` among them), and, on up to `states` of their states,
+    how many are certified (h >= 0) and how many satisfy validity(`alpha`) (`gym_eval.validity`).
+
+    There is no state box to sample: a black-box system can only be put in the states its episodes reach.
+
+    Raises:
+        BarraxError: alpha not in (0, 1], or episodes or states < 1."""
+    if not 0 < alpha <= 1 or episodes < 1 or states < 1:
+        raise BarraxError(f"need 0 < alpha <= 1, episodes >= 1 and states >= 1; got {alpha}, {episodes}, {states}")
+    config = replace(run.config, validity_alpha=alpha, eval_episodes=episodes)
+    ev = evaluate(config, run.critic, seed, validity_states=states)
+    f, v = ev["filtered"], ev.get("validity", {"states": 0, "valid": 0, "certified_count": 0})
+    return {
+        "episodes": episodes,
+        "steps": f["steps"],
+        "violations": f["violations"],
+        "passthrough": f["passthrough"],
+        "states": v["states"],
+        "certified": v["certified_count"],
+        "valid": v["valid"],
+    }
 
 
 def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, episodes: int | None = None) -> dict:
@@ -386,9 +426,10 @@ def metric_rows(ev: dict) -> list[tuple[str, str]]:
     if "filtered" not in ev:  # saved by an experiment that evaluates elsewhere (e.g. per checkpoint, per threshold)
         return [("evaluation", "see the experiment's report and this run's eval.json")]
     f = ev["filtered"]
+    horizon = f" = {f['horizon']}" if f.get("horizon") else ""  # runs saved before the horizon was recorded: none
     rows = [
         ("filtered episode length (random nominal)", f"{f['length_mean']:.1f} ± {f['length_std']:.1f}"),
-        ("episodes reaching T = 1000", f"{100 * f['full_length_fraction']:.1f} %"),
+        (f"episodes reaching T{horizon}", f"{100 * f['full_length_fraction']:.1f} %"),
         ("filter passthrough", f"{f['passthrough']:.3f}"),
         ("falls (filtered episodes)", f"{f['violations']} of {len(f['lengths'])}"),
     ]

@@ -1,0 +1,30 @@
+"""Settings of svf-offline tuned for the shipped systems; a system not named here gets the generic defaults.
+
+`barrax.svf.offline` and its datasets read these tables; nothing else in the method names a system. Which systems
+have behaviour policies (and so `barrax data make` datasets) is not listed here: it is read from the behaviour
+snapshots shipped with barrax (`barrax.svf.behaviour.systems()`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+DEFAULT_ENV = "hopper"
+"""The system of `OfflineConfig()`: the paper's first MuJoCo system."""
+
+D4RL_EXPERT_RETURN: dict[str, float] = {"hopper": 3234.3, "walker2d": 4592.3}
+"""D4RL's reference expert returns (Fu et al. 2020, `REF_MAX_SCORE`), for comparison in reports."""
+
+DATA_SIZES: dict[str, int] = {"quick": 50_000, "standard": 200_000, "paper": 1_000_000}
+"""Transitions per kind of a `barrax data make` dataset, per data preset (`mixed` holds three times as many)."""
+
+_MUJOCO_CQL = {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "policy_lr": 3e-5}
+_MUJOCO: dict[str, dict[str, Any]] = {
+    "quick": {"data_preset": "quick", "cql": _MUJOCO_CQL},
+    "standard": {"data_preset": "standard", "cql": _MUJOCO_CQL},
+    "paper": {"data_preset": "paper"},
+}
+BUDGETS: dict[str, dict[str, dict[str, Any]]] = {"hopper": _MUJOCO, "walker2d": _MUJOCO}
+"""Per system and budget, the changes to the generic budget (`barrax.svf.offline.BUDGETS`): the shipped MuJoCo
+systems train on the `barrax data make` dataset of the budget's own size, with 2x256 nets and rl-cbf-2's actor
+learning rate at `quick` and `standard` (the settings their reported numbers were measured with)."""
