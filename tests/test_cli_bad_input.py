@@ -40,7 +40,7 @@ CASES = [
     ("experiment", ("experiment", "nope"), ["'nope'", "allowed: crabs-fig2"]),
     ("experiment-preset", ("experiment", "svf-cartpole-ablation", "--preset", "nope"), ["'nope'", "allowed: paper, quick"]),
     ("experiment-only", ("experiment", "svf-cartpole-ablation", "--only", "NOPE"), ["'NOPE'", "allowed: MLP"]),
-    ("data-command", ("data", "nope"), ["'nope'", "allowed: info, make"]),
+    ("data-command", ("data", "nope"), ["'nope'", "allowed: collect, info, make"]),
     ("data-system", ("data", "make", "nope"), ["'nope'", "allowed: hopper, walker2d"]),
     # values out of range, up front
     ("num-envs-0", (*SVF, "--dqn.num-envs", "0"), ["num_envs=0", "allowed: an integer >= 1"]),

@@ -333,10 +333,14 @@ def run_verify_sampled(cmd: VerifySampled) -> None:
     run = load(cmd.run_dir)
     res = sampled_checks(run, jax.random.key(cmd.seed), cmd.alpha, cmd.samples, cmd.episodes)
     b, f = res["box"], res["filtered"]
-    rows = [
-        ("box: coverage (h >= 0)", _fraction(b["coverage"])),
-        (f"box: validity({cmd.alpha:g})", _fraction(b["validity"])),
-        (f"box: validity({cmd.alpha:g}) on certified states", _fraction(b["validity_on_certified"])),
+    rows = [("box", "none: a black-box system has no state box to sample")]
+    if b is not None:
+        rows = [
+            ("box: coverage (h >= 0)", _fraction(b["coverage"])),
+            (f"box: validity({cmd.alpha:g})", _fraction(b["validity"])),
+            (f"box: validity({cmd.alpha:g}) on certified states", _fraction(b["validity_on_certified"])),
+        ]
+    rows += [
         (f"filtered random policy ({f['episodes']} episodes): violations", str(f["violations"])),
         ("filtered states: coverage", _fraction(f["coverage"])),
         (f"filtered states: validity({cmd.alpha:g})", _fraction(f["validity"])),

@@ -160,10 +160,10 @@ METHODS: dict[str, Method] = {
         ),
         Method(
             name="svf-offline",
-            summary="safe value function from offline MuJoCo data (CQL or TD3+BC critic)",
+            summary="safe value function from offline data of a black-box system (CQL or TD3+BC critic)",
             config_type=svf_offline.OfflineConfig,
             presets=svf_offline.PRESETS,
-            preset=lambda name, env: svf_offline.preset(name or "quick"),
+            preset=lambda name, env: svf_offline.preset(name or "quick", env or tuning.svf_offline.DEFAULT_ENV),
             module=svf_offline,
             default_out="runs/svf-offline",
             applies=Applies(("no", "no", "yes", "no", "yes"), "a dataset (barrax data make, or any Minari dataset)"),

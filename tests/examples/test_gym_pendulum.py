@@ -188,7 +188,6 @@ def test_filtered_checks_count_violations_and_validity_on_visited_states(run_dir
         barrax.svf.offline.filtered_checks(run, seed=0, alpha=0.0)
 
 
-@pytest.mark.xfail(strict=True, reason="needs the verify/sampled.py and cli.py diff for black-box runs (issue 45 report)")
 def test_cli_verify_sampled_on_a_black_box_run(cli, run_dir):
     proc = cli("verify", "sampled", str(run_dir), "--episodes", "10", "--samples", "200")
     assert "filtered random policy (10 episodes): violations" in proc.stdout

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
+from .._errors import BarraxError
 from ..envs import SafeEnv, SafetySpec
 
 
@@ -67,11 +68,18 @@ def sampled_checks(run, key: PRNGKeyArray, alpha: float = 0.9, samples: int = 10
 
     `run` is anything `barrax.load` returns for a system with JAX dynamics (it needs `.env_id`, `.certificate`,
     `.safety_filter`). Validity here is the paper's rho: some action keeps h(s') >= (1 - alpha) h(s).
+
+    A run on a black-box system (an svf-offline run on a `GymSystem`) has no state box to sample and no dynamics to
+    evaluate off its episodes: `box` is None, and coverage and validity are measured on up to `samples` states that
+    its filtered episodes on the gymnasium env visit (`svf.offline.filtered_checks`, capped at the run's
+    `validity_states`: each state costs a simulator copy per candidate action).
     """
-    from ..envs import make_jax
+    from ..envs import GymSystem, make, make_jax
     from ..evaluate import rollout
     from ..policies import Uniform
 
+    if isinstance(make(run.env_id), GymSystem):
+        return _black_box_checks(run, key, alpha, samples, episodes)
     env = make_jax(run.env_id)
     k_box, k_roll = jax.random.split(key)
     cert = lambda s: run.certificate(s[None])[0]
@@ -96,5 +104,25 @@ def sampled_checks(run, key: PRNGKeyArray, alpha: float = 0.9, samples: int = 10
             "violations": int(jnp.sum(eps.violations)),
             "coverage": _proportion(jnp.sum(h_visit >= 0), visited.shape[0]),
             "validity": _proportion(jnp.sum(ok_visit), visited.shape[0]),
+        },
+    }
+
+
+def _black_box_checks(run, key: PRNGKeyArray, alpha: float, samples: int, episodes: int) -> dict:
+    """`sampled_checks` of a run on a black-box system: its filtered episodes and their states only."""
+    from ..svf.offline import filtered_checks
+
+    if not hasattr(run, "critic"):
+        raise BarraxError(f"sampled checks on a black-box system need an svf-offline run; {run.run_dir} is a {run.method} run")
+    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+    c = filtered_checks(run, seed, alpha, episodes, min(samples, run.config.validity_states))
+    return {
+        "alpha": alpha,
+        "box": None,
+        "filtered": {
+            "episodes": episodes,
+            "violations": c["violations"],
+            "coverage": _proportion(c["certified"], c["states"]),
+            "validity": _proportion(c["valid"], c["states"]),
         },
     }
