@@ -25,7 +25,6 @@ CELLS = {  # (example factory, method): extra `barrax train` flags
     ("double_integrator.py:make", "svf"): [],
     ("double_integrator.py:make_continuous", "svf"): [],
     ("double_integrator.py:make_continuous", "crabs"): ["--controller", "lqr"],
-    ("double_integrator.py:make_continuous", "soft-barrier"): [],
     ("noisy_point.py:make", "svf"): [],
     ("noisy_point.py:make", "soft-barrier"): [],
 }

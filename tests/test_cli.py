@@ -111,7 +111,8 @@ def test_envs_table_lists_every_system(cli):
     "args,message",
     [
         (["train", "svf", "--env", "nope"], "unknown env 'nope'; allowed: cartpole-balance"),
-        (["train", "svf", "--env", "pendulum-upright"], "needs discrete actions; pendulum-upright has Box"),
+        (["train", "svf", "--env", "hopper"], "unknown JAX env (this needs known dynamics) 'hopper'"),
+        (["train", "svf", "--env", "pendulum-upright", "--box-actions", "1"], "bad box_actions 1; allowed: an integer >= 2"),
         (["train", "svf", "--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick"),
         (["train", "svf", "--dqn.total-stepz", "5"], "--dqn.total-stepz"),
         (["train", "svf", "--dqn.total-steps", "many"], "many"),

@@ -27,7 +27,7 @@ def test_verify_errors_are_one_line_and_nonzero(cli, tmp_path):
         (("verify", "prove", str(tmp_path / "missing")), "does not exist"),
         (("verify", "prove", str(tmp_path), "--budget", "-1"), "--budget"),
         (("verify", "sampled", str(tmp_path), "--alpha", "2"), "alpha"),
-        (("train", "crabs-pretrain", "--env", "cartpole-balance", "--out", str(tmp_path / "x")), "shipped safe controller"),
+        (("train", "crabs-pretrain", "--env", "cartpole-balance", "--out", str(tmp_path / "x")), "needs a continuous action box"),
     ]:
         proc = cli(*args, check=False)
         assert proc.returncode == 2, (args, proc.stderr)

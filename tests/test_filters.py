@@ -92,7 +92,7 @@ def _space(run):
 def _box_obs(run, u: np.ndarray) -> np.ndarray:
     """A state of the run's box (JAX systems) or a plausible observation (MuJoCo) from uniforms u in [0, 1]."""
     system = barrax.make(run.env_id)
-    if hasattr(system, "spec"):
+    if isinstance(system, barrax.envs.SafeEnv):
         low, high = np.asarray(system.spec.box_low), np.asarray(system.spec.box_high)
         return (low + u * (high - low)).astype(np.float32)
     return (2 * u - 1).astype(np.float32)

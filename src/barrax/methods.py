@@ -156,7 +156,9 @@ METHODS: dict[str, Method] = {
             preset=lambda name, env: soft_barrier_train.preset(name or "quick", env or tuning.soft_barrier.DEFAULT_ENV),
             module=soft_barrier_trained,
             default_out="runs/soft-barrier",
-            applies=Applies(("yes", "yes", "no", "no", "yes"), "nothing more (generic settings for a new system)"),
+            applies=Applies(
+                ("no: needs a diffusion", "yes", "no", "no", "yes"), "nothing more (generic settings for a new system)"
+            ),
         ),
         Method(
             name="svf-offline",

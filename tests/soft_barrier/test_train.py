@@ -190,6 +190,8 @@ def test_model_dt_must_be_the_systems():
         bad.validate()
     with pytest.raises(BarraxError, match="needs a continuous action box; cartpole-balance has Discrete"):
         sbt.SoftBarrierConfig(env="cartpole-balance").validate()
+    with pytest.raises(BarraxError, match="needs a stochastic system .*; pendulum-upright is deterministic"):
+        sbt.SoftBarrierConfig(env="pendulum-upright").validate()
 
 
 def test_cli_rejects_an_unknown_env_and_preset_in_one_line(cli):

@@ -13,7 +13,7 @@ def test_paper_preset_is_the_original_budget_and_hyperparameters():
     assert (d.eps_start, d.eps_end, d.exploration_fraction) == (1.0, 0.05, 0.125)
     assert d.num_envs == 10  # one update per 10 environment steps, the original train_frequency
     assert d.hidden == (120, 84) and d.activation == "elu" and d.bounded
-    assert c.supervised and c.supervised_coef == 1.0 and c.starts == "diverse"
+    assert c.supervised and c.supervised_coef == 1.0 and c.train_env_id == "cartpole-balance-diverse"
     assert abs(c.threshold - 50.0) < 1e-9
     assert d.heads == 2  # our documented deviation
 

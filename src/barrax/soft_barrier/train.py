@@ -156,8 +156,8 @@ class SoftBarrierConfig:
     """Algorithm 1 on one system. "paper" = the paper gives it, "code" = the original code, "ours" otherwise."""
 
     env: str = tuning.soft_barrier.DEFAULT_ENV
-    """The system: a JAX system with a `Box` action space, stochastic or not (shipped: sde2d, cartpole-sde, rocket, uav;
-    or a user's own, with the generic settings of `barrax.tuning.soft_barrier`)."""
+    """The system: a stochastic JAX system (a diffusion; Euler-Maruyama steps) with a `Box` action space (shipped:
+    sde2d, cartpole-sde, rocket, uav; or a user's own, with the generic settings of `barrax.tuning.soft_barrier`)."""
     nominal: str = "auto"
     """A fixed feedback s -> action added to the policy's output: `auto` (the shipped system's, e.g. the rocket's PD;
     none elsewhere), `none`, or an import path `module:attr` / `path/to/file.py:attr` naming a JAX function."""
@@ -209,6 +209,11 @@ class SoftBarrierConfig:
         env = make_jax(self.env)
         if not isinstance(env.action_space, Box):
             raise BarraxError(f"the soft barrier needs a continuous action box; {self.env} has {env.action_space.describe()}")
+        if not callable(getattr(env, "step_with_noise", None)):
+            raise BarraxError(
+                f"the soft barrier needs a stochastic system (a SafeEnv with a diffusion, e.g. from_function(..., "
+                f"diffusion=...)); {self.env} is deterministic (for it: crabs or svf)"
+            )
         if self.nominal != "auto":
             nominal_feedback(self.nominal)
 
