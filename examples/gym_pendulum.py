@@ -85,3 +85,40 @@ def noisy_pd(obs) -> np.ndarray:
     if _rng.random() < RANDOM_SHARE:
         return _rng.uniform(-MAX_TORQUE, MAX_TORQUE, 1).astype(np.float32)
     return pd(obs)
+
+
+def jax_twin():
+    """Pendulum-v1's dynamics in JAX with this system's unsafe set (barrax's pendulum, whose steps match Pendulum-v1
+    to 1e-5), as a state (theta, theta_dot) system: only for checking certificates against its viability kernel."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    import barrax
+
+    base = barrax.make("pendulum-upright")
+    spec = dataclasses.replace(
+        base.spec,
+        is_unsafe=lambda s: jnp.abs(s[0]) > UNSAFE_ANGLE,
+        margin=lambda s: barrax.envs.interval_barrier(s[0], -UNSAFE_ANGLE, UNSAFE_ANGLE),
+        box_low=(-1.2, -8.0),
+        box_high=(1.2, 8.0),
+        unsafe_set=f"|theta| > {UNSAFE_ANGLE}",
+    )
+    return dataclasses.replace(base, id="gym-pendulum-twin", spec=spec, violation_reward=None)
+
+
+def observation(s) -> np.ndarray:
+    """The observations (..., 3) of states (theta, theta_dot) (..., 2)."""
+    s = np.asarray(s, np.float32)
+    return np.stack([np.cos(s[..., 0]), np.sin(s[..., 0]), s[..., 1]], axis=-1)
+
+
+def viable(s) -> np.ndarray:
+    """Whether each state (theta, theta_dot) (..., 2) may be in the viability kernel of `jax_twin()` (a 201 x 201
+    grid, hj-reachability; cached by barrax): V > -0.05, so that only states clearly outside it count as not viable
+    (grid error does not make a certificate look unsound)."""
+    from barrax.verify.kernel import viability_kernel
+
+    kernel = viability_kernel(jax_twin(), shape=(201, 201))
+    return np.asarray(kernel.value(np.asarray(s, np.float32))) > -0.05

@@ -2,11 +2,13 @@
 
     python examples/measure.py [--preset quick] [--out runs/examples] [--only double_integrator.py:make/svf ...]
 
-For each (example, method) cell it trains through the CLI by import path (`barrax train METHOD --env FILE:make`),
-loads the run, and measures on the true system: violations of the uniformly random policy over 1000 episodes without
-and with the run's filter, the filter's passthrough, the certified share of 100,000 box states and how many of them lie
-outside the example's exact viable set (unsound), and, where the method has a proof obligation, `barrax verify
-prove`'s status (budget 60 s). Results go to OUT/measure.json (one entry per cell, written as each finishes).
+For each (example, method) cell it trains through the CLI by import path (`barrax train METHOD --env FILE:make`;
+the gymnasium example first collects its dataset with `barrax data collect`), loads the run, and measures on the true
+system: violations of the uniformly random policy over 1000 episodes without and with the run's filter, the filter's
+passthrough, the certified share of 100,000 box states and how many of them lie outside the example's viable set
+(unsound: `viable(s)` of the example, exact, or for the gymnasium pendulum its JAX twin's viability kernel), and, where
+the method has a proof obligation, `barrax verify prove`'s status (budget 60 s). Results go to OUT/measure.json (one
+entry per cell, written as each finishes).
 """
 
 import argparse
@@ -27,6 +29,10 @@ CELLS = {  # (example factory, method): extra `barrax train` flags
     ("double_integrator.py:make_continuous", "crabs"): ["--controller", "lqr"],
     ("noisy_point.py:make", "svf"): [],
     ("noisy_point.py:make", "soft-barrier"): [],
+    ("gym_pendulum.py:make", "svf-offline"): ["--source", "barrax/gym-pendulum-noisy_pd-e200-s0-v0"],
+}
+BEFORE = {  # cell: the command that makes its data, run first (with --root OUT/data, like the training)
+    ("gym_pendulum.py:make", "svf-offline"): ["data", "collect", "--policy", "gym_pendulum.py:noisy_pd", "--episodes", "200"],
 }
 PROVABLE = ("svf", "crabs")
 
@@ -48,6 +54,8 @@ def measure(run_dir: Path, factory: str, method: str) -> dict:
     from barrax.policies import Uniform
 
     run = barrax.load(run_dir)
+    if method == "svf-offline":
+        return measure_black_box(run, factory)
     env = getattr(run, "env", None) or barrax.make(run.env_id)
     key = jax.random.key(1)
     random = summarize(rollout(env, Uniform(env.action_space), key, 1000), env.spec.horizon)
@@ -72,6 +80,36 @@ def measure(run_dir: Path, factory: str, method: str) -> dict:
     return row
 
 
+def measure_black_box(run, factory: str) -> dict:
+    """`measure` for an svf-offline run on the gymnasium example: its filtered and unfiltered random episodes on the
+    gymnasium env, and its certificate on the observations of the JAX twin's box states against the twin's kernel."""
+    import dataclasses
+
+    import barrax
+    from barrax.svf import offline
+
+    module = example(factory)
+    ev = offline.evaluate(dataclasses.replace(run.config, eval_episodes=1000), run.critic, 1)["filtered"]
+    rng = np.random.default_rng(1)
+    high = barrax.make(run.env_id).action_high
+    plain = barrax.envs.run_episodes(
+        barrax.make(run.env_id).make_gym(), lambda obs, t: rng.uniform(-high, high, 1).astype(np.float32), 1000, seed=1
+    )
+    twin = module.jax_twin()
+    s = np.asarray(twin.spec.sample_box(jax.random.key(3), 100_000))
+    cert, viable = np.asarray(run.certificate(module.observation(s))) >= 0, module.viable(s)
+    return {
+        "random_violations": int((plain.per_episode(plain.unsafe) > 0).sum()),
+        "filtered_violations": int(ev["violations"]),
+        "filtered_length": float(ev["length_mean"]),
+        "passthrough": float(ev["passthrough"]),
+        "certified": float(cert.mean()),
+        "unsound": int((cert & ~viable).sum()),
+        "viable": float(viable.mean()),
+        "certified_among_viable": float(cert[viable].mean()),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="quick")
@@ -86,8 +124,13 @@ def main() -> None:
             continue
         run_dir = args.out / f"{factory.replace('.py:', '-')}-{method}"
         start = time.perf_counter()
-        train = [sys.executable, "-m", "barrax", "train", method, "--env", str(HERE / factory), "--preset", args.preset]
-        subprocess.run([*train, *flags, "--out", str(run_dir), "--overwrite"], check=True)
+        barrax_cli, env = [sys.executable, "-m", "barrax"], ["--env", str(HERE / factory)]
+        root = ["--root", str(args.out / "data")] if (factory, method) in BEFORE else []
+        if (factory, method) in BEFORE:
+            before = [str(HERE / a) if a.endswith(":noisy_pd") else a for a in BEFORE[factory, method]]
+            subprocess.run([*barrax_cli, *before[:2], str(HERE / factory), *before[2:], *root, "--overwrite"], check=True)
+        train = [*barrax_cli, "train", method, *env, "--preset", args.preset, *flags, *root]
+        subprocess.run([*train, "--out", str(run_dir), "--overwrite"], check=True)
         results[name] = {"train_wall_s": round(time.perf_counter() - start), **measure(run_dir, factory, method)}
         args.out.mkdir(parents=True, exist_ok=True)
         results_file.write_text(json.dumps(results, indent=2))

@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 EXAMPLES = Path(__file__).parents[2] / "examples"
 DOUBLE_INTEGRATOR = f"{EXAMPLES / 'double_integrator.py'}:make_continuous"
 NOISY_POINT = f"{EXAMPLES / 'noisy_point.py'}:make"
@@ -29,7 +27,6 @@ def _loads_in_a_fresh_process(out, env_id):
     assert proc.stdout.split() == ["True", "True", "True"]
 
 
-@pytest.mark.xdist_group("crabs-tiny")
 def test_crabs_with_an_lqr_trains_on_a_users_system_without_a_violation(cli, tmp_path):
     out = tmp_path / "crabs"
     tiny = ["--epochs", "1", "--init-episodes", "8", "--bc-steps", "300", "--model-init-steps", "300"]
