@@ -193,3 +193,15 @@ def test_cli_verify_sampled_on_a_black_box_run(cli, run_dir):
     assert "filtered random policy (10 episodes): violations" in proc.stdout
     saved = json.loads((run_dir / "verify" / "sampled-alpha0.9.json").read_text())
     assert saved["box"] is None and saved["filtered"]["validity"]["of"] <= 200
+
+
+def test_the_certificate_never_certifies_an_unsafe_observation(run_dir):
+    run = barrax.load(run_dir)
+    theta = np.linspace(-np.pi, np.pi, 721, dtype=np.float32)
+    speeds = np.linspace(-8, 8, 33, dtype=np.float32)
+    th, sp = (a.ravel() for a in np.meshgrid(theta, speeds))
+    obs = np.stack([np.cos(th), np.sin(th), sp], axis=-1)
+    unsafe = np.abs(th) > gp.UNSAFE_ANGLE + 1e-4
+    h = np.asarray(run.certificate(obs))
+    assert np.all(h[unsafe] < 0) and np.isfinite(h).all()
+    assert (h[~unsafe] >= 0).any()  # it still certifies some safe observations

@@ -359,8 +359,12 @@ def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, epis
 
 
 class SvfOfflineRun(Run):
-    """A restored offline SVF run: certificate h(obs) = Q(obs, pi(obs)) - R, the actor as `policy`, and the
-    value-threshold `filter` (the nominal action unless Q(obs, nominal) < R, then the actor's), on gymnasium obs."""
+    """A restored offline SVF run: certificate h(obs) = Q(obs, pi(obs)) - R, and -R (a zero-one value of 0) on an
+    observation the system's `is_unsafe` marks, the actor as `policy`, and the value-threshold `filter` (the nominal
+    action unless Q(obs, nominal) < R, then the actor's), on gymnasium obs.
+
+    Why the unsafe case: no transition of the data starts from an unsafe observation (episodes end there), so the
+    critic's value there is extrapolation, and it can exceed R (measured on the gymnasium pendulum example)."""
 
     method = "svf-offline"
 
@@ -369,7 +373,11 @@ class SvfOfflineRun(Run):
         self.env_id = config.env
         system = make_gym_system(config.env)
         self.safety_filter = ValueThresholdFilter(critic, jnp.asarray(config.threshold, jnp.float32), system.action_space)
-        h = lambda o: critic.q_value(o, critic.safe_action(o)) - config.threshold  # noqa: E731
+        threshold, unsafe = jnp.float32(config.threshold), system.is_unsafe
+
+        def h(o):
+            return jnp.where(unsafe(o), -threshold, critic.q_value(o, critic.safe_action(o)) - threshold)
+
         self._serve(h, critic.safe_action, self.safety_filter, system.obs_dim)
 
 
