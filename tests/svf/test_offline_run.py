@@ -87,7 +87,9 @@ def test_the_run_filters_gym_observations_by_the_critic_threshold(run):
         obs, *_ = env.step(np.asarray(action))
     h = loaded.certificate(np.stack([obs, obs]))
     assert h.shape == (2,)
-    np.testing.assert_allclose(float(h[0]), float(loaded.critic.q_value(obs, loaded.policy(obs))) - threshold, atol=1e-5)
+    q = float(loaded.critic.q_value(obs, loaded.policy(obs)))
+    fallen = bool(barrax.make(loaded.env_id).is_unsafe(obs))  # no data starts from an unsafe observation: h = -R
+    np.testing.assert_allclose(float(h[0]), -threshold if fallen else q - threshold, atol=1e-5)
     # bounded critic: 0 <= Q <= 1 / (1 - gamma)
     assert -threshold - 1e-4 <= float(h[0]) <= 1 / (1 - loaded.config.gamma) - threshold + 1e-4
 
