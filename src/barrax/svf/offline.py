@@ -88,12 +88,12 @@ class OfflineConfig:
         return self.threshold_fraction / (1.0 - self.gamma)
 
     def validate(self) -> None:
+        make_gym_system(self.env)  # an unknown env, or one with JAX dynamics, names the black-box systems
         if self.source is None and self.env not in datasets.behaviour.SYSTEMS:
             raise BarraxError(
                 f"{unknown('env', self.env, datasets.behaviour.SYSTEMS)} (the systems with `barrax data make` datasets); "
                 f"for another black-box system pass --source DATASET, e.g. one `barrax data collect {self.env}` made"
             )
-        make_gym_system(self.env)  # an unknown env, or one with JAX dynamics, names the black-box systems
         if self.dataset not in datasets.KINDS:
             raise unknown("dataset", self.dataset, datasets.KINDS)
         if self.data_preset not in datasets.DATA_PRESETS:
