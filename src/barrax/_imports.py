@@ -22,6 +22,11 @@ def is_import_path(name: str) -> bool:
     return ":" in name
 
 
+def is_file_target(target: str) -> bool:
+    """Whether the module part of an import path names a Python file (`path/to/file.py`) rather than a module."""
+    return target.endswith(".py") or "/" in target or "\\" in target
+
+
 def _file_module(path: str, name: str, what: str):
     """The module of the Python file `path` (outside any package), under a stable name derived from its path."""
     file = Path(path).expanduser()
@@ -45,7 +50,7 @@ def _file_module(path: str, name: str, what: str):
 
 
 def _module(target: str, name: str, what: str):
-    if target.endswith(".py") or "/" in target or "\\" in target:
+    if is_file_target(target):
         return _file_module(target, name, what)
     try:
         return importlib.import_module(target)

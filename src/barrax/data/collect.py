@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
+from .._imports import import_callable
 from ..envs import run_episodes
 
 
@@ -50,41 +51,6 @@ ACTION_TOLERANCE = 1e-6
 """How far outside the action box a policy's action may be (float rounding) before it is an error."""
 
 
-def _module_of(target: str, spec: str):
-    """The module `target` of the policy import path `spec`: a dotted module, or a Python file outside any package."""
-    import hashlib
-    import importlib
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    if not (target.endswith(".py") or "/" in target or "\\" in target):
-        try:
-            return importlib.import_module(target)
-        except ModuleNotFoundError as e:
-            raise BarraxError(f"policy {spec!r}: module {e.name or target!r} not found") from e
-        except Exception as e:
-            raise BarraxError(f"policy {spec!r}: importing {target!r} raised {type(e).__name__}: {e}") from e
-    file = Path(target).expanduser()
-    if not file.is_file():
-        raise BarraxError(f"policy {spec!r}: file {target!r} not found (from {Path.cwd()})")
-    resolved = file.resolve()
-    name = f"barrax_policy_{resolved.stem}_{hashlib.sha1(str(resolved).encode()).hexdigest()[:10]}"
-    if name in sys.modules:
-        return sys.modules[name]
-    found = importlib.util.spec_from_file_location(name, resolved)
-    if found is None or found.loader is None:
-        raise BarraxError(f"policy {spec!r}: cannot import {target!r} as a Python file")
-    module = importlib.util.module_from_spec(found)
-    sys.modules[name] = module
-    try:
-        found.loader.exec_module(module)
-    except Exception as e:
-        del sys.modules[name]
-        raise BarraxError(f"policy {spec!r}: importing {target!r} raised {type(e).__name__}: {e}") from e
-    return module
-
-
 def load_policy(spec: str) -> Callable:
     """The policy `spec` names: an import path `module:fn` or `path/to/file.py:fn` of a callable obs -> action.
 
@@ -95,14 +61,7 @@ def load_policy(spec: str) -> Callable:
     target, _, attr = spec.rpartition(":")
     if not target or not attr:
         raise BarraxError(f"policy {spec!r}: expected {RANDOM!r} or an import path module:fn or path/to/file.py:fn")
-    obj = _module_of(target, spec)
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            raise BarraxError(f"policy {spec!r}: {target!r} has no attribute {attr!r}")
-        obj = getattr(obj, part)
-    if not callable(obj):
-        raise BarraxError(f"policy {spec!r}: {target}:{attr} is not callable (a {type(obj).__name__})")
-    return obj
+    return import_callable(spec, "policy")
 
 
 def _checked(policy: Callable, spec: str, high: np.ndarray) -> Callable:

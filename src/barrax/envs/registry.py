@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from .._errors import BarraxError, unknown
-from .._imports import import_callable, is_import_path
+from .._imports import import_callable, is_file_target, is_import_path
 from ._base import SafeEnv
 from .cartpole import make_cartpole_balance
 from .cartpole_sde import make_cartpole_sde
@@ -190,12 +190,8 @@ def source(env_id: str) -> str:
     if is_import_path(env_id):
         target, _, attr = env_id.rpartition(":")
         file = Path(target).expanduser()
-        return f"import path {file.resolve()}:{attr}" if _is_file_path(target) and file.is_file() else "import path"
+        return f"import path {file.resolve()}:{attr}" if is_file_target(target) and file.is_file() else "import path"
     return "unknown"
-
-
-def _is_file_path(target: str) -> bool:
-    return target.endswith(".py") or "/" in target or "\\" in target
 
 
 def importable(obj) -> str | None:
@@ -216,7 +212,7 @@ def check_recipe(env_id: str, recorded: str | None = None) -> None:
     if is_import_path(env_id):
         target = env_id.rpartition(":")[0]
         made = (recorded or "").removeprefix("import path ")
-        if _is_file_path(target) and not Path(target).expanduser().is_file() and made != env_id and ":" in made:
+        if is_file_target(target) and not Path(target).expanduser().is_file() and made != env_id and ":" in made:
             raise BarraxError(
                 f"env {env_id!r}: file {target!r} not found from {Path.cwd()}; the run was made with {made}: run from "
                 f"the directory it was made in, or name the system by an absolute path or a module"

@@ -27,4 +27,4 @@ _MUJOCO: dict[str, dict[str, Any]] = {
 BUDGETS: dict[str, dict[str, dict[str, Any]]] = {"hopper": _MUJOCO, "walker2d": _MUJOCO}
 """Per system and budget, the changes to the generic budget (`barrax.svf.offline.BUDGETS`): the shipped MuJoCo
 systems train on the `barrax data make` dataset of the budget's own size, with 2x256 nets and rl-cbf-2's actor
-learning rate at `quick` and `standard` (the settings their reported numbers were measured with)."""
+learning rate at `quick` and `standard` (rl-cbf-2's sizes; docs/notes/svf-offline-results.md)."""
