@@ -20,9 +20,10 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from ._errors import BarraxError, unknown
+from .checkpoints import DEFAULT_EVERY, Checkpointing
 from .methods import METHODS, Method
 from .methods import get as get_method
-from .runs import check_out
+from .runs import check_out, is_unfinished
 
 console = Console(stderr=True)
 T = TypeVar("T")
@@ -200,6 +201,16 @@ def _train_command(method: Method) -> type:
         ("out", Annotated[Path, tyro.conf.arg(help="Run directory to create.")], Path(method.default_out)),
         ("overwrite", Annotated[bool, tyro.conf.arg(help="Replace `out` if it is a barrax run.")], False),
     ]
+    if method.resumable:
+        fields += [
+            ("resume", Annotated[bool, tyro.conf.arg(help="Continue the unfinished run in `out` from its checkpoint.")], False),
+            (
+                "checkpoint_every",
+                Annotated[str, tyro.conf.arg(help="Checkpoint every N chunks (e.g. 10) or every X seconds (90s, 5m, 1h).")],
+                DEFAULT_EVERY,
+            ),
+            ("keep_checkpoints", Annotated[int, tyro.conf.arg(help="How many of the newest checkpoints to keep.")], 3),
+        ]
     fields += [(o.name, Annotated[o.type, tyro.conf.arg(help=o.help)], o.default) for o in method.options]
     name = "Train" + "".join(part.capitalize() for part in method.name.split("-"))
     return make_dataclass(name, fields, frozen=True, namespace={"__doc__": f"Train {method.summary}."})
@@ -223,8 +234,14 @@ def run_train(args: list[str]) -> None:
     command = _train_command(method)
     cmd = _parse(command, args, f"barrax train {method.name}", default=command(**default))
     cmd.config.validate()  # before the progress bar, so that a bad value is the only line printed
-    check_out(cmd.out, cmd.overwrite)
+    resume = getattr(cmd, "resume", False)
+    if resume and (cmd.out / "config.json").is_file():
+        print(f"{cmd.out} is a finished run: nothing to resume (its report: {cmd.out / 'report.md'})", file=sys.stderr)
+        return
+    check_out(cmd.out, cmd.overwrite, resume)
     options = {o.name: getattr(cmd, o.name) for o in method.options}
+    if method.resumable:
+        options["checkpointing"] = Checkpointing.of(cmd.out, cmd.checkpoint_every, cmd.keep_checkpoints, resume)
     with _progress() as bar:
         label = f"{method.name} {getattr(cmd.config, 'env', '')} seed {cmd.seed}"
         task = bar.add_task(label, total=None)
@@ -234,7 +251,12 @@ def run_train(args: list[str]) -> None:
             note = f" ({note})" if note else ""
             bar.update(task, completed=done, total=total, description=label + note)
 
-        run, evaluation = method.train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, progress, **options)
+        try:
+            run, evaluation = method.train_run(cmd.config, cmd.seed, cmd.out, cmd.overwrite, progress, **options)
+        except KeyboardInterrupt:
+            if method.resumable and is_unfinished(cmd.out):
+                print(f"training state saved in {cmd.out / 'training'}: rerun with --resume to continue", file=sys.stderr)
+            raise
     title, rows = method.report(cmd.config, evaluation)
     tables.show(title, ["metric", "value"], rows, _out())
     console.print(f"run written to {run.run_dir} (report: {run.run_dir / 'report.md'})")

@@ -6,6 +6,7 @@ Adding a method is one `Method` entry in `METHODS` plus its own package: the CLI
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,7 +59,8 @@ class Method:
     """One method: its config, presets and run module.
 
     The run module provides `train_run(config, seed, out, overwrite, progress, **options) -> (run, evaluation)`
-    (`progress(done, total, row=None)` is called as training advances), `restore(run_dir, record) -> run` for
+    (`progress(done, total, row=None)` is called as training advances; a resumable method's also takes
+    `checkpointing=None`, a `barrax.checkpoints.Checkpointing`), `restore(run_dir, record) -> run` for
     `barrax.load`, `summary(config, evaluation) -> (title, rows)` for the CLI's table, and optionally
     `progress_note(row) -> str`. They are looked up when called, so the module stays the one place they live.
 
@@ -94,6 +96,12 @@ class Method:
         if preset is not None and preset not in self.presets:
             raise unknown(f"{self.name} preset", preset, self.presets or ["none: the config's defaults"])
         return merged(self.preset(preset, env), {"env": env} if env is not None else {}, changes)
+
+    @property
+    def resumable(self) -> bool:
+        """Whether its `train_run` takes `checkpointing` (a `barrax.checkpoints.Checkpointing`): `--resume` and
+        `--checkpoint-every` apply."""
+        return "checkpointing" in inspect.signature(self.module.train_run).parameters
 
     def train_run(self, config, seed: int, out: Path, overwrite: bool, progress: Callable, **options):
         return self.module.train_run(config, seed, out, overwrite, progress, **options)

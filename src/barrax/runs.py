@@ -25,6 +25,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, Shaped
 
 from ._batch import over_leading_axes
 from ._errors import BarraxError
+from .checkpoints import TRAINING_DIR
 from .provenance import provenance
 
 FORMAT_VERSION = 1
@@ -111,12 +112,20 @@ def is_output(path: Path | str) -> bool:
     return isinstance(record, dict) and "method" in record and "format" in record
 
 
-def check_out(out: Path | str, overwrite: bool = False) -> Path:
+def is_unfinished(path: Path | str) -> bool:
+    """Whether `path` holds a run that started training with checkpoints and was not written yet: a `training/run.json`
+    and no `config.json` (`barrax train ... --resume` continues it)."""
+    path = Path(path)
+    return (path / TRAINING_DIR / "run.json").is_file() and not (path / "config.json").exists()
+
+
+def check_out(out: Path | str, overwrite: bool = False, resume: bool = False) -> Path:
     """Check, before any work, that a run or report can be written to `out`; returns `out` as a Path.
 
     Arguments:
         out: the directory to create (or to replace, with `overwrite`).
         overwrite: allow replacing an existing barrax run or report, or an empty directory.
+        resume: allow an unfinished run (`is_unfinished`), which the training continues.
 
     Raises:
         BarraxError: `out` has no name (`''`, `.`, `..`), an ancestor is not a directory or the nearest existing one
@@ -134,14 +143,21 @@ def check_out(out: Path | str, overwrite: bool = False) -> Path:
         raise BarraxError(f"cannot write {out}: {parent} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise BarraxError(f"cannot write {out}: {parent} is not writable")
+    if resume and out.is_dir() and not out.is_symlink() and is_unfinished(out):
+        return out
     if out.exists() or out.is_symlink():
+        if is_unfinished(out) and not overwrite:
+            raise BarraxError(
+                f"{out} holds an unfinished run (training checkpoints in {out / TRAINING_DIR}); pass --resume to continue "
+                "it, --overwrite to start over, or choose another --out"
+            )
         if not overwrite:
             raise BarraxError(f"{out} already exists; choose another --out or pass --overwrite")
         if not out.is_dir() or out.is_symlink():
             raise BarraxError(
                 f"{out} is not a directory; --overwrite replaces only a barrax run or report, or an empty directory"
             )
-        if not is_output(out) and any(out.iterdir()):
+        if not is_output(out) and not is_unfinished(out) and any(out.iterdir()):
             raise BarraxError(
                 f"{out} is not a barrax run or report (no config.json run record, no results.json) and not empty; "
                 "--overwrite replaces only those: choose another --out or remove it yourself"
@@ -171,13 +187,16 @@ class RunWriter:
     An experiment report's `results.json` gets a `provenance` key at commit (`provenance`, from this writer's opening).
     """
 
-    def __init__(self, out: Path | str, overwrite: bool = False):
+    def __init__(self, out: Path | str, overwrite: bool = False, resume: bool = False):
         self.started = time.time()
-        self.out = check_out(out, overwrite)
+        self.out = check_out(out, overwrite, resume)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         _remove_orphans(self.out)
         self.tmp: Path | None = Path(tempfile.mkdtemp(dir=self.out.parent, prefix=f".{self.out.name}.partial.{os.getpid()}."))
         self.overwrite = overwrite
+        self.training: Path | None = None
+        """The run's training checkpoints (`OUT/training`, set by a training loop that checkpoints): `commit` moves
+        them into the run directory."""
 
     def _open(self) -> Path:
         """The temporary directory. Raises BarraxError once the run was committed (or kept aside)."""
@@ -213,8 +232,11 @@ class RunWriter:
         self._seal()
         tmp = self._open()
         _stamp_report(tmp, self.started)
+        if self.training is not None and self.training.is_dir():
+            os.replace(self.training, tmp / TRAINING_DIR)  # `out` now holds nothing of this run's but an empty folder
         if self.out.exists() or self.out.is_symlink():
-            replaceable = self.overwrite and self.out.is_dir() and (is_output(self.out) or not any(self.out.iterdir()))
+            empty = self.out.is_dir() and not self.out.is_symlink() and not any(self.out.iterdir())
+            replaceable = empty or (self.overwrite and self.out.is_dir() and is_output(self.out))
             if not replaceable:
                 kept = self.out.with_name(f"{self.out.name}.unsaved-{os.getpid()}-{tmp.name.rsplit('.', 1)[-1]}")
                 os.replace(tmp, kept)

@@ -16,6 +16,7 @@ import numpy as np
 from .. import tuning
 from .._config import check_fields, integer, merged
 from .._errors import BarraxError, unknown
+from ..checkpoints import Checkpointing
 from ..envs import Box, Discrete, SafeEnv, SafetySpec, env_ids, make_jax
 from ..envs.discretised import discretised
 from ..evaluate import rollout, summarize
@@ -174,8 +175,17 @@ def learner(config: SvfConfig) -> DQN:
     return DQN(zero_one(env), config.dqn, aux_loss=aux)
 
 
-def train(config: SvfConfig, seeds: Sequence[int], progress: Callable[[int, int], None] | None = None) -> TrainResult:
-    """Train one Q-network per seed, all seeds vmapped in one jitted scan; `progress(done, total)` between chunks."""
+def train(
+    config: SvfConfig,
+    seeds: Sequence[int],
+    progress: Callable[[int, int], None] | None = None,
+    checkpointing: Checkpointing | None = None,
+) -> TrainResult:
+    """Train one Q-network per seed, all seeds vmapped in one jitted scan; `progress(done, total)` between chunks.
+
+    With `checkpointing`, the whole DQN state (networks, optimiser, replay buffers, environments, keys) is checkpointed
+    at its interval and a resumed run continues from the newest checkpoint, ending where the uninterrupted run ends.
+    """
     config.validate()
     dqn = learner(config)
     c = config.dqn
@@ -184,22 +194,26 @@ def train(config: SvfConfig, seeds: Sequence[int], progress: Callable[[int, int]
     keys = jnp.stack([jax.random.key(s) for s in seeds])
     state = jax.vmap(dqn.init)(keys)
     run = eqx.filter_jit(jax.vmap(lambda st: dqn.run_chunk(st, per_chunk)))
-    metrics, start = [], time.perf_counter()
+    start = time.perf_counter()
 
     def check(i, m):
         step = (i + 1) * per_chunk * c.num_envs
         if step > c.learning_starts and not np.all(np.isfinite(m["td_loss"])):
             raise BarraxError(f"training diverged on {config.train_env_id} at step {step}: TD loss {m['td_loss']}")
 
-    def record(done, _, m):
-        step = done * per_chunk * c.num_envs
-        for j, seed in enumerate(seeds):
-            metrics.append(
-                {"seed": seed, "step": step, "wall_time": time.perf_counter() - start, **{k: float(v[j]) for k, v in m.items()}}
-            )
+    def timed(done, _, m):
+        m["wall_time"] = time.perf_counter() - start  # kept in the row, so a resumed run's restored rows keep theirs
 
-    state, _ = run_chunks(lambda st, _: run(st), state, n_chunks, check=check, on_chunk=record, progress=progress)
+    state, rows = run_chunks(
+        lambda st, _: run(st), state, n_chunks, check=check, on_chunk=timed, progress=progress, checkpoints=checkpointing
+    )
     jax.block_until_ready(state.params)
+    metrics = [
+        {"seed": seed, "step": (i + 1) * per_chunk * c.num_envs, "wall_time": float(row["wall_time"])}
+        | {k: float(v[j]) for k, v in row.items() if k != "wall_time"}
+        for i, row in enumerate(rows)
+        for j, seed in enumerate(seeds)
+    ]
     return TrainResult(state.params, metrics, list(seeds), time.perf_counter() - start, n_chunks * per_chunk * c.num_envs)
 
 

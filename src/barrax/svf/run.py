@@ -9,6 +9,7 @@ from pathlib import Path
 import equinox as eqx
 import jax
 
+from ..checkpoints import Checkpointing, begin
 from ..report import figures, tables
 from ..rl import QNetwork
 from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
@@ -75,11 +76,20 @@ def train_run(
     out: Path | str = "runs/svf",
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    checkpointing: Checkpointing | None = None,
 ) -> tuple[SvfRun, dict]:
-    """Train one seed, evaluate it on the true dynamics, write the run directory; returns the run and its metrics."""
+    """Train one seed, evaluate it on the true dynamics, write the run directory; returns the run and its metrics.
+
+    With `checkpointing` the training state is checkpointed in `out/training` (kept in the run), and with its
+    `resume` an unfinished run in `out` continues (`barrax.checkpoints`).
+
+    Raises:
+        BarraxError: an invalid config, an `out` that cannot be written, or a resume with another config."""
     config.validate()
-    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
-        result = train(config, [seed], progress=progress)
+    resume = checkpointing is not None and checkpointing.resume
+    with RunWriter(out, overwrite, resume) as w:  # `out` is checked before training, and the run kept if it appears meanwhile
+        checkpointing = begin(w, checkpointing, "svf", config, seed)
+        result = train(config, [seed], progress=progress, checkpointing=checkpointing)
         q = result.seed_network(0)
         evaluation = evaluate(config, q, jax.random.key(eval_seed(seed)))
         path = save(w, config, q, seed, result.metrics, evaluation, result.wall_time)
