@@ -6,6 +6,7 @@ import contextlib
 import functools
 import inspect
 import io
+import json
 import math
 import os
 import re
@@ -662,6 +663,60 @@ def run_data_info(cmd: DataInfo) -> None:
     tables.show(f"dataset {cmd.source}", ["quantity", "value"], rows, _out())
 
 
+# --- barrax sweep ---------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """Train METHOD over a grid of systems, field values and seeds on Ray (a local Ray unless --address), each cell a
+    run directory under OUT/runs/, with OUT/sweep.json (grid, executor, cell states) and OUT/report.md (mean and std
+    over seeds). Rerunning the same command skips finished cells and resumes unfinished ones from their checkpoints."""
+
+    method: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="METHOD")]
+    """The method (`barrax train --help` lists them)."""
+    env: tuple[str, ...] = ()
+    """Systems (ids or import paths); default: the preset's."""
+    seeds: tuple[int, ...] = (0,)
+    """Training seeds."""
+    preset: str | None = None
+    """The method's named budget (default: its first)."""
+    set: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="FIELD=V1,V2")] = ()
+    """A config field to sweep, FIELD=V1,V2,... (dotted, e.g. dqn.total_steps=6000,12000); repeat for more fields."""
+    out: Path = Path("runs/sweep")
+    """The sweep's directory (created; an existing one must hold the same sweep)."""
+    address: str | None = None
+    """A Ray cluster to use: auto or HOST:PORT (default: start a local Ray in this process)."""
+    cpus_per_task: float = 1.0
+    """CPUs each cell reserves."""
+    gpus_per_task: float = 0.0
+    """GPUs each cell reserves."""
+    max_retries: int = 2
+    """How often a failed or lost cell is run again (resuming from its checkpoint)."""
+    checkpoint_every: str = DEFAULT_EVERY
+    """Each cell's checkpoint interval: N chunks or a time (90s, 5m)."""
+
+
+def run_sweep(cmd: Sweep) -> None:
+    from . import sweep
+    from .report import tables
+
+    method = get_method(cmd.method)
+    if not method.resumable:
+        resumable = [m.name for m in METHODS.values() if m.resumable]
+        raise BarraxError(f"barrax sweep runs resumable methods ({', '.join(resumable)}), not {cmd.method}")
+    executor = sweep.Executor(cmd.address, cmd.cpus_per_task, cmd.gpus_per_task, cmd.max_retries, cmd.checkpoint_every)
+    executor.validate()
+    cells = sweep.grid(method, cmd.env, cmd.seeds, cmd.preset, cmd.set, cmd.out)
+    record = {"envs": list(cmd.env), "seeds": list(cmd.seeds), "preset": cmd.preset, "set": list(cmd.set)}
+    with _progress() as bar:
+        task = bar.add_task(f"sweep {method.name}: {len(cells)} cells", total=len(cells))
+        report = sweep.run(method, cells, cmd.out, executor, record, progress=lambda d, n: bar.update(task, completed=d))
+    state = json.loads((cmd.out / sweep.SWEEP_FILE).read_text())["cells"]
+    rows = [[name, c["state"], str(c.get("attempts", 0))] for name, c in state.items()]
+    tables.show(f"sweep of {method.name}", ["cell", "state", "attempts"], rows, _out())
+    console.print(f"report written to {report}")
+
+
 # --- barrax experiment ----------------------------------------------------------------------------------------------
 
 
@@ -744,6 +799,7 @@ commands:
   verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
   data          make and inspect offline datasets (`barrax data --help`)
   experiment    reproduce a paper's table or figure (`barrax experiment --help`)
+  sweep         train a method over systems, field values and seeds on Ray (`barrax sweep --help`)
 
 `barrax COMMAND --help` shows a command's options.
 """
@@ -772,6 +828,7 @@ def main(argv: list[str] | None = None) -> int:
         "verify": run_verify,
         "data": run_data,
         "experiment": lambda a: run_experiment(_parse(Experiment, a, "barrax experiment")),
+        "sweep": lambda a: run_sweep(_parse(Sweep, a, "barrax sweep")),
     }
     if not args or args[0] in ("-h", "--help"):
         print(USAGE)
