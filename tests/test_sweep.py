@@ -5,13 +5,12 @@ import json
 from pathlib import Path
 
 import pytest
+from resume.crash import barrax as barrax_process
 
 import barrax
 from barrax import BarraxError
 from barrax.methods import get
 from barrax.sweep import grid, parse_set
-
-from resume.crash import barrax as barrax_process
 
 TINY = ["--set", "dqn.learning_starts=1000", "--set", "dqn.chunk_steps=2000", "--set", "eval_episodes=4"]
 TINY += ["--set", "coverage_samples=500"]
@@ -60,7 +59,7 @@ def test_a_sweep_with_killed_workers_finishes_resumed_and_a_rerun_trains_nothing
     assert "dqn.total_steps=4000" in report and "filtered_random.length_mean" in report and "(n=2)" in report
 
     # the retried cell resumed from its checkpoint: it is the uninterrupted run of its config
-    one = "cartpole-balance/dqn.total_steps=6000,dqn.learning_starts=1000,dqn.chunk_steps=2000,eval_episodes=4,coverage_samples=500/seed-1"
+    one = next(n for n, c in cells.items() if c["seed"] == 1 and c["values"]["dqn.total_steps"] == 6000)
     whole = barrax_process(
         "train", "svf", "--seed", "1", "--dqn.total-steps", "6000", "--dqn.learning-starts", "1000",
         "--dqn.chunk-steps", "2000", "--eval-episodes", "4", "--coverage-samples", "500", "--out", str(tmp_path / "whole"),
