@@ -257,6 +257,7 @@ def _connect(executor: Executor) -> dict:
 def _execute(method: Method, cells: list[Cell], state: _State, executor: Executor, options: dict, progress) -> None:
     """Run the unfinished cells as Ray tasks, each retried up to `max_retries` times; the state follows every event."""
     import ray
+    from ray.exceptions import RayError
 
     task = ray.remote(train_cell).options(
         num_cpus=executor.cpus_per_task, num_gpus=executor.gpus_per_task, max_retries=0, retry_exceptions=False
@@ -278,7 +279,7 @@ def _execute(method: Method, cells: list[Cell], state: _State, executor: Executo
         name = running.pop(ready[0])
         try:
             result = ray.get(ready[0])
-        except ray.exceptions.RayError as e:
+        except RayError as e:
             message = str(e).strip().splitlines()[-1][:500] if str(e).strip() else type(e).__name__
             errors = [*state.cells[name].get("errors", []), f"attempt {state.cells[name]['attempts']}: {message}"]
             if state.cells[name]["attempts"] <= executor.max_retries:
