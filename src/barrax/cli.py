@@ -694,6 +694,8 @@ class Sweep:
     """How often a failed or lost cell is run again (resuming from its checkpoint)."""
     checkpoint_every: str = DEFAULT_EVERY
     """Each cell's checkpoint interval: N chunks or a time (90s, 5m)."""
+    vmap_seeds: bool = False
+    """One task trains all seeds of a cell group in one vmapped program (methods that vmap seeds)."""
 
 
 def run_sweep(cmd: Sweep) -> None:
@@ -704,7 +706,9 @@ def run_sweep(cmd: Sweep) -> None:
     if not method.resumable:
         resumable = [m.name for m in METHODS.values() if m.resumable]
         raise BarraxError(f"barrax sweep runs resumable methods ({', '.join(resumable)}), not {cmd.method}")
-    executor = sweep.Executor(cmd.address, cmd.cpus_per_task, cmd.gpus_per_task, cmd.max_retries, cmd.checkpoint_every)
+    executor = sweep.Executor(
+        cmd.address, cmd.cpus_per_task, cmd.gpus_per_task, cmd.max_retries, cmd.checkpoint_every, cmd.vmap_seeds
+    )
     executor.validate()
     cells = sweep.grid(method, cmd.env, cmd.seeds, cmd.preset, cmd.set, cmd.out)
     record = {"envs": list(cmd.env), "seeds": list(cmd.seeds), "preset": cmd.preset, "set": list(cmd.set)}

@@ -103,6 +103,12 @@ class Method:
         `--checkpoint-every` apply."""
         return "checkpointing" in inspect.signature(self.module.train_run).parameters
 
+    @property
+    def vmaps_seeds(self) -> bool:
+        """Whether its run module has `train_runs(config, seeds, outs, checkpointing=None, progress=None)`: several
+        seeds trained in one vmapped program (`barrax sweep --vmap-seeds`)."""
+        return hasattr(self.module, "train_runs")
+
     def train_run(self, config, seed: int, out: Path, overwrite: bool, progress: Callable, **options):
         return self.module.train_run(config, seed, out, overwrite, progress, **options)
 

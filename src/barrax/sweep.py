@@ -29,7 +29,7 @@ from .checkpoints import DEFAULT_EVERY, Checkpointing, config_diff
 from .methods import Method
 from .runs import write_atomic
 
-__all__ = ["SWEEP_FILE", "Cell", "Executor", "grid", "parse_set", "run", "train_cell"]
+__all__ = ["SWEEP_FILE", "Cell", "Executor", "grid", "parse_set", "run", "train_cell", "train_group"]
 
 SWEEP_FILE = "sweep.json"
 
@@ -64,6 +64,7 @@ class Executor:
         gpus_per_task: GPUs a cell reserves.
         max_retries: how many times a failed or lost cell is run again (resuming from its checkpoint).
         checkpoint_every: each cell's checkpoint interval (`barrax.checkpoints.Interval.parse`).
+        vmap_seeds: one task trains all seeds of a group of cells vmapped (methods with `Method.vmaps_seeds`).
     """
 
     address: str | None = None
@@ -71,6 +72,7 @@ class Executor:
     gpus_per_task: float = 0.0
     max_retries: int = 2
     checkpoint_every: str = DEFAULT_EVERY
+    vmap_seeds: bool = False
 
     def validate(self) -> None:
         from .checkpoints import Interval
@@ -254,42 +256,83 @@ def _connect(executor: Executor) -> dict:
     }
 
 
+def train_group(method_name: str, config: Any, seeds: list[int], outs: list[str], training: str, every: str) -> dict:
+    """Several seeds of one cell group, in a Ray worker, vmapped in one program (`Method.train_runs`), the group's
+    training state checkpointed in `training` and resumed from there; returns its timings."""
+    from .checkpoints import Interval
+    from .cli import compilation_cache
+    from .methods import get
+
+    compilation_cache()
+    start = time.time()
+    checkpointing = Checkpointing(Path(training), Interval.parse(every), resume=True)
+    get(method_name).module.train_runs(config, seeds, [Path(o) for o in outs], checkpointing=checkpointing)
+    return {"wall_time": time.time() - start}
+
+
+def _jobs(method: Method, cells: list[Cell], executor: Executor, options: dict) -> list[tuple[list[Cell], Callable]]:
+    """The Ray tasks to run: one per cell, or with `vmap_seeds` one per group of cells that differ only in the seed."""
+    import ray
+
+    resources = {"num_cpus": executor.cpus_per_task, "num_gpus": executor.gpus_per_task}
+    if not executor.vmap_seeds:
+        one = ray.remote(train_cell).options(**resources, max_retries=0, retry_exceptions=False)
+        every = executor.checkpoint_every
+        return [([c], lambda c=c: one.remote(method.name, c.config, c.seed, str(c.out), every, options)) for c in cells]
+    many = ray.remote(train_group).options(**resources, max_retries=0, retry_exceptions=False)
+    groups: dict[str, list[Cell]] = {}
+    for c in cells:
+        groups.setdefault(str(c.out.parent), []).append(c)
+    jobs = []
+    for folder, group in groups.items():
+        seeds, outs = [c.seed for c in group], [str(c.out) for c in group]
+        training = str(Path(folder) / f"training-seeds-{'-'.join(map(str, seeds))}")
+        call = lambda g=group, s=seeds, o=outs, t=training: many.remote(  # noqa: E731
+            method.name, g[0].config, s, o, t, executor.checkpoint_every
+        )
+        jobs.append((group, call))
+    return jobs
+
+
 def _execute(method: Method, cells: list[Cell], state: _State, executor: Executor, options: dict, progress) -> None:
     """Run the unfinished cells as Ray tasks, each retried up to `max_retries` times; the state follows every event."""
     import ray
     from ray.exceptions import RayError
 
-    task = ray.remote(train_cell).options(
-        num_cpus=executor.cpus_per_task, num_gpus=executor.gpus_per_task, max_retries=0, retry_exceptions=False
-    )
-    todo = {c.name: c for c in cells if state.cells[c.name]["state"] != "finished"}
-    running: dict[Any, str] = {}
+    jobs = [
+        (g, call)
+        for g, call in _jobs(method, cells, executor, options)
+        if any(state.cells[c.name]["state"] != "finished" for c in g)
+    ]
+    running: dict[Any, int] = {}
+    attempts = [0] * len(jobs)
 
-    def submit(c: Cell) -> None:
-        attempts = state.cells[c.name]["attempts"] + 1
-        ref = task.remote(method.name, c.config, c.seed, str(c.out), executor.checkpoint_every, options)
-        running[ref] = c.name
-        state.set(c.name, state="running", attempts=attempts)
+    def submit(j: int) -> None:
+        attempts[j] += 1
+        running[jobs[j][1]()] = j
+        for c in jobs[j][0]:
+            state.set(c.name, state="running", attempts=state.cells[c.name]["attempts"] + 1)
 
-    for c in todo.values():
-        submit(c)
-    done = len(cells) - len(todo)
+    for j in range(len(jobs)):
+        submit(j)
+    done = sum(state.cells[c.name]["state"] == "finished" for c in cells)
     while running:
         ready, _ = ray.wait(list(running), num_returns=1)
-        name = running.pop(ready[0])
+        j = running.pop(ready[0])
         try:
             result = ray.get(ready[0])
         except RayError as e:
             message = str(e).strip().splitlines()[-1][:500] if str(e).strip() else type(e).__name__
-            errors = [*state.cells[name].get("errors", []), f"attempt {state.cells[name]['attempts']}: {message}"]
-            if state.cells[name]["attempts"] <= executor.max_retries:
-                state.set(name, errors=errors)
-                submit(todo[name])
-            else:
-                state.set(name, state="failed", errors=errors)
+            failed = attempts[j] > executor.max_retries
+            for c in jobs[j][0]:
+                errors = [*state.cells[c.name].get("errors", []), f"attempt {state.cells[c.name]['attempts']}: {message}"]
+                state.set(c.name, errors=errors, **({"state": "failed"} if failed else {}))
+            if not failed:
+                submit(j)
             continue
-        state.set(name, state="finished", **result)
-        done += 1
+        for c in jobs[j][0]:
+            state.set(c.name, state="finished", **result)
+        done += len(jobs[j][0])
         if progress is not None:
             progress(done, len(cells))
 
@@ -309,6 +352,8 @@ def run(
         BarraxError: another sweep in `out`, Ray unreachable, or cells that failed every attempt (named; the others
             are finished and kept, and rerunning the command retries only those)."""
     executor.validate()
+    if executor.vmap_seeds and not method.vmaps_seeds:
+        raise BarraxError(f"--vmap-seeds: {method.name} trains one seed per run; it applies to methods that vmap seeds")
     out.mkdir(parents=True, exist_ok=True)
     state = _open_state(out, grid_record | {"method": method.name}, cells)
     unfinished = [c for c in cells if state.cells[c.name]["state"] != "finished"]
