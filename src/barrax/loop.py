@@ -14,6 +14,7 @@ from typing import Any, TypeVar
 import jax
 import numpy as np
 
+from . import tracking
 from .checkpoints import Checkpointing, Checkpoints, fault, interruptible
 
 S = TypeVar("S")
@@ -51,6 +52,7 @@ def run_chunks(
         progress: `progress(done, n_chunks)` last, after `on_chunk` (and once after a restore).
         checkpoints: checkpoint the state and the rows so far at its interval and after the last chunk; with
             `resume`, start from its newest checkpoint. SIGINT and SIGTERM save the last finished chunk, then raise.
+            Each chunk's row (after `on_chunk`) also goes to the active tracker, if any (`barrax.tracking.log_chunk`).
 
     Returns:
         `(state, rows)`: the state after the last chunk and one dict of metrics per chunk, in order (a resumed run's
@@ -87,6 +89,8 @@ def _run(step, state, start, n_chunks, rows, check, on_chunk, progress, ck: Chec
             state, done = new, i + 1
             if on_chunk is not None:
                 on_chunk(done, state, host)
+            if ck is not None:  # the run's own loop (its chunk count is the run's step, kept across a resume)
+                tracking.log_chunk(done, host)
             if ck is not None and (ck.due(done) or done == n_chunks):
                 ck.save(done, state, rows)
             if progress is not None:
