@@ -19,6 +19,7 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
+from . import tracking
 from ._errors import BarraxError, unknown
 from .checkpoints import DEFAULT_EVERY, Checkpointing
 from .methods import METHODS, Method
@@ -210,6 +211,14 @@ def _train_command(method: Method) -> type:
                 DEFAULT_EVERY,
             ),
             ("keep_checkpoints", Annotated[int, tyro.conf.arg(help="How many of the newest checkpoints to keep.")], 3),
+            (
+                "log",
+                Annotated[
+                    tuple[str, ...],
+                    tyro.conf.arg(help="jsonl (metrics.jsonl only) and/or tensorboard (also OUT/training/tensorboard)."),
+                ],
+                ("jsonl",),
+            ),
         ]
     fields += [(o.name, Annotated[o.type, tyro.conf.arg(help=o.help)], o.default) for o in method.options]
     name = "Train" + "".join(part.capitalize() for part in method.name.split("-"))
@@ -240,9 +249,11 @@ def run_train(args: list[str]) -> None:
         return
     check_out(cmd.out, cmd.overwrite, resume)
     options = {o.name: getattr(cmd, o.name) for o in method.options}
+    track = contextlib.nullcontext()
     if method.resumable:
         options["checkpointing"] = Checkpointing.of(cmd.out, cmd.checkpoint_every, cmd.keep_checkpoints, resume)
-    with _progress() as bar:
+        track = tracking.active(options["checkpointing"].directory / "tensorboard", tracking.kinds(cmd.log))
+    with track, _progress() as bar:
         label = f"{method.name} {getattr(cmd.config, 'env', '')} seed {cmd.seed}"
         task = bar.add_task(label, total=None)
 
