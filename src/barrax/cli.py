@@ -740,6 +740,35 @@ def run_experiment(cmd: Experiment) -> None:
     console.print(f"report written to {path / 'report.md'}")
 
 
+# --- barrax runs ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Runs:
+    """Compare runs: a table per method of each run's system and seed, the config fields that differ between the runs,
+    its headline numbers, and whether it is finished, unfinished (resumable) or cannot be read."""
+
+    dirs: Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
+    """Run directories, or directories holding runs (searched recursively)."""
+    json: bool = False
+    """Print the comparison as JSON instead of tables."""
+
+
+def run_runs(cmd: Runs) -> None:
+    import json
+
+    from .report import compare, tables
+
+    if not cmd.dirs:
+        raise BarraxError("barrax runs needs at least one DIR: a run directory or a directory holding runs")
+    entries = [compare.describe(d) for d in compare.find(cmd.dirs)]
+    if cmd.json:
+        print(json.dumps(compare.records(entries), indent=2))
+        return
+    for title, headers, rows in compare.tables(entries):
+        tables.show(title, headers, rows, _out())
+
+
 # --- entry point ----------------------------------------------------------------------------------------------------
 
 USAGE = """usage: barrax COMMAND [OPTIONS]
@@ -755,6 +784,7 @@ commands:
   verify        sampled checks, viability kernels and formal proofs (`barrax verify --help`)
   data          make and inspect offline datasets (`barrax data --help`)
   experiment    reproduce a paper's table or figure (`barrax experiment --help`)
+  runs          compare runs: the config fields that differ and headline numbers (`barrax runs DIR [DIR ...]`)
 
 `barrax COMMAND --help` shows a command's options.
 """
@@ -783,6 +813,7 @@ def main(argv: list[str] | None = None) -> int:
         "verify": run_verify,
         "data": run_data,
         "experiment": lambda a: run_experiment(_parse(Experiment, a, "barrax experiment")),
+        "runs": lambda a: run_runs(_parse(Runs, a, "barrax runs")),
     }
     if not args or args[0] in ("-h", "--help"):
         print(USAGE)
