@@ -30,6 +30,7 @@ nav:
       - Soft barriers: methods/soft-barriers.md
       - Verification: methods/verification.md
   - Safety filters: filters.md
+  - Tracking: tracking.md
   - Systems: systems.md
   - Your own system: your-own-system.md
   - API reference: api.md
