@@ -114,8 +114,9 @@ _active: _TensorBoard | None = None
 
 @contextmanager
 def active(logdir: Path | str, log: Sequence[str]) -> Iterator[None]:
-    """Log the chunks of the training loops run inside the block to TensorBoard, if `log` (as `kinds` reads it) has
-    `tensorboard`; the event file is closed when the block ends, also on an exception or KeyboardInterrupt.
+    """Log the chunks of the run trained inside the block (those of its checkpointed loop, `barrax.loop.run_chunks`)
+    to TensorBoard, if `log` (as `kinds` reads it) has `tensorboard`; the event file is closed when the block ends,
+    also on an exception or KeyboardInterrupt.
 
     Arguments:
         logdir: the event files' folder (the CLI's: `OUT/training/tensorboard`).
