@@ -20,6 +20,7 @@ import tyro
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
+from . import tracking
 from ._errors import BarraxError, unknown
 from .checkpoints import DEFAULT_EVERY, Checkpointing
 from .methods import METHODS, Method
@@ -211,6 +212,14 @@ def _train_command(method: Method) -> type:
                 DEFAULT_EVERY,
             ),
             ("keep_checkpoints", Annotated[int, tyro.conf.arg(help="How many of the newest checkpoints to keep.")], 3),
+            (
+                "log",
+                Annotated[
+                    tuple[str, ...],
+                    tyro.conf.arg(help="jsonl (metrics.jsonl only) and/or tensorboard (also OUT/training/tensorboard)."),
+                ],
+                ("jsonl",),
+            ),
         ]
     fields += [(o.name, Annotated[o.type, tyro.conf.arg(help=o.help)], o.default) for o in method.options]
     name = "Train" + "".join(part.capitalize() for part in method.name.split("-"))
@@ -241,9 +250,11 @@ def run_train(args: list[str]) -> None:
         return
     check_out(cmd.out, cmd.overwrite, resume)
     options = {o.name: getattr(cmd, o.name) for o in method.options}
+    track = contextlib.nullcontext()
     if method.resumable:
         options["checkpointing"] = Checkpointing.of(cmd.out, cmd.checkpoint_every, cmd.keep_checkpoints, resume)
-    with _progress() as bar:
+        track = tracking.active(options["checkpointing"].directory / "tensorboard", tracking.kinds(cmd.log))
+    with track, _progress() as bar:
         label = f"{method.name} {getattr(cmd.config, 'env', '')} seed {cmd.seed}"
         task = bar.add_task(label, total=None)
 
@@ -788,6 +799,35 @@ def run_experiment(cmd: Experiment) -> None:
     console.print(f"report written to {path / 'report.md'}")
 
 
+# --- barrax runs ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Runs:
+    """Compare runs: a table per method of each run's system and seed, the config fields that differ between the runs,
+    its headline numbers, and whether it is finished, unfinished (resumable) or cannot be read."""
+
+    dirs: Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
+    """Run directories, or directories holding runs (searched recursively)."""
+    json: bool = False
+    """Print the comparison as JSON instead of tables."""
+
+
+def run_runs(cmd: Runs) -> None:
+    import json
+
+    from .report import compare, tables
+
+    if not cmd.dirs:
+        raise BarraxError("barrax runs needs at least one DIR: a run directory or a directory holding runs")
+    entries = [compare.describe(d) for d in compare.find(cmd.dirs)]
+    if cmd.json:
+        print(json.dumps(compare.records(entries), indent=2))
+        return
+    for title, headers, rows in compare.tables(entries):
+        tables.show(title, headers, rows, _out())
+
+
 # --- entry point ----------------------------------------------------------------------------------------------------
 
 USAGE = """usage: barrax COMMAND [OPTIONS]
@@ -804,6 +844,7 @@ commands:
   data          make and inspect offline datasets (`barrax data --help`)
   experiment    reproduce a paper's table or figure (`barrax experiment --help`)
   sweep         train a method over systems, field values and seeds on Ray (`barrax sweep --help`)
+  runs          compare runs: the config fields that differ and headline numbers (`barrax runs DIR [DIR ...]`)
 
 `barrax COMMAND --help` shows a command's options.
 """
@@ -833,6 +874,7 @@ def main(argv: list[str] | None = None) -> int:
         "data": run_data,
         "experiment": lambda a: run_experiment(_parse(Experiment, a, "barrax experiment")),
         "sweep": lambda a: run_sweep(_parse(Sweep, a, "barrax sweep")),
+        "runs": lambda a: run_runs(_parse(Runs, a, "barrax runs")),
     }
     if not args or args[0] in ("-h", "--help"):
         print(USAGE)
