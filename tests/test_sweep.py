@@ -56,7 +56,7 @@ def test_a_sweep_with_killed_workers_finishes_resumed_and_a_rerun_trains_nothing
         run = barrax.load(out / c["run"])
         assert run.config.dqn.total_steps == c["values"]["dqn.total_steps"] and run.seed == c["seed"], name
     report = (out / "report.md").read_text()
-    assert "dqn.total_steps=4000" in report and "filtered_random.length_mean" in report and "(n=2)" in report
+    assert "dqn.total_steps=4000" in report and "filtered length" in report and "(n=2)" in report
 
     # the retried cell resumed from its checkpoint: it is the uninterrupted run of its config
     one = next(n for n, c in cells.items() if c["seed"] == 1 and c["values"]["dqn.total_steps"] == 6000)
@@ -82,3 +82,31 @@ def test_an_unreachable_address_and_another_grid_in_out_are_one_clear_error(cli,
     (tmp_path / "s" / "sweep.json").write_text(json.dumps({"grid": {"method": "svf", "seeds": [5]}, "cells": {}}))
     proc = cli(*GRID, "--out", str(tmp_path / "s"), check=False)
     assert proc.returncode == 2 and "holds another sweep; differing" in proc.stderr and "seeds" in proc.stderr
+
+
+@pytest.mark.xdist_group("sweep")
+def test_vmapped_seeds_train_a_cell_group_in_one_task_and_each_seed_is_a_run(tmp_path):
+    out = tmp_path / "sweep"
+    grid_ = ["sweep", "svf", "--seeds", "0", "1", "--set", "dqn.total_steps=4000", *TINY, "--vmap-seeds"]
+    proc = barrax_process(*grid_, "--out", str(out), "--checkpoint-every", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cells = json.loads((out / "sweep.json").read_text())["cells"]
+    assert sorted(c["seed"] for c in cells.values()) == [0, 1] and all(c["state"] == "finished" for c in cells.values())
+    runs = [barrax.load(out / c["run"]) for c in cells.values()]
+    assert [r.seed for r in runs] == [0, 1]
+    group = (out / next(iter(cells.values()))["run"]).parent
+    assert (group / "training-seeds-0-1" / "run.json").is_file()  # the group's training state, one for both seeds
+    q0, q1 = (r.q for r in runs)
+    assert not all(bool((a == b).all()) for a, b in zip(jax_leaves(q0), jax_leaves(q1), strict=True))  # two seeds
+
+
+def test_vmap_seeds_is_refused_for_a_method_that_trains_one_seed_per_run(cli, tmp_path):
+    proc = cli("sweep", "crabs-pretrain", "--vmap-seeds", "--out", str(tmp_path / "s"), check=False)
+    assert proc.returncode == 2 and "error: barrax sweep runs resumable methods" in proc.stderr
+
+
+def jax_leaves(tree):
+    import equinox as eqx
+    import jax
+
+    return jax.tree.leaves(eqx.filter(tree, eqx.is_array))

@@ -2,39 +2,26 @@
 
 from __future__ import annotations
 
-import json
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._errors import BarraxError
 from .methods import Method
+from .report.compare import headline
 from .report.tables import markdown
 from .runs import write_atomic
 
-__all__ = ["headline_numbers", "write_report"]
+__all__ = ["write_report"]
 
 
-def headline_numbers(evaluation: dict, prefix: str = "", depth: int = 2) -> dict[str, float]:
-    """The numeric scalars of a run's `eval.json`, up to `depth` levels deep, as `a.b` names (lists left out)."""
-    out: dict[str, float] = {}
-    for k, v in evaluation.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, bool):
-            out[name] = float(v)
-        elif isinstance(v, int | float) and math.isfinite(v):
-            out[name] = float(v)
-        elif isinstance(v, dict) and depth > 1:
-            out |= headline_numbers(v, f"{name}.", depth - 1)
-    return out
-
-
-def _cell_numbers(run_dir: Path) -> dict[str, float] | None:
+def _cell_numbers(run_dir: Path, method: str) -> dict[str, float] | None:
+    """The run's headline numbers (`barrax.report.compare.HEADLINES`), None if it cannot be read."""
     try:
-        return headline_numbers(json.loads((run_dir / "eval.json").read_text()))
-    except (OSError, ValueError):
+        return {k: float(v) for k, v in headline(run_dir, method).items()}
+    except (BarraxError, OSError):
         return None
 
 
@@ -42,7 +29,7 @@ def write_report(method: Method, cells: Sequence[Any], states: dict[str, dict], 
     """Write `out/report.md`: the cells' states, then per metric and group the mean ± std over the finished seeds."""
     groups: dict[str, list[dict[str, float]]] = {}
     for c in cells:
-        numbers = _cell_numbers(c.out) if states[c.name].get("state") == "finished" else None
+        numbers = _cell_numbers(c.out, method.name) if states[c.name].get("state") == "finished" else None
         groups.setdefault(c.group, [])
         if numbers is not None:
             groups[c.group].append(numbers)
@@ -65,7 +52,7 @@ def write_report(method: Method, cells: Sequence[Any], states: dict[str, dict], 
             "",
             markdown(["cell", "state", "attempts"], status),
             "",
-            "## Headline metrics (each run's eval.json; mean ± std over seeds)",
+            "## Headline metrics (`barrax runs`' headline numbers of each run; mean ± std over seeds)",
             "",
             markdown(["metric", *groups], table) if table else "No finished cell yet.",
             "",

@@ -18,7 +18,19 @@ from .._errors import BarraxError
 from ..checkpoints import TRAINING_DIR, Checkpointing
 from ..runs import is_unfinished, read_metrics, read_record
 
-__all__ = ["HEADLINES", "Entry", "Headline", "describe", "differing", "find", "flatten", "groups", "records", "tables"]
+__all__ = [
+    "HEADLINES",
+    "Entry",
+    "Headline",
+    "describe",
+    "differing",
+    "find",
+    "flatten",
+    "groups",
+    "headline",
+    "records",
+    "tables",
+]
 
 
 @dataclass(frozen=True)
@@ -131,7 +143,11 @@ def _at(data: Any, path: tuple[str, ...]) -> Any:
     return data
 
 
-def _headline(run_dir: Path, method: str) -> dict[str, Any]:
+def headline(run_dir: Path, method: str) -> dict[str, Any]:
+    """The headline numbers (`HEADLINES`) of the finished run in `run_dir` made by `method`, those it has.
+
+    Raises:
+        BarraxError: a corrupt `eval.json` or `metrics.jsonl`."""
     wanted = HEADLINES.get(method, ())
     sources: dict[str, Any] = {}
     if any(h.source == "eval" for h in wanted) and (run_dir / "eval.json").is_file():
@@ -173,10 +189,10 @@ def describe(run_dir: Path | str) -> Entry:
             status, chunks = "unfinished", _checkpointed(run_dir)
         config = record["config"] if isinstance(record["config"], dict) else {}
         method = str(record["method"])
-        headline = _headline(run_dir, method) if status == "finished" else {}
+        numbers = headline(run_dir, method) if status == "finished" else {}
         env = config.get("env")
         seed = record.get("seed")
-        return Entry(run_dir, status, method, env if isinstance(env, str) else None, seed, config, headline, chunks)
+        return Entry(run_dir, status, method, env if isinstance(env, str) else None, seed, config, numbers, chunks)
     except (BarraxError, OSError) as e:
         return Entry(run_dir, "corrupt", problem=str(e))
 
