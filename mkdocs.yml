@@ -30,6 +30,7 @@ nav:
       - Soft barriers: methods/soft-barriers.md
       - Verification: methods/verification.md
   - Safety filters: filters.md
+  - Long runs and sweeps: long-runs.md
   - Tracking: tracking.md
   - Systems: systems.md
   - Your own system: your-own-system.md
