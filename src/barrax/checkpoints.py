@@ -12,7 +12,8 @@ boundary) and at the end; SIGINT and SIGTERM save the last finished chunk before
 array leaves must keep their shapes over training (variable-sized host data belongs in the chunk rows).
 
 `BARRAX_FAULT` (for the crash tests only): `kill-after-save:N` kills the process with SIGKILL right after the
-checkpoint of chunk N is written (a kill at a chunk boundary), `kill-during:N` while chunk N is computing.
+checkpoint of chunk N is written (a kill at a chunk boundary), `kill-during:N` while chunk N is computing, and
+`term-after-chunk:N` sends it SIGTERM once chunk N is done (before any checkpoint of it).
 """
 
 from __future__ import annotations
@@ -313,7 +314,8 @@ def interruptible() -> Iterator[None]:
 
 
 def fault(kind: str, chunk: int) -> None:
-    """Kill this process with SIGKILL if `BARRAX_FAULT` is `kind:chunk` (the crash tests' hook; see the module)."""
+    """Kill this process (SIGKILL; SIGTERM for `term-...`) if `BARRAX_FAULT` is `kind:chunk` (the crash tests' hook;
+    see the module)."""
     spec = os.environ.get("BARRAX_FAULT", "")
     if spec and spec == f"{kind}:{chunk}":
-        os.kill(os.getpid(), signal.SIGKILL)
+        os.kill(os.getpid(), signal.SIGTERM if kind.startswith("term-") else signal.SIGKILL)

@@ -89,6 +89,7 @@ def _run(step, state, start, n_chunks, rows, check, on_chunk, progress, ck: Chec
             state, done = new, i + 1
             if on_chunk is not None:
                 on_chunk(done, state, host)
+            fault("term-after-chunk", done)
             if ck is not None:  # the run's own loop (its chunk count is the run's step, kept across a resume)
                 tracking.log_chunk(done, host)
             if ck is not None and (ck.due(done) or done == n_chunks):
