@@ -12,7 +12,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import equinox as eqx
 import jax
@@ -384,7 +384,33 @@ def initializer(fresh: Callable, cfg, low: tuple, high: tuple, seeds: bool) -> C
     return eqx.filter_jit(jax.vmap(one, in_axes=(0, None)) if seeds else one)
 
 
-def train(
+class Chunks(NamedTuple):
+    """A learner's training as `barrax.loop.run_chunks` drives it (what `train` runs), for a caller that drives it
+    itself, e.g. with more state carried beside the learner's.
+
+    Attributes:
+        state: the learner before the first update.
+        step: `step(state, i) -> (state, metrics)` runs chunk `i` (0-based), a function of `(state, i)` only: update
+            u of chunk i draws its batch and its noise from `fold_in(key, i)` (`Loop`), so a run resumed at chunk i
+            is the uninterrupted one.
+        check: `check(i, metrics)` raises BarraxError if chunk i's critic loss is not finite.
+        n_chunks: `num_updates / chunk_updates`.
+        seeds: whether the state has a leading seed axis.
+    """
+
+    state: Any
+    step: Callable[[Any, int], tuple[Any, dict]]
+    check: Callable[[int, dict], None]
+    n_chunks: int
+    seeds: bool
+
+    def metrics(self, rows: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+        """`run_chunks`' per-chunk rows as arrays of shape (chunks,), or (S, chunks) with seeds."""
+        axis = 1 if self.seeds else 0
+        return {k: np.stack([r[k] for r in rows], axis=axis) for k in rows[0]}
+
+
+def chunks(
     name: str,
     update: Callable,
     fresh: Callable,
@@ -395,16 +421,15 @@ def train(
     init_state=None,
     action_low: float | Sequence[float] = -1.0,
     action_high: float | Sequence[float] = 1.0,
-    on_chunk: Callable[[int, Any, dict], None] | None = None,
-    progress: Callable[[int, int], None] | None = None,
-):
-    """`cfg.num_updates` updates in chunks of `cfg.chunk_updates`; returns the state and per-chunk metrics.
+) -> Chunks:
+    """`cfg.num_updates` updates of `update` on `data` in chunks of `cfg.chunk_updates`, ready to run.
 
     `fresh(key, norm, low, high, cfg)` builds a fresh learner (vmapped over the keys for seeds) unless
-    `init_state` is given; `norm` is the dataset's `Normalizer` (or the identity).
-    `on_chunk(i, state, metrics)` (i = 1..chunks, metrics of that chunk on the host) and `progress(i, chunks)`
-    are called between chunks.
-    """
+    `init_state` is given; `norm` is the dataset's `Normalizer` (or the identity). `name` names the learner in
+    the divergence error.
+
+    Raises:
+        BarraxError: an invalid config, key, dataset or action box, or an `init_state` that does not fit them."""
     cfg.validate()
     key = typed_key(key)
     n, obs_dim, a_dim = check_data(data, action_low, action_high)
@@ -430,7 +455,6 @@ def train(
                 if seeds
                 else f"init_state has a leading seed axis (step shape {np.shape(step)}); pass a 1-D stack of keys"
             )
-    n_chunks = cfg.num_updates // cfg.chunk_updates
     loop = compiled(update, dataclasses.replace(cfg, num_updates=cfg.chunk_updates), seeds, cfg.chunk_updates)
 
     def chunk(state, i):
@@ -441,10 +465,22 @@ def train(
         if not np.all(np.isfinite(m["critic_loss"])):
             raise BarraxError(f"{name} diverged: critic loss {m['critic_loss']} at update {m['step']}")
 
-    state, rows = run_chunks(chunk, state, n_chunks, check=check, on_chunk=on_chunk, progress=progress)
-    axis = 1 if seeds else 0
-    metrics = {k: np.stack([r[k] for r in rows], axis=axis) for k in rows[0]}
-    return state, metrics
+    return Chunks(state, chunk, check, cfg.num_updates // cfg.chunk_updates, seeds)
+
+
+def train(
+    learner: Chunks,
+    *,
+    on_chunk: Callable[[int, Any, dict], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+):
+    """Run every chunk of `learner` (`chunks`); returns the final state and the per-chunk metrics (`Chunks.metrics`).
+
+    `on_chunk(i, state, metrics)` (i = 1..chunks, metrics of that chunk on the host) and `progress(i, chunks)`
+    are called between chunks.
+    """
+    state, rows = run_chunks(learner.step, learner.state, learner.n_chunks, check=learner.check, on_chunk=on_chunk, progress=progress)
+    return state, learner.metrics(rows)
 
 
 def loop_checks(cfg) -> tuple[dict[str, bool], dict[str, str]]:

@@ -378,20 +378,29 @@ def train(
     Returned metrics (see `update`, plus `step`) have shape (chunks,) or (S, chunks). The chunk function
     compiles once per config, data shapes and seed count.
     """
+    learner = chunks(data, cfg, key, init_state=init_state, action_low=action_low, action_high=action_high)
+    return _offline.train(learner, on_chunk=on_chunk, progress=progress)
+
+
+def chunks(
+    data: Mapping[str, Any],
+    cfg: CQLConfig,
+    key: jax.Array,
+    *,
+    init_state: CQLState | None = None,
+    action_low: float | Sequence[float] = -1.0,
+    action_high: float | Sequence[float] = 1.0,
+) -> _offline.Chunks:
+    """What `train` runs, for a caller that drives the chunks itself (`barrax.loop.run_chunks`): the learner
+    before the first update, the chunk function, the divergence check and the number of chunks. Arguments as
+    `train`'s.
+
+    Raises:
+        BarraxError: an invalid config, key, dataset or action box, or an `init_state` that does not fit them."""
     if init_state is not None:
         action_low, action_high = init_state.actor.pi.low, init_state.actor.pi.high
-    return _offline.train(
-        "CQL",
-        update,
-        _fresh,
-        data,
-        cfg,
-        key,
-        init_state=init_state,
-        action_low=action_low,
-        action_high=action_high,
-        on_chunk=on_chunk,
-        progress=progress,
+    return _offline.chunks(
+        "CQL", update, _fresh, data, cfg, key, init_state=init_state, action_low=action_low, action_high=action_high
     )
 
 

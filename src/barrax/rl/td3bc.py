@@ -293,20 +293,29 @@ def train(
     `progress(i, chunks)` run on the host between chunks of `cfg.chunk_updates`. Metrics (see `update`, plus
     `step`) have shape (chunks,) or (S, chunks); actor_loss and bc_loss are means over the actor updates.
     """
+    learner = chunks(data, cfg, key, init_state=init_state, action_low=action_low, action_high=action_high)
+    return _offline.train(learner, on_chunk=on_chunk, progress=progress)
+
+
+def chunks(
+    data: Mapping[str, Any],
+    cfg: TD3BCConfig,
+    key: jax.Array,
+    *,
+    init_state: TD3BCState | None = None,
+    action_low: float | Sequence[float] = -1.0,
+    action_high: float | Sequence[float] = 1.0,
+) -> _offline.Chunks:
+    """What `train` runs, for a caller that drives the chunks itself (`barrax.loop.run_chunks`): the learner
+    before the first update, the chunk function, the divergence check and the number of chunks. Arguments as
+    `train`'s.
+
+    Raises:
+        BarraxError: an invalid config, key, dataset or action box, or an `init_state` that does not fit them."""
     if init_state is not None:
         action_low, action_high = init_state.actor.low, init_state.actor.high
-    return _offline.train(
-        "TD3+BC",
-        update,
-        _fresh,
-        data,
-        cfg,
-        key,
-        init_state=init_state,
-        action_low=action_low,
-        action_high=action_high,
-        on_chunk=on_chunk,
-        progress=progress,
+    return _offline.chunks(
+        "TD3+BC", update, _fresh, data, cfg, key, init_state=init_state, action_low=action_low, action_high=action_high
     )
 
 
