@@ -405,3 +405,32 @@ def test_validity_on_a_non_mujoco_env_uses_the_copies():
     v = gym_eval.validity(system.make_gym, always, pi, 50.0, system.is_unsafe, states, 0.9)
     unsafe = int(np.asarray(system.is_unsafe(states["obs"])).sum())
     assert v["certified"] == 1.0 and v["valid"] == 20 - unsafe and v["states"] == 20
+
+
+def test_an_interrupted_run_refuses_another_config_and_resumes_to_the_uninterrupted_run(run, root, tmp_path):
+    from barrax.checkpoints import Checkpointing
+    from barrax.runs import is_unfinished
+
+    r, _ = run
+    out = tmp_path / "interrupted"
+
+    def interrupt(done, total):
+        if done == 1:  # as Ctrl-C after the first of the 2 chunks: its state is saved, then training stops
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        offline.train_run(r.config, 0, out, progress=interrupt, root=root, checkpointing=Checkpointing.of(out))
+    assert is_unfinished(out)
+    resume = Checkpointing.of(out, resume=True)
+    other = replace(r.config, eval_episodes=4, cql=replace(r.config.cql, cql_alpha=5.0))
+    with pytest.raises(BarraxError, match=r"differing fields.*config\.cql\.cql_alpha: 10\.0 -> 5\.0; config\.eval_episodes: 3 -> 4"):
+        offline.train_run(other, 0, out, root=root, checkpointing=resume)
+    with pytest.raises(BarraxError, match=r"differing fields.*seed: 0 -> 1"):
+        offline.train_run(r.config, 1, out, root=root, checkpointing=resume)
+    chunks = []
+    resumed, ev = offline.train_run(r.config, 0, out, progress=lambda done, total: chunks.append(done), root=root, checkpointing=resume)
+    assert chunks == [1, 2]  # chunk 1 restored, chunk 2 trained
+    assert json.loads((out / "eval.json").read_text()) == json.loads((r.run_dir / "eval.json").read_text())
+    for name in ("checkpoint.eqx", "checkpoints/update-100.eqx", "checkpoints/update-200.eqx"):
+        assert (out / name).read_bytes() == (r.run_dir / name).read_bytes(), name
+    assert ev["train_wall_time"] > 0 and (out / "training" / "run.json").is_file()

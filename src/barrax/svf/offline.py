@@ -13,7 +13,9 @@ system's gymnasium env (`svf.gym_eval`), never from the data.
 
 from __future__ import annotations
 
+import functools
 import io
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -28,9 +30,11 @@ import numpy as np
 
 from .._config import check_fields, merged
 from .._errors import BarraxError, unknown
+from ..checkpoints import Checkpointing, begin
 from ..data import relabel
 from ..envs import make_gym_system
 from ..filters import MinCritic, ValueThresholdFilter
+from ..loop import run_chunks
 from ..report import tables
 from ..rl import cql, td3bc
 from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
@@ -73,7 +77,7 @@ class OfflineConfig:
     validity_states: int = 1000
     """Filtered states on which validity is measured."""
     checkpoints: int = 10
-    """Critic checkpoints kept over training (Fig. 3), evenly spaced."""
+    """Critic checkpoints kept over training (Fig. 3), evenly spaced (a chunk of training ends at each)."""
 
     @property
     def learner(self):
@@ -238,35 +242,76 @@ class TrainResult:
         return step, jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, c)
 
 
-def train(config: OfflineConfig, seeds: list[int], root: Path | None = None, progress=None) -> TrainResult:
-    """Train the critic of every seed at once (vmapped), keeping `config.checkpoints` checkpoints."""
+def train(
+    config: OfflineConfig,
+    seeds: list[int],
+    root: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    checkpointing: Checkpointing | None = None,
+) -> TrainResult:
+    """Train the critic of every seed at once (vmapped), keeping `config.checkpoints` snapshots of critic and actor.
+
+    Updates run in chunks of gcd(chunk_updates, num_updates / checkpoints), so that a chunk ends at every snapshot;
+    the snapshots live in fixed slots of the loop's state beside the learners. With `checkpointing`, that state and
+    the chunk metrics are checkpointed at its interval, and a resumed run continues from the newest checkpoint, ending
+    where the uninterrupted run ends (`barrax.checkpoints`). `TrainResult.wall_time` sums the seconds of every chunk,
+    those of earlier processes included.
+
+    Raises:
+        BarraxError: an invalid config, a dataset that does not fit the system, a diverged critic, or a checkpoint
+            of another training state."""
     config.validate()
     data, meta, summary = training_data(config, root)
     system = make_gym_system(config.env)
     module, lcfg = _module(config.algo), config.learner
     every = lcfg.num_updates // config.checkpoints
-    lcfg = replace(lcfg, chunk_updates=every)  # a chunk ends at each checkpoint
-    checkpoints: list[tuple[int, Any]] = []
-
-    def on_chunk(i, state, m):
-        step = int(np.asarray(state.step).reshape(-1)[0])
-        if step % every == 0:
-            checkpoints.append((step, _critic_of(state, config.fallback)))
-
+    lcfg = replace(lcfg, chunk_updates=math.gcd(lcfg.chunk_updates, every))
+    per_snapshot = every // lcfg.chunk_updates
     keys = jnp.stack([jax.random.key(s) for s in seeds])
     high = np.full(system.action_dim, system.action_high, np.float32)
-    start = time.perf_counter()
-    states, metrics = module.train(
-        data, lcfg, keys, on_chunk=on_chunk, progress=progress, **_init_kwargs(module, data, high, lcfg, keys)
+    learner = module.chunks(data, lcfg, keys, init_state=_fresh(module, data, high, lcfg, keys))
+    snapshot = functools.partial(_critic_of, fallback=config.fallback)
+
+    def step(carry, i):
+        state, slots = carry
+        state, m = learner.step(state, i)
+        if (i + 1) % per_snapshot == 0:
+            slots = _put(slots, (i + 1) // per_snapshot - 1, snapshot(state))
+        return (state, slots), m
+
+    last = time.perf_counter()
+
+    def timed(done, carry, m):
+        nonlocal last
+        m["seconds"], last = time.perf_counter() - last, time.perf_counter()  # kept in the row, so a resumed run keeps it
+
+    carry = (learner.state, _slots(snapshot(learner.state), config.checkpoints))
+    (states, slots), rows = run_chunks(
+        step, carry, learner.n_chunks, check=learner.check, on_chunk=timed, progress=progress, checkpoints=checkpointing
     )
-    wall = time.perf_counter() - start
-    return TrainResult(states, metrics, checkpoints, meta, summary, wall, list(seeds), config.fallback)
+    seconds = np.array([float(r["seconds"]) for r in rows])
+    metrics = learner.metrics([{k: v for k, v in r.items() if k != "seconds"} for r in rows])
+    metrics["wall_time"] = np.broadcast_to(np.cumsum(seconds), (len(seeds), len(rows)))
+    snapshots = [((j + 1) * every, _slot(slots, j)) for j in range(config.checkpoints)]
+    return TrainResult(states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback)
 
 
-def _init_kwargs(module, data, high, lcfg, keys) -> dict:
+def _fresh(module, data, high, lcfg, keys):
     """A fresh learner per seed whose action box is the system's (the learners infer it from the data otherwise)."""
-    state = jax.vmap(lambda k: module.init(k, data, -high, high, lcfg))(keys)
-    return {"init_state": state}
+    return jax.vmap(lambda k: module.init(k, data, -high, high, lcfg))(keys)
+
+
+def _slots(snapshot: OfflineCritic, n: int) -> OfflineCritic:
+    """`n` zeroed slots for copies of `snapshot` (a leading slot axis on every array)."""
+    return jax.tree.map(lambda x: jnp.zeros((n, *x.shape), x.dtype) if eqx.is_array(x) else x, snapshot)
+
+
+def _put(slots: OfflineCritic, j: int, snapshot: OfflineCritic) -> OfflineCritic:
+    return jax.tree.map(lambda s, x: s.at[j].set(x) if eqx.is_array(s) else s, slots, snapshot)
+
+
+def _slot(slots: OfflineCritic, j: int) -> OfflineCritic:
+    return jax.tree.map(lambda x: x[j] if eqx.is_array(x) else x, slots)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -493,17 +538,26 @@ def train_run(
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
     root: Path | None = None,
+    checkpointing: Checkpointing | None = None,
 ) -> tuple[SvfOfflineRun, dict]:
-    """Train one seed, evaluate it on the real system, write the run directory; returns the run and its evaluation."""
+    """Train one seed, evaluate it on the real system, write the run directory; returns the run and its evaluation
+    (with `train_wall_time`, which `eval.json` leaves out: it holds what the run's critic measures, nothing else).
+
+    With `checkpointing` the training state is checkpointed in `out/training` (kept in the run), and with its
+    `resume` an unfinished run in `out` continues (`barrax.checkpoints`).
+
+    Raises:
+        BarraxError: an invalid config, an `out` that cannot be written, or a resume with another config or seed."""
     config.validate()
-    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
-        result = train(config, [seed], root, progress)
+    resume = checkpointing is not None and checkpointing.resume
+    with RunWriter(out, overwrite, resume) as w:  # `out` is checked before training, and the run kept if it appears meanwhile
+        checkpointing = begin(w, checkpointing, "svf-offline", config, seed)
+        result = train(config, [seed], root, progress, checkpointing)
         critic = result.critic(0)
         ev = evaluate(config, critic, eval_seed(seed))
         ev["actor"] = evaluate_actor(config, critic, eval_seed(seed, 1), episodes=min(10, config.eval_episodes))
-        ev["train_wall_time"] = result.wall_time
         path = save(w, config, result, 0, ev)
-    return SvfOfflineRun(path, config, critic, seed), ev
+    return SvfOfflineRun(path, config, critic, seed), dict(ev, train_wall_time=result.wall_time)
 
 
 def summary(config: OfflineConfig, evaluation: dict) -> tuple[str, list[tuple[str, str]]]:

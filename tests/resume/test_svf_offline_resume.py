@@ -1,0 +1,30 @@
+"""svf-offline: a run killed with SIGKILL at a chunk boundary and mid-chunk, then resumed, is the uninterrupted run,
+its critic snapshots (`checkpoints/update-N.eqx`, Fig. 3) included."""
+
+import pytest
+
+from .crash import assert_same_run, barrax, killed_and_resumed
+
+pytestmark = pytest.mark.xdist_group("svf-offline")  # with the offline tests: `offline_tiny`'s dataset is made once
+
+SMALL = ["--cql.num-updates", "200", "--cql.chunk-updates", "50", "--cql.critic-hidden", "64", "64"]
+SMALL += ["--cql.actor-hidden", "32", "32", "--checkpoints", "2", "--eval-episodes", "2", "--validity-states", "10"]
+"""4 chunks of 50 updates, a snapshot after every second one (updates 100 and 200)."""
+
+KILLS = ("kill-after-save:2", "kill-during:3")
+"""A kill right after chunk 2's checkpoint (the first snapshot is in it), then one while chunk 3 computes."""
+
+
+def test_a_killed_and_resumed_svf_offline_run_is_the_uninterrupted_run(offline_tiny, tmp_path):
+    args = ["train", "svf-offline", "--env", "hopper", "--dataset", "mixed", "--root", str(offline_tiny.root), *SMALL]
+    whole = barrax(*args, "--out", str(tmp_path / "whole"), "--checkpoint-every", "1")
+    assert whole.returncode == 0, whole.stderr[-3000:]
+    at = killed_and_resumed(args, tmp_path / "resumed", KILLS)
+    assert at == [2, 2]  # killed after chunk 2's checkpoint, then while chunk 3 computed: chunk 2 resumed twice
+    assert_same_run(tmp_path / "whole", tmp_path / "resumed")
+    snapshots = sorted(p.name for p in (tmp_path / "whole" / "checkpoints").iterdir())
+    assert snapshots == ["update-100.eqx", "update-200.eqx"]
+    assert (tmp_path / "whole" / "checkpoint.eqx").read_bytes() == (tmp_path / "whole" / "checkpoints" / snapshots[-1]).read_bytes()
+    for name in snapshots:  # the one restored from the checkpoint and the one trained after the resume
+        whole_bytes = (tmp_path / "whole" / "checkpoints" / name).read_bytes()
+        assert whole_bytes == (tmp_path / "resumed" / "checkpoints" / name).read_bytes(), name
