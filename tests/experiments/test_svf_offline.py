@@ -181,3 +181,44 @@ def test_table3_reuses_table1s_cql_runs_and_trains_only_td3bc(table1, tmp_path, 
     assert main(["experiment", "svf-table1", "--reuse", str(table1), "--out", str(tmp_path / "x")]) != 0
     assert "--reuse applies to svf-fig3, svf-fig4, svf-table2, svf-table3, not to svf-table1" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "t3b").exists()
+
+
+def test_table1_resume_continues_an_interrupted_cell_from_its_checkpoint(table1, tmp_path):
+    out = tmp_path / "interrupted"
+
+    def interrupt(label, done, total):
+        if done == 1:  # as Ctrl-C after the first of the cell's 2 chunks: its state is saved, then the run stops
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        svf_table1.run("quick", out, only=["hopper/random"], progress=interrupt, resume=True)
+    training = out / "runs" / "hopper-random-cql.training"
+    assert (training / "run.json").is_file() and not (out / "runs" / "hopper-random-cql-seed0").exists()
+    chunks = []
+    svf_table1.run("quick", out, only=["hopper/random"], progress=lambda label, done, total: chunks.append(done), resume=True)
+    assert chunks == [1, 2]  # chunk 1 restored, chunk 2 trained
+    assert not training.exists()  # the cell's runs are written: nothing is left to resume
+    cell = json.loads((out / "results.json").read_text())["cells"]["hopper/random"]
+    first = json.loads((table1 / "results.json").read_text())["cells"]["hopper/random"]
+    assert cell["reused_seeds"] == [] and cell["runs"] == first["runs"]
+    strip = lambda ev: {k: v for k, v in ev.items() if k != "train_wall_time"}  # noqa: E731
+    assert [strip(ev) for ev in cell["per_seed"]] == [strip(ev) for ev in first["per_seed"]]
+    for name in ("checkpoint.eqx", "checkpoints/update-100.eqx", "checkpoints/update-200.eqx"):
+        assert (out / cell["runs"][0] / name).read_bytes() == (table1 / first["runs"][0] / name).read_bytes(), name
+
+
+def test_table1_resume_refuses_an_unfinished_cell_of_another_config(tiny, tmp_path):
+    from barrax._config import to_dict
+    from barrax.checkpoints import start_training
+
+    cfg = common.cell_config(common.PRESETS["quick"], "hopper", "random", "cql")
+    runs = tmp_path / "out" / "runs"
+    spec, seeds = common.cell_training(cfg, [0], runs, "hopper/random/cql")
+    assert (spec.resume, seeds) == (False, [0])  # nothing there: a fresh training
+    start_training(spec, {"method": "svf-offline", "seeds": [0, 1], "config": to_dict(cfg)})
+    spec, seeds = common.cell_training(cfg, [1], runs, "hopper/random/cql")
+    assert (spec.resume, seeds) == (True, [0, 1])  # stopped while its runs were written: both seeds continue
+    assert common.cell_training(cfg, [2], runs, "hopper/random/cql")[0].resume is False  # other seeds start over
+    other = replace(cfg, cql=replace(cfg.cql, num_updates=400))
+    with pytest.raises(barrax.BarraxError, match=r"another config \(saved -> now: cql\.num_updates: 200 -> 400\)"):
+        common.cell_training(other, [0], runs, "hopper/random/cql")

@@ -22,9 +22,9 @@ def test_a_killed_and_resumed_svf_offline_run_is_the_uninterrupted_run(offline_t
     at = killed_and_resumed(args, tmp_path / "resumed", KILLS)
     assert at == [2, 2]  # killed after chunk 2's checkpoint, then while chunk 3 computed: chunk 2 resumed twice
     assert_same_run(tmp_path / "whole", tmp_path / "resumed")
-    snapshots = sorted(p.name for p in (tmp_path / "whole" / "checkpoints").iterdir())
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    snapshots = sorted(p.name for p in (whole / "checkpoints").iterdir())
     assert snapshots == ["update-100.eqx", "update-200.eqx"]
-    assert (tmp_path / "whole" / "checkpoint.eqx").read_bytes() == (tmp_path / "whole" / "checkpoints" / snapshots[-1]).read_bytes()
+    assert (whole / "checkpoint.eqx").read_bytes() == (whole / "checkpoints" / snapshots[-1]).read_bytes()
     for name in snapshots:  # the one restored from the checkpoint and the one trained after the resume
-        whole_bytes = (tmp_path / "whole" / "checkpoints" / name).read_bytes()
-        assert whole_bytes == (tmp_path / "resumed" / "checkpoints" / name).read_bytes(), name
+        assert (whole / "checkpoints" / name).read_bytes() == (resumed / "checkpoints" / name).read_bytes(), name

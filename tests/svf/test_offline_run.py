@@ -423,12 +423,14 @@ def test_an_interrupted_run_refuses_another_config_and_resumes_to_the_uninterrup
     assert is_unfinished(out)
     resume = Checkpointing.of(out, resume=True)
     other = replace(r.config, eval_episodes=4, cql=replace(r.config.cql, cql_alpha=5.0))
-    with pytest.raises(BarraxError, match=r"differing fields.*config\.cql\.cql_alpha: 10\.0 -> 5\.0; config\.eval_episodes: 3 -> 4"):
+    fields = r"differing fields.*config\.cql\.cql_alpha: 10\.0 -> 5\.0; config\.eval_episodes: 3 -> 4"
+    with pytest.raises(BarraxError, match=fields):
         offline.train_run(other, 0, out, root=root, checkpointing=resume)
     with pytest.raises(BarraxError, match=r"differing fields.*seed: 0 -> 1"):
         offline.train_run(r.config, 1, out, root=root, checkpointing=resume)
     chunks = []
-    resumed, ev = offline.train_run(r.config, 0, out, progress=lambda done, total: chunks.append(done), root=root, checkpointing=resume)
+    progress = lambda done, total: chunks.append(done)  # noqa: E731
+    _, ev = offline.train_run(r.config, 0, out, progress=progress, root=root, checkpointing=resume)
     assert chunks == [1, 2]  # chunk 1 restored, chunk 2 trained
     assert json.loads((out / "eval.json").read_text()) == json.loads((r.run_dir / "eval.json").read_text())
     for name in ("checkpoint.eqx", "checkpoints/update-100.eqx", "checkpoints/update-200.eqx"):

@@ -10,8 +10,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from .._config import differing_fields
+from .._config import differing_fields, to_dict
 from .._errors import BarraxError, unknown
+from ..checkpoints import Checkpointing, config_diff, start_training
 from ..methods import get
 from ..report import tables
 from ..runs import eval_seed, read_record
@@ -72,13 +73,21 @@ def train_cell(
     progress: Callable[[str, int, int], None] | None,
     root: Path | None = None,
     evaluate: bool = True,
+    checkpointing: Checkpointing | None = None,
 ) -> dict:
     """Train all seeds of one cell (vmapped), evaluate each on the real system, save each as a run.
 
+    With `checkpointing` (`cell_training`), the training is checkpointed there (and continued from there if it
+    resumes), and its directory is removed once every run is written.
+
     Returns {"per_seed": [evaluation], "wall_time", "data", "relabel", "runs": [run paths relative to the report]}.
-    """
+
+    Raises:
+        BarraxError: what `offline.train` raises."""
     start = time.perf_counter()
-    res = offline.train(cfg, seeds, root, progress=(lambda i, n: progress(label, i, n)) if progress else None)
+    if checkpointing is not None:
+        start_training(checkpointing, {"method": "svf-offline", "seeds": list(seeds), "config": to_dict(cfg)})
+    res = offline.train(cfg, seeds, root, (lambda i, n: progress(label, i, n)) if progress else None, checkpointing)
     per_seed, runs = [], []
     for j, seed in enumerate(seeds):
         critic = res.critic(j)
@@ -90,6 +99,8 @@ def train_cell(
         offline.save(runs_dir / name, cfg, res, j, ev, overwrite=True)
         per_seed.append(ev)
         runs.append(f"{runs_dir.name}/{name}")
+    if checkpointing is not None:
+        shutil.rmtree(checkpointing.directory)  # every run is written: nothing is left to resume
     return {
         "per_seed": per_seed,
         "train_wall_time": res.wall_time,
@@ -98,6 +109,30 @@ def train_cell(
         "relabel": res.relabel,
         "runs": runs,
     }
+
+
+def cell_training(cfg: offline.OfflineConfig, missing: list[int], runs_dir: Path, label: str) -> tuple[Checkpointing, list[int]]:
+    """Where the cell `label` checkpoints its vmapped training (`runs_dir/NAME.training`, beside its runs), and the
+    seeds to train for the `missing` ones: those of an unfinished training there if they include `missing` (it was
+    stopped while its runs were being written), else `missing` (an unfinished training of other seeds starts over).
+
+    Raises:
+        BarraxError: the unfinished training there has another config, naming the differing fields."""
+    directory = runs_dir / f"{label.replace('/', '-')}.training"
+    try:
+        saved = json.loads((directory / "run.json").read_text())
+    except (OSError, ValueError):  # none (or a corrupt one, which starts over)
+        return Checkpointing(directory), missing
+    diff = config_diff(saved.get("config"), json.loads(json.dumps(to_dict(cfg))))
+    if diff:
+        raise BarraxError(
+            f"{directory} holds the unfinished training of another config (saved -> now: {'; '.join(diff)}); "
+            "resume with the same --preset or choose another --out"
+        )
+    seeds = saved.get("seeds")
+    if isinstance(seeds, list) and set(missing) <= set(seeds):
+        return Checkpointing(directory, resume=True), sorted(seeds)
+    return Checkpointing(directory), missing
 
 
 def run_name(label: str, seed: int) -> str:
@@ -221,14 +256,22 @@ def resume_cell(
     progress: Callable[[str, int, int], None] | None,
     root: Path | None = None,
 ) -> dict:
-    """`train_cell` for the seeds without a finished run in `runs_dir` only; the cell (as `train_cell` returns it)
-    over all `seeds`, the finished runs' saved evaluations included. Wall times add the saved runs' training times."""
+    """`train_cell` for the seeds without a finished run in `runs_dir` only, checkpointed (`cell_training`): an
+    interrupted cell continues from its newest checkpoint. Returns the cell (as `train_cell` does) over all `seeds`,
+    the finished runs' saved evaluations included; wall times add the saved runs' training times.
+
+    Raises:
+        BarraxError: a finished run or an unfinished training of another config in `runs_dir`."""
     saved = saved_seeds(cfg, seeds, runs_dir, label)
     missing = [s for s in seeds if s not in saved]
-    fresh = train_cell(cfg, missing, runs_dir, label, progress, root) if missing else None
+    fresh, trained = None, []
+    if missing:
+        spec, trained = cell_training(cfg, missing, runs_dir, label)
+        saved = {s: ev for s, ev in saved.items() if s not in trained}  # made again, identically, with the others
+        fresh = train_cell(cfg, trained, runs_dir, label, progress, root, checkpointing=spec)
     by_seed = {s: saved[s]["evaluation"] for s in saved}
     if fresh is not None:
-        by_seed |= dict(zip(missing, fresh["per_seed"]))
+        by_seed |= dict(zip(trained, fresh["per_seed"]))
     first = saved[min(saved)] if saved else {}
     # seeds trained together (vmapped) each saved that one training's time: count it once
     saved_train = sum({saved[s]["evaluation"].get("train_wall_time", 0.0) for s in saved})

@@ -51,7 +51,9 @@ def run(
 
     With `resume`, `out` may exist: a seed whose run is already in `out/runs/` (same config, e.g. from an
     interrupted invocation or from `barrax train svf-offline --out out/runs/SYSTEM-KIND-ALGO-seedN`) is reused, the
-    others are trained and each written as soon as its cell finishes; the report covers the selected cells."""
+    others are trained and each written as soon as its cell finishes; the report covers the selected cells. A cell's
+    training is then checkpointed beside its runs (`out/runs/SYSTEM-KIND-ALGO.training`, every minute), so an
+    interrupted invocation's unfinished cell continues from its newest checkpoint."""
     p = common.check(preset, only, CELLS)
     if resume and overwrite:
         raise BarraxError("resume keeps the runs in out and overwrite replaces them: pass one of the two")

@@ -479,7 +479,8 @@ def train(
     `on_chunk(i, state, metrics)` (i = 1..chunks, metrics of that chunk on the host) and `progress(i, chunks)`
     are called between chunks.
     """
-    state, rows = run_chunks(learner.step, learner.state, learner.n_chunks, check=learner.check, on_chunk=on_chunk, progress=progress)
+    step, n = learner.step, learner.n_chunks
+    state, rows = run_chunks(step, learner.state, n, check=learner.check, on_chunk=on_chunk, progress=progress)
     return state, learner.metrics(rows)
 
 
