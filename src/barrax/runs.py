@@ -290,6 +290,37 @@ class InPlaceWriter(RunWriter):
         """Nothing is removed: what was written is kept."""
 
 
+def seed_runs(
+    method: str,
+    config: Any,
+    seeds: list[int],
+    outs: list[Path],
+    checkpointing: Any,
+    train: Any,
+    write: Any,
+) -> list[Path]:
+    """The runs of several seeds trained in one vmapped program: `train(checkpointing) -> result`, then
+    `write(result, i, outs[i])` for each seed whose run is not in `outs[i]` yet; returns the run directories. With
+    `checkpointing` (a `barrax.checkpoints.Checkpointing`), its directory holds the group's training state (not moved
+    into any run) and `resume` continues it.
+
+    Raises:
+        BarraxError: lengths that differ, or a resume with another method, seeds or config."""
+    from ._config import to_dict
+    from .checkpoints import start_training
+
+    if len(seeds) != len(outs) or not seeds:
+        raise BarraxError(f"{len(seeds)} seeds for {len(outs)} run directories: give one directory per seed")
+    todo = [i for i, o in enumerate(outs) if not (Path(o) / "config.json").is_file()]
+    if todo:
+        if checkpointing is not None:
+            start_training(checkpointing, {"method": method, "seeds": list(seeds), "config": to_dict(config)})
+        result = train(checkpointing)
+        for i in todo:
+            write(result, i, Path(outs[i]))
+    return [Path(o) for o in outs]
+
+
 def read_record(run_dir: Path | str) -> dict:
     """The parsed `config.json` of a run directory, with clear errors for a missing or corrupt run."""
     run_dir = Path(run_dir)

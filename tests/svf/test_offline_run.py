@@ -2,8 +2,10 @@
 critic-threshold filter on gymnasium observations, evaluation counts on the real system, runs and the CLI."""
 
 import json
+import shutil
 from dataclasses import replace
 
+import equinox as eqx
 import jax
 import minari
 import numpy as np
@@ -436,3 +438,22 @@ def test_an_interrupted_run_refuses_another_config_and_resumes_to_the_uninterrup
     for name in ("checkpoint.eqx", "checkpoints/update-100.eqx", "checkpoints/update-200.eqx"):
         assert (out / name).read_bytes() == (r.run_dir / name).read_bytes(), name
     assert ev["train_wall_time"] > 0 and (out / "training" / "run.json").is_file()
+
+
+def test_vmapped_seeds_write_one_run_per_seed_and_keep_the_runs_already_written(run, root, tmp_path):
+    from barrax.checkpoints import Checkpointing
+
+    r, _ = run
+    outs = [tmp_path / "seed-0", tmp_path / "seed-1"]
+    group = Checkpointing.of(tmp_path / "group", "1", resume=True)
+    offline.train_runs(r.config, [0, 1], outs, checkpointing=group, root=root)
+    runs = [barrax.load(o) for o in outs]
+    assert [x.seed for x in runs] == [0, 1] and (tmp_path / "group" / "training" / "run.json").is_file()
+    l0, l1 = (jax.tree.leaves(eqx.filter(x.critic.critics, eqx.is_inexact_array)) for x in runs)
+    assert not all(np.array_equal(a, b) for a, b in zip(l0, l1, strict=True))  # two seeds, two critics
+    before = (outs[0] / "eval.json").stat().st_mtime_ns
+    shutil.rmtree(outs[1])  # as if killed before seed 1's run was written (a run is written whole or not): again
+    offline.train_runs(r.config, [0, 1], outs, checkpointing=group, root=root)
+    assert (outs[0] / "eval.json").stat().st_mtime_ns == before and barrax.load(outs[1]).seed == 1
+    with pytest.raises(BarraxError, match="2 seeds for 1 run directories"):
+        offline.train_runs(r.config, [0, 1], outs[:1], root=root)

@@ -37,7 +37,7 @@ from ..filters import MinCritic, ValueThresholdFilter
 from ..loop import run_chunks
 from ..report import tables
 from ..rl import cql, td3bc
-from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
+from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, seed_runs, writer
 from ..tuning import svf_offline as tuned
 from . import datasets, gym_eval
 
@@ -558,6 +558,31 @@ def train_run(
         ev["actor"] = evaluate_actor(config, critic, eval_seed(seed, 1), episodes=min(10, config.eval_episodes))
         path = save(w, config, result, 0, ev)
     return SvfOfflineRun(path, config, critic, seed), dict(ev, train_wall_time=result.wall_time)
+
+
+def train_runs(
+    config: OfflineConfig,
+    seeds: list[int],
+    outs: list[Path],
+    checkpointing: Checkpointing | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    root: Path | None = None,
+) -> list[Path]:
+    """Train the critics of `seeds` vmapped in one program and write seed `seeds[i]`'s run to `outs[i]`
+    (`barrax.runs.seed_runs`: a run already there is kept), each evaluated as `train_run` evaluates one.
+
+    Raises:
+        BarraxError: an invalid config, lengths that differ, a missing dataset, or a resume with another config."""
+    config.validate()
+
+    def write(result, i, out):
+        critic = result.critic(i)
+        ev = evaluate(config, critic, eval_seed(seeds[i]))
+        ev["actor"] = evaluate_actor(config, critic, eval_seed(seeds[i], 1), episodes=min(10, config.eval_episodes))
+        save(out, config, result, i, ev)
+
+    train_all = lambda ck: train(config, seeds, root, progress, ck)  # noqa: E731
+    return seed_runs("svf-offline", config, seeds, outs, checkpointing, train_all, write)
 
 
 def summary(config: OfflineConfig, evaluation: dict) -> tuple[str, list[tuple[str, str]]]:

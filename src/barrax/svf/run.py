@@ -9,12 +9,10 @@ from pathlib import Path
 import equinox as eqx
 import jax
 
-from .._config import to_dict
-from .._errors import BarraxError
-from ..checkpoints import Checkpointing, begin, start_training
+from ..checkpoints import Checkpointing, begin
 from ..report import figures, tables
 from ..rl import QNetwork
-from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, writer
+from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, seed_runs, writer
 from ..verify.prove import ClosedLoop
 from .certificate import ValueCertificate
 from .online import SvfConfig, evaluate, learner, train
@@ -105,28 +103,21 @@ def train_runs(
     checkpointing: Checkpointing | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> list[Path]:
-    """Train `seeds` vmapped in one program and write seed `seeds[i]`'s run to `outs[i]` (a run already there is
-    kept); returns the run directories. With `checkpointing`, its directory holds the group's training state (not
-    moved into any run) and `resume` continues it. The runs are the vmapped program's: the same config, not
-    bit-identical to single-seed runs.
+    """Train `seeds` vmapped in one program and write seed `seeds[i]`'s run to `outs[i]` (`barrax.runs.seed_runs`:
+    a run already there is kept); the runs are the vmapped program's, not bit-identical to single-seed runs.
 
     Raises:
-        BarraxError: an invalid config, lengths that differ, an `out` that cannot be written, or a resume with another
-            config."""
+        BarraxError: an invalid config, lengths that differ, or a resume with another config."""
     config.validate()
-    if len(seeds) != len(outs) or not seeds:
-        raise BarraxError(f"{len(seeds)} seeds for {len(outs)} run directories: give one directory per seed")
-    todo = [i for i, o in enumerate(outs) if not (Path(o) / "config.json").is_file()]
-    if todo:
-        if checkpointing is not None:
-            start_training(checkpointing, {"method": "svf", "seeds": list(seeds), "config": to_dict(config)})
-        result = train(config, seeds, progress=progress, checkpointing=checkpointing)
-        for i in todo:
-            q = result.seed_network(i)
-            evaluation = evaluate(config, q, jax.random.key(eval_seed(seeds[i])))
-            metrics = [m for m in result.metrics if m["seed"] == seeds[i]]
-            save(outs[i], config, q, seeds[i], metrics, evaluation, result.wall_time)
-    return [Path(o) for o in outs]
+
+    def write(result, i, out):
+        q = result.seed_network(i)
+        evaluation = evaluate(config, q, jax.random.key(eval_seed(seeds[i])))
+        metrics = [m for m in result.metrics if m["seed"] == seeds[i]]
+        save(out, config, q, seeds[i], metrics, evaluation, result.wall_time)
+
+    train_all = lambda ck: train(config, seeds, progress=progress, checkpointing=ck)  # noqa: E731
+    return seed_runs("svf", config, seeds, outs, checkpointing, train_all, write)
 
 
 def summary(config: SvfConfig, evaluation: dict) -> tuple[str, list[tuple[str, str]]]:
