@@ -29,7 +29,7 @@ from .checkpoints import DEFAULT_EVERY, Checkpointing, config_diff
 from .methods import Method
 from .runs import write_atomic
 
-__all__ = ["SWEEP_FILE", "Cell", "Executor", "grid", "parse_set", "run", "train_cell", "train_group"]
+__all__ = ["SWEEP_FILE", "Cell", "Executor", "grid", "execute", "failures", "parse_set", "run", "train_cell", "train_group"]
 
 SWEEP_FILE = "sweep.json"
 
@@ -38,15 +38,13 @@ SWEEP_FILE = "sweep.json"
 class Cell:
     """One run of the sweep: its system, field values and seed, the config they make, and its run directory."""
 
+    name: str
+    """Its key in the sweep's record (`env/field=value,.../seed-s`)."""
     env: str
     seed: int
     values: tuple[tuple[str, Any], ...]
     config: Any
     out: Path
-
-    @property
-    def name(self) -> str:
-        return str(self.out.relative_to(self.out.parents[2]))
 
     @property
     def group(self) -> str:
@@ -149,7 +147,8 @@ def grid(method: Method, envs: Sequence[str], seeds: Sequence[int], preset: str 
             cfg = _with(base, values)
             folder = ",".join(f"{k}={v}" for k, v in values) or "default"
             for seed in seeds:
-                cells.append(Cell(str(env_id), int(seed), values, cfg, out / "runs" / str(env_id) / folder / f"seed-{seed}"))
+                name = f"{env_id}/{folder}/seed-{seed}"
+                cells.append(Cell(name, str(env_id), int(seed), values, cfg, out / "runs" / name))
     return cells
 
 
@@ -169,9 +168,10 @@ class _State:
         self.write()
 
 
-def _open_state(out: Path, grid_record: dict, cells: list[Cell]) -> _State:
-    """The sweep's record, new or (same grid) the earlier invocation's; a different grid in `out` is refused."""
-    path = out / SWEEP_FILE
+def _open_state(path: Path, grid_record: dict, cells: list[Cell], alone: bool) -> _State:
+    """The record at `path`, new or (same grid) the earlier invocation's; a different grid there is refused, and with
+    `alone` so is a directory that holds anything but a sweep."""
+    out = path.parent
     state = _State(path, {"grid": grid_record})
     if path.is_file():
         try:
@@ -183,7 +183,7 @@ def _open_state(out: Path, grid_record: dict, cells: list[Cell]) -> _State:
         if diff:
             raise BarraxError(f"{out} holds another sweep; differing (saved -> now): {'; '.join(diff)}. Choose another --out")
         state.cells = {c.name: old.get("cells", {}).get(c.name, {}) for c in cells}
-    elif out.exists() and any(out.iterdir()):
+    elif alone and out.exists() and any(out.iterdir()):
         raise BarraxError(f"{out} exists and is not a sweep (no {SWEEP_FILE}); choose another --out")
     for c in cells:
         state.cells.setdefault(c.name, {})
@@ -337,25 +337,27 @@ def _execute(method: Method, cells: list[Cell], state: _State, executor: Executo
             progress(done, len(cells))
 
 
-def run(
+def execute(
     method: Method,
     cells: list[Cell],
-    out: Path,
+    path: Path,
     executor: Executor,
     grid_record: dict,
     options: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
-) -> Path:
-    """Run the sweep: every unfinished cell on Ray, then `sweep.json` and `report.md`; returns the report's path.
+    alone: bool = False,
+) -> dict[str, dict]:
+    """Train every unfinished cell on Ray (retried, resumed), recording the grid, the executor and each cell's state
+    in the JSON file `path` (an experiment's cells, or a sweep's `sweep.json` with `alone`); returns the cells' states.
 
     Raises:
-        BarraxError: another sweep in `out`, Ray unreachable, or cells that failed every attempt (named; the others
-            are finished and kept, and rerunning the command retries only those)."""
+        BarraxError: another grid recorded at `path`, `--vmap-seeds` for a method that trains one seed per run, or Ray
+            unreachable. Cells that fail every attempt are `failed` in the states, not an error here."""
     executor.validate()
     if executor.vmap_seeds and not method.vmaps_seeds:
         raise BarraxError(f"--vmap-seeds: {method.name} trains one seed per run; it applies to methods that vmap seeds")
-    out.mkdir(parents=True, exist_ok=True)
-    state = _open_state(out, grid_record | {"method": method.name}, cells)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = _open_state(path, grid_record | {"method": method.name}, cells, alone)
     unfinished = [c for c in cells if state.cells[c.name]["state"] != "finished"]
     invocations = state.record.setdefault("invocations", [])
     invocations.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "cells_to_train": len(unfinished)})
@@ -365,10 +367,33 @@ def run(
         _execute(method, cells, state, executor, options or {}, progress)
     state.record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     state.write()
+    return state.cells
+
+
+def failures(states: dict[str, dict], path: Path) -> None:
+    """Raise a BarraxError naming the cells that failed every attempt (see `path` for their errors), if any."""
+    failed = [n for n, c in states.items() if c["state"] != "finished"]
+    if failed:
+        raise BarraxError(f"{len(failed)} cell(s) failed every attempt: {', '.join(failed)} (see {path})")
+
+
+def run(
+    method: Method,
+    cells: list[Cell],
+    out: Path,
+    executor: Executor,
+    grid_record: dict,
+    options: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Run the sweep: every unfinished cell on Ray (`execute`), then `report.md`; returns the report's path.
+
+    Raises:
+        BarraxError: another sweep in `out`, Ray unreachable, or cells that failed every attempt (named; the others
+            are finished and kept, and rerunning the command retries only those)."""
     from .sweep_report import write_report
 
-    report = write_report(method, cells, state.cells, out)
-    failed = [n for n, c in state.cells.items() if c["state"] != "finished"]
-    if failed:
-        raise BarraxError(f"{len(failed)} cell(s) failed every attempt: {', '.join(failed)} (see {out / SWEEP_FILE})")
+    states = execute(method, cells, out / SWEEP_FILE, executor, grid_record, options, progress, alone=True)
+    report = write_report(method, cells, states, out)
+    failures(states, out / SWEEP_FILE)
     return report
