@@ -95,7 +95,7 @@ def test_vmapped_seeds_train_a_cell_group_in_one_task_and_each_seed_is_a_run(tmp
     runs = [barrax.load(out / c["run"]) for c in cells.values()]
     assert [r.seed for r in runs] == [0, 1]
     group = (out / next(iter(cells.values()))["run"]).parent
-    assert (group / "training-seeds-0-1" / "run.json").is_file()  # the group's training state, one for both seeds
+    assert len(list(group.glob("training-*-seeds-0-1/run.json"))) == 1  # the group's training state, one for both seeds
     q0, q1 = (r.q for r in runs)
     assert not all(bool((a == b).all()) for a, b in zip(jax_leaves(q0), jax_leaves(q1), strict=True))  # two seeds
 

@@ -14,7 +14,7 @@ import sys
 import time
 from dataclasses import dataclass, make_dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal, TypeVar, cast
+from typing import Annotated, Any, Literal, TypeVar, cast
 
 import tyro
 from rich.console import Console
@@ -760,6 +760,19 @@ class Experiment:
     reuse: Path | None = None
     """svf-fig3, svf-fig4, svf-table2 and svf-table3: take the CQL runs (same preset) of this earlier report (e.g.
     svf-table1's) instead of training them again."""
+    executor: Literal["local", "ray"] = "local"
+    """local: cells train in this process; ray: as Ray tasks (`barrax sweep`'s), retried and resumed, on a local Ray
+    or the cluster at --address (the experiments that train runs per cell)."""
+    address: str | None = None
+    """With --executor ray: a Ray cluster (auto or HOST:PORT); default: a local Ray."""
+    cpus_per_task: float = 1.0
+    """With --executor ray: CPUs each cell reserves."""
+    gpus_per_task: float = 0.0
+    """With --executor ray: GPUs each cell reserves."""
+    max_retries: int = 2
+    """With --executor ray: how often a failed or lost cell is run again."""
+    vmap_seeds: bool = False
+    """With --executor ray: one task trains a cell's seeds vmapped (svf-table1)."""
 
 
 def run_experiment(cmd: Experiment) -> None:
@@ -780,6 +793,11 @@ def run_experiment(cmd: Experiment) -> None:
     if cmd.reuse is not None and "reuse" not in inspect.signature(exp.run).parameters:
         takes = sorted(n for n, e in EXPERIMENTS.items() if "reuse" in inspect.signature(e.run).parameters)
         raise BarraxError(f"--reuse applies to {', '.join(takes)}, not to {cmd.name}")
+    if cmd.executor == "ray" and "executor" not in inspect.signature(exp.run).parameters:
+        takes = sorted(n for n, e in EXPERIMENTS.items() if "executor" in inspect.signature(e.run).parameters)
+        raise BarraxError(f"--executor ray applies to {', '.join(takes)}, not to {cmd.name}")
+    if cmd.executor != "ray" and (cmd.address is not None or cmd.vmap_seeds):
+        raise BarraxError("--address and --vmap-seeds go with --executor ray")
     out = cmd.out or Path("runs/experiments") / f"{cmd.name}-{cmd.preset}"
     if not cmd.resume:
         check_out(out, cmd.overwrite)
@@ -791,9 +809,15 @@ def run_experiment(cmd: Experiment) -> None:
                 tasks[label] = bar.add_task(label, total=n)
             bar.update(tasks[label], completed=i)
 
-        extra = {"epochs": cmd.epochs} if cmd.epochs is not None else {}
+        extra: dict[str, Any] = {"epochs": cmd.epochs} if cmd.epochs is not None else {}
         extra |= {"resume": True} if cmd.resume else {}
         extra |= {"reuse": cmd.reuse} if cmd.reuse is not None else {}
+        if cmd.executor == "ray":
+            from .sweep import Executor
+
+            executor = Executor(cmd.address, cmd.cpus_per_task, cmd.gpus_per_task, cmd.max_retries, vmap_seeds=cmd.vmap_seeds)
+            executor.validate()
+            extra["executor"] = executor
         path = exp.run(cmd.preset, out, seeds=cmd.seeds, overwrite=cmd.overwrite, progress=progress, only=cmd.only, **extra)
     tables.show(cmd.name, exp.HEADERS, exp.summary_rows(path), _out())
     console.print(f"report written to {path / 'report.md'}")

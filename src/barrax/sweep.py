@@ -15,6 +15,7 @@ import itertools
 import json
 import math
 import os
+import re
 import socket
 import time
 import warnings
@@ -169,8 +170,9 @@ class _State:
 
 
 def _open_state(path: Path, grid_record: dict, cells: list[Cell], alone: bool) -> _State:
-    """The record at `path`, new or (same grid) the earlier invocation's; a different grid there is refused, and with
-    `alone` so is a directory that holds anything but a sweep."""
+    """The record at `path`, new or the earlier invocation's (its cells' attempts and errors kept). With `alone` (a
+    sweep's own directory), a different grid there is refused, and so is a directory that holds anything else; an
+    experiment's record takes the new grid (another selection of its cells)."""
     out = path.parent
     state = _State(path, {"grid": grid_record})
     if path.is_file():
@@ -180,9 +182,9 @@ def _open_state(path: Path, grid_record: dict, cells: list[Cell], alone: bool) -
             raise BarraxError(f"{path} is corrupt ({e}); choose another --out") from None
         state.record["invocations"] = list(old.get("invocations", []))
         diff = config_diff(old.get("grid"), json.loads(json.dumps(grid_record)))
-        if diff:
+        if diff and alone:
             raise BarraxError(f"{out} holds another sweep; differing (saved -> now): {'; '.join(diff)}. Choose another --out")
-        state.cells = {c.name: old.get("cells", {}).get(c.name, {}) for c in cells}
+        state.cells = {c.name: old.get("cells", {}).get(c.name, {}) for c in cells} if alone else dict(old.get("cells", {}))
     elif alone and out.exists() and any(out.iterdir()):
         raise BarraxError(f"{out} exists and is not a sweep (no {SWEEP_FILE}); choose another --out")
     for c in cells:
@@ -256,7 +258,9 @@ def _connect(executor: Executor) -> dict:
     }
 
 
-def train_group(method_name: str, config: Any, seeds: list[int], outs: list[str], training: str, every: str) -> dict:
+def train_group(
+    method_name: str, config: Any, seeds: list[int], outs: list[str], training: str, every: str, options: dict
+) -> dict:
     """Several seeds of one cell group, in a Ray worker, vmapped in one program (`Method.train_runs`), the group's
     training state checkpointed in `training` and resumed from there; returns its timings."""
     from .checkpoints import Interval
@@ -266,7 +270,7 @@ def train_group(method_name: str, config: Any, seeds: list[int], outs: list[str]
     compilation_cache()
     start = time.time()
     checkpointing = Checkpointing(Path(training), Interval.parse(every), resume=True)
-    get(method_name).module.train_runs(config, seeds, [Path(o) for o in outs], checkpointing=checkpointing)
+    get(method_name).module.train_runs(config, seeds, [Path(o) for o in outs], checkpointing=checkpointing, **options)
     return {"wall_time": time.time() - start}
 
 
@@ -282,13 +286,14 @@ def _jobs(method: Method, cells: list[Cell], executor: Executor, options: dict) 
     many = ray.remote(train_group).options(**resources, max_retries=0, retry_exceptions=False)
     groups: dict[str, list[Cell]] = {}
     for c in cells:
-        groups.setdefault(str(c.out.parent), []).append(c)
+        groups.setdefault(c.group, []).append(c)
     jobs = []
-    for folder, group in groups.items():
+    for key, group in groups.items():
         seeds, outs = [c.seed for c in group], [str(c.out) for c in group]
-        training = str(Path(folder) / f"training-seeds-{'-'.join(map(str, seeds))}")
+        slug = re.sub(r"[^A-Za-z0-9_.=,-]+", "-", key)
+        training = str(group[0].out.parent / f"training-{slug}-seeds-{'-'.join(map(str, seeds))}")
         call = lambda g=group, s=seeds, o=outs, t=training: many.remote(  # noqa: E731
-            method.name, g[0].config, s, o, t, executor.checkpoint_every
+            method.name, g[0].config, s, o, t, executor.checkpoint_every, options
         )
         jobs.append((group, call))
     return jobs
@@ -367,7 +372,7 @@ def execute(
         _execute(method, cells, state, executor, options or {}, progress)
     state.record["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     state.write()
-    return state.cells
+    return {c.name: state.cells[c.name] for c in cells}
 
 
 def failures(states: dict[str, dict], path: Path) -> None:

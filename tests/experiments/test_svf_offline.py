@@ -222,3 +222,22 @@ def test_table1_resume_refuses_an_unfinished_cell_of_another_config(tiny, tmp_pa
     other = replace(cfg, cql=replace(cfg.cql, num_updates=400))
     with pytest.raises(barrax.BarraxError, match=r"another config \(saved -> now: cql\.num_updates: 200 -> 400\)"):
         common.cell_training(other, [0], runs, "hopper/random/cql")
+
+
+def test_table1_on_ray_trains_its_runs_as_tasks_and_reports_them_as_the_local_table(table1, tmp_path):
+    import ray
+
+    from barrax.sweep import Executor
+
+    out = tmp_path / "on-ray"
+    try:
+        svf_table1.run("quick", out, only=["hopper/random"], executor=Executor(max_retries=0))
+    finally:
+        ray.shutdown()
+    cells = json.loads((out / "cells.json").read_text())
+    assert cells["executor"]["engine"] == "ray" and [c["state"] for c in cells["cells"].values()] == ["finished"]
+    cell = json.loads((out / "results.json").read_text())["cells"]["hopper/random"]
+    first = json.loads((table1 / "results.json").read_text())["cells"]["hopper/random"]
+    strip = lambda ev: {k: v for k, v in ev.items() if k != "train_wall_time"}  # noqa: E731
+    assert cell["runs"] == first["runs"] and cell["reused_seeds"] == [0]  # trained by the task, then reused
+    assert [strip(ev) for ev in cell["per_seed"]] == [strip(ev) for ev in first["per_seed"]]

@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from .. import sweep
 from .._config import differing_fields, to_dict
 from .._errors import BarraxError, unknown
 from ..checkpoints import Checkpointing, config_diff, start_training
@@ -17,6 +18,7 @@ from ..methods import get
 from ..report import tables
 from ..runs import eval_seed, read_record
 from ..svf import datasets, offline
+from ..sweep import Executor
 
 SYSTEMS = ("walker2d", "hopper")
 PAPER_TABLE1 = {
@@ -284,6 +286,29 @@ def resume_cell(
         "runs": [f"{runs_dir.name}/{run_name(label, s)}" for s in seeds],
         "reused_seeds": sorted(saved),
     }
+
+
+def train_on(
+    executor: Executor, preset: Preset, cells: Sequence[str], algo: str, seeds: list[int], runs_dir: Path, root: Path | None
+) -> None:
+    """Train the seeds of `cells` that have no finished run in `runs_dir` as Ray tasks (`barrax.sweep.execute`), each
+    an svf-offline run at `run_name`, recorded in `runs_dir/../cells.json`.
+
+    Raises:
+        BarraxError: a finished run of another config, Ray unreachable, or a run that failed every attempt."""
+    jobs = []
+    for cell in cells:
+        system, kind = cell.split("/")
+        cfg = cell_config(preset, system, kind, algo)
+        done = saved_seeds(cfg, seeds, runs_dir, f"{cell}/{algo}")
+        for seed in seeds:
+            name = run_name(f"{cell}/{algo}", seed)
+            if seed not in done:
+                jobs.append(sweep.Cell(name, system, seed, (("kind", kind),), cfg, runs_dir / name))
+    path = runs_dir.parent / "cells.json"
+    grid = {"cells": list(cells), "algo": algo, "seeds": seeds}
+    states = sweep.execute(get("svf-offline"), jobs, path, executor, grid, {"root": root})
+    sweep.failures(states, path)
 
 
 def reused_note(reused: dict[str, list[int]], source: Path | None, what: str = "runs") -> str:

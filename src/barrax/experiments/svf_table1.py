@@ -18,6 +18,7 @@ from ..report import tables  # noqa: E402
 from ..rl import cql  # noqa: E402
 from ..runs import InPlaceWriter, RunWriter  # noqa: E402
 from ..svf import datasets  # noqa: E402
+from ..sweep import Executor
 from . import _svf_offline as common  # noqa: E402
 
 NAME = "svf-table1"
@@ -46,6 +47,7 @@ def run(
     root: Path | None = None,
     algo: str = ALGO,
     resume: bool = False,
+    executor: Executor | None = None,
 ) -> Path:
     """Train and evaluate every cell (or those in `only`: a system, a dataset kind, or `system/kind`), report.
 
@@ -53,7 +55,10 @@ def run(
     interrupted invocation or from `barrax train svf-offline --out out/runs/SYSTEM-KIND-ALGO-seedN`) is reused, the
     others are trained and each written as soon as its cell finishes; the report covers the selected cells. A cell's
     training is then checkpointed beside its runs (`out/runs/SYSTEM-KIND-ALGO.training`, every minute), so an
-    interrupted invocation's unfinished cell continues from its newest checkpoint."""
+    interrupted invocation's unfinished cell continues from its newest checkpoint.
+
+    With `executor` (`barrax.sweep.Executor`), the seeds' runs are trained first as Ray tasks (one per seed, or one
+    per cell with `vmap_seeds`), retried and resumed from their checkpoints, then reported as reused runs are."""
     p = common.check(preset, only, CELLS)
     if resume and overwrite:
         raise BarraxError("resume keeps the runs in out and overwrite replaces them: pass one of the two")
@@ -61,10 +66,12 @@ def run(
     cells = {}
     with InPlaceWriter(out) if resume else RunWriter(out, overwrite) as w:
         start = time.perf_counter()
+        if executor is not None:
+            common.train_on(executor, p, common.selected(CELLS, only), algo, seed_list, w.path("runs"), root)
         for cell in common.selected(CELLS, only):
             system, kind = cell.split("/")
             cfg = common.cell_config(p, system, kind, algo)
-            train = common.resume_cell if resume else common.train_cell
+            train = common.resume_cell if resume or executor is not None else common.train_cell
             cells[cell] = train(cfg, seed_list, w.path("runs"), f"{cell}/{algo}", progress, root)
         wall = time.perf_counter() - start
         w.json("results.json", {"preset": preset, "algo": algo, "seeds": seed_list, "wall_time": wall, "cells": cells})
