@@ -50,8 +50,9 @@ class CQLConfig:
 
     num_updates: int = 1_000_000
     """Gradient updates in training (CORL's `max_timesteps`)."""
-    chunk_updates: int = 100_000
-    """Updates per jitted chunk, a divisor of `num_updates`; `on_chunk` (checkpoints, progress) runs between chunks."""
+    chunk_updates: int = 5_000
+    """Updates per jitted chunk, a divisor of `num_updates`; `on_chunk` (checkpoints, progress) runs between chunks,
+    so a killed run loses at most a chunk (about 15 minutes of the paper's CQL on 2 CPU cores)."""
     batch_size: int = 256
     """Transitions per update, drawn uniformly from the dataset."""
     gamma: float = 0.99
