@@ -32,6 +32,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._errors import BarraxError
@@ -214,6 +215,17 @@ def _is_scalar(x: Any) -> bool:
     return isinstance(x, bool | int | float | str) and not isinstance(x, np.generic)
 
 
+def _placed_like(got: jax.Array, like: jax.Array) -> jax.Array:
+    """A restored array placed as `like` is: Orbax's arrays are committed to a device, and a jitted function called
+    with committed arrays where the fresh state's are uncommitted misses its cache of executables (compiles again)."""
+    if getattr(like, "committed", True):
+        return got
+    if jnp.issubdtype(got.dtype, jax.dtypes.prng_key):
+        data = jnp.asarray(np.asarray(jax.random.key_data(got)))
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(got))
+    return jnp.asarray(np.asarray(got))
+
+
 class Checkpoints:
     """The open checkpoint directory of one training loop (an Orbax `CheckpointManager`); use as a context manager."""
 
@@ -283,7 +295,7 @@ class Checkpoints:
                 )
         a, s = iter(arrays), iter(scalars)
         out = [
-            (np.asarray(next(a)) if isinstance(x, np.ndarray) else next(a))
+            (np.asarray(next(a)) if isinstance(x, np.ndarray) else _placed_like(next(a), x))
             if _is_saved_array(x)
             else (type(x)(next(s)) if _is_scalar(x) else x)
             for x in leaves
