@@ -97,6 +97,7 @@ def _collect(w, system: str, seed: int, result, curves: dict, results: dict) -> 
         "system": system,
         "seed": seed,
         **result.evaluation,
+        **result.timing,
         "final_lie": last["supermartingale"],
         "final_b_init_max": last["b_init_max"],
         "final_b_unsafe_min": last["b_unsafe_min"],

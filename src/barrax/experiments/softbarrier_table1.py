@@ -90,6 +90,7 @@ def run(
                     "seed": seed,
                     "lam": cfg.lam,
                     **result.evaluation,
+                    **result.timing,
                     "metrics": result.metrics,
                 }
         if progress:

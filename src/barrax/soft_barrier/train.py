@@ -55,8 +55,10 @@ from .. import tuning
 from .._config import check_fields, merged
 from .._errors import BarraxError, unknown
 from .._imports import IMPORT_PATH, import_callable, is_import_path
+from ..checkpoints import Checkpointing
 from ..data import replay
 from ..envs import Box, SafeEnv, make_jax
+from ..loop import run_chunks
 from ..models import neural_sde as nsde
 from ..nn import ACTIVATIONS, MLP
 from . import barrier as _barrier
@@ -514,99 +516,156 @@ class SoftBarrierResult:
     """The barrier of Remark 2, retrained on S_u + Delta."""
     metrics: list[dict]
     evaluation: dict
+    """What the run measured (`eval.json`): the same for the same config and seed, resumed or not."""
     system_trajectories: np.ndarray
     """A few paired system trajectories of the final policy (k, T + 1, d), for Fig. 3."""
     model_trajectories: np.ndarray
     """Their model twins (same initial states and Brownian increments)."""
     wall_time: float
+    timing: dict = field(default_factory=dict)
+    """Seconds: `train_time` (the vmapped loop, over every process that ran it, shared by the seeds), `eval_time`
+    (this seed's final evaluation) and `wall_time` (this seed's share of both); kept out of `evaluation`, as they
+    differ between identical runs."""
+
+
+Progress = Callable[[int, int, dict | None], None]
+"""`progress(i, n, row)`: i of n iterations done, with one seed's row of metrics (`row["seed"]`), or None for the
+iterations restored from a checkpoint."""
 
 
 def train(
-    config: SoftBarrierConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None
+    config: SoftBarrierConfig,
+    seed: int = 0,
+    progress: Progress | None = None,
+    checkpointing: Checkpointing | None = None,
 ) -> SoftBarrierResult:
-    """Algorithm 1 then the final evaluation (see the module docstring); `progress(i, n, row)` after each iteration."""
-    return train_seeds(config, (seed,), progress)[0]
+    """Algorithm 1 then the final evaluation (see the module docstring); `progress(i, n, row)` after each iteration.
+    `checkpointing` as in `train_seeds`."""
+    return train_seeds(config, (seed,), progress, checkpointing)[0]
 
 
 def train_seeds(
-    config: SoftBarrierConfig, seeds: Sequence[int], progress: Callable[[int, int, dict], None] | None = None
+    config: SoftBarrierConfig,
+    seeds: Sequence[int],
+    progress: Progress | None = None,
+    checkpointing: Checkpointing | None = None,
 ) -> list[SoftBarrierResult]:
     """`train` for several seeds at once: Algorithm 1's iterations are vmapped over the seeds (one compiled body
     for all of them), the final evaluation runs per seed. Seed s gets the same keys as `train(config, s)`.
-    `progress(i, n, row)` after each iteration, once per seed (`row["seed"]`)."""
+
+    Args:
+        config: the run's config (validated here).
+        seeds: the seeds, integers >= 0.
+        progress: called after each iteration, once per seed (`Progress`).
+        checkpointing: checkpoint the loop's whole state (every seed's networks, optimiser states, transition
+            buffer and its size, keys and counts) and the iterations' metrics at its interval, one chunk being one
+            iteration of Algorithm 1; with its `resume`, continue from the newest checkpoint, ending as the
+            uninterrupted loop ends (`barrax.loop.run_chunks`).
+
+    Returns:
+        One `SoftBarrierResult` per seed, in order.
+
+    Raises:
+        BarraxError: an invalid config or seeds, a barrier pool too small for its batch, or a checkpoint that does
+            not fit this config."""
     config.validate()
     seeds = tuple(seeds)
     if not seeds or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seeds):
         raise BarraxError(f"seeds must be a non-empty sequence of integers >= 0, got {seeds!r}")
     start = time.perf_counter()
     env = make_jax(config.env)
+    capacity = (config.iterations * config.real_episodes + config.final_episodes) * env.spec.horizon
+    (carry, keys), chunks = _loop(config, seeds, env, capacity, start, progress, checkpointing)
+    train_time = sum(float(m["iteration_time"]) for m in chunks)
+    results = []
+    for i in range(len(seeds)):
+        rows = [_row(it + 1, m, i, config) for it, m in enumerate(chunks)]
+        mine = jax.tree.map(lambda x, i=i: x[i] if eqx.is_array(x) else x, carry)
+        results.append(_final(env, config, mine, keys[i], rows, capacity, train_time, len(seeds)))
+    return results
+
+
+def _loop(config, seeds, env, capacity, start, progress, checkpointing):
+    """Algorithm 1's iterations for every seed with `run_chunks` (one chunk = one iteration); returns the final
+    `(carry, keys)` and each iteration's host metrics (every seed's, with its times)."""
+    state = _init_carry(jnp.asarray(seeds, jnp.uint32), env, config, capacity)
     spec = env.spec
-    d, m = spec.dim, int(np.prod(env.action_space.shape))
-    capacity = (config.iterations * config.real_episodes + config.final_episodes) * spec.horizon
-    carry, keys = _init_carry(jnp.asarray(seeds, jnp.uint32), env, config, capacity)
-    counts = [{"real_steps": 0, "unsafe_trajectories": 0, "real_episodes": 0} for _ in seeds]
-    rows: list[list[dict]] = [[] for _ in seeds]
-    coords = spec.unsafe_coords
     loop_unsafe = _bound.enlarged_unsafe(spec, config.loop_margin) if config.loop_margin > 0 else spec.is_unsafe
     # lambda is traced (the static config holds 0), so the lambda = 0 ablation shares the compiled iteration
     static, lam = dataclasses.replace(config, lam=0.0), jnp.float32(config.lam)
-    for it in range(config.iterations):
-        t0 = time.perf_counter()
-        carry, keys, out = _iteration(carry, keys, env, static, loop_unsafe, coords, lam)
-        out = jax.device_get(out)
-        elapsed = time.perf_counter() - t0
-        for i, seed in enumerate(seeds):
-            o = {k: v[i] for k, v in out.items()}
-            _barrier.check_pool_sizes(
-                int(o["unsafe_pool"]), int(o["decrease_pool"]), config.barrier, f"seed {seed}, iteration {it + 1}: "
-            )
-            c = counts[i]
-            c["real_steps"] += int(o["steps"])
-            c["unsafe_trajectories"] += int(o["unsafe"])
-            c["real_episodes"] += config.real_episodes
-            row = {
-                "iteration": it + 1,
-                **c,
-                **{k: float(o[k]) for k in _ROW_KEYS},
-                "time": time.perf_counter() - start,
-                "iteration_time": elapsed,
-            }
-            rows[i].append(row)
-            if progress:
-                progress(it + 1, config.iterations, {**row, "seed": seed})
-    train_time = time.perf_counter() - start
-    results = []
-    for i in range(len(seeds)):
-        t0 = time.perf_counter()
-        mine = jax.tree.map(lambda x, i=i: x[i] if eqx.is_array(x) else x, carry)
-        buf = Buffer(capacity, d, m)
-        for k in buf.data:
-            buf.data[k][:] = np.asarray(mine["buffer"][k])
-        buf.size = int(mine["size"])
-        _, k_final = jax.random.split(keys[i])
-        evaluation, model, B, pb, paired = evaluate_final(
-            env, mine["policy"], mine["model"], mine["m_opt"], mine["B"], buf, counts[i], k_final, config
-        )
-        evaluation["train_time"] = train_time  # the vmapped loop's wall time, shared by the seeds
-        evaluation["seeds_together"] = len(seeds)
-        evaluation["eval_time"] = time.perf_counter() - t0
-        # this seed's share: the loop's time split evenly, plus its own final evaluation (they sum to the total)
-        evaluation["wall_time"] = train_time / len(seeds) + evaluation["eval_time"]
-        results.append(
-            SoftBarrierResult(
-                config,
-                mine["policy"],
-                model,
-                B,
-                pb.barrier,
-                rows[i],
-                evaluation,
-                paired[1][:16],
-                paired[0][:16],
-                evaluation["wall_time"],
-            )
-        )
-    return results
+    clock = [start]
+    fresh: dict[int, dict] = {}
+
+    def step(st, _):
+        carry, keys, out = _iteration(st[0], st[1], env, static, loop_unsafe, spec.unsafe_coords, lam)
+        return (carry, keys), out
+
+    def check(i, m):
+        for j, seed in enumerate(seeds):
+            where = f"seed {seed}, iteration {i + 1}: "
+            _barrier.check_pool_sizes(int(m["unsafe_pool"][j]), int(m["decrease_pool"][j]), config.barrier, where)
+
+    def timed(done, _, m):  # the times go in the row, so a resumed run's restored rows keep theirs
+        now = time.perf_counter()
+        m["iteration_time"], m["time"], clock[0] = now - clock[0], now - start, now
+        fresh[done] = m
+
+    def report(done, total):  # after each iteration, and once after a restore (those iterations have no row here)
+        m = fresh.pop(done, None)
+        if progress is None:
+            return
+        if m is None:
+            progress(done, total, None)
+            return
+        for j, seed in enumerate(seeds):
+            progress(done, total, {**_row(done, m, j, config), "seed": seed})
+
+    return run_chunks(step, state, config.iterations, check=check, on_chunk=timed, progress=report, checkpoints=checkpointing)
+
+
+def _row(iteration: int, m: dict, i: int, config: SoftBarrierConfig) -> dict:
+    """Seed `i`'s metrics row of `iteration` (1-based) from that iteration's host metrics `m` (every seed's)."""
+    return {
+        "iteration": iteration,
+        "real_steps": int(m["real_steps"][i]),
+        "unsafe_trajectories": int(m["unsafe_trajectories"][i]),
+        "real_episodes": iteration * config.real_episodes,
+        **{k: float(m[k][i]) for k in _ROW_KEYS},
+        "time": float(m["time"]),
+        "iteration_time": float(m["iteration_time"]),
+    }
+
+
+def _final(env, config, carry, key, rows, capacity, train_time, n_seeds) -> SoftBarrierResult:
+    """One seed's final evaluation (`evaluate_final`) from its loop state `carry` and key, as a `SoftBarrierResult`."""
+    t0 = time.perf_counter()
+    spec = env.spec
+    buf = Buffer(capacity, spec.dim, int(np.prod(env.action_space.shape)))
+    for k in buf.data:
+        buf.data[k][:] = np.asarray(carry["buffer"][k])
+    buf.size = int(carry["size"])
+    counts = {k: rows[-1][k] for k in ("real_steps", "unsafe_trajectories", "real_episodes")}
+    _, k_final = jax.random.split(key)
+    evaluation, model, B, pb, paired = evaluate_final(
+        env, carry["policy"], carry["model"], carry["m_opt"], carry["B"], buf, counts, k_final, config
+    )
+    evaluation["seeds_together"] = n_seeds
+    eval_time = time.perf_counter() - t0
+    # this seed's share: the loop's time split evenly, plus its own final evaluation (they sum to the total)
+    timing = {"train_time": train_time, "eval_time": eval_time, "wall_time": train_time / n_seeds + eval_time}
+    return SoftBarrierResult(
+        config,
+        carry["policy"],
+        model,
+        B,
+        pb.barrier,
+        rows,
+        evaluation,
+        paired[1][:16],
+        paired[0][:16],
+        timing["wall_time"],
+        timing,
+    )
 
 
 # The per-iteration metrics of `train` (besides the counts and times).
@@ -617,8 +676,8 @@ _ROW_KEYS = (
 
 
 def _init_carry(seeds, env, config, capacity):
-    """The initial networks, optimiser states and an empty device transition buffer of each seed (vmapped, not
-    jitted: the networks' constructors check their shapes on concrete values)."""
+    """The initial networks, optimiser states, an empty device transition buffer and zero counts of each seed, and
+    its key (vmapped, not jitted: the networks' constructors check their shapes on concrete values)."""
     spec = env.spec
     d, m = spec.dim, int(np.prod(env.action_space.shape))
 
@@ -635,6 +694,7 @@ def _init_carry(seeds, env, config, capacity):
             "B": _barrier.init(k_bar, spec, config.barrier),
             "buffer": buffer,
             "size": jnp.zeros((), jnp.int32),
+            "unsafe_trajectories": jnp.zeros((), jnp.int32),
         }
         return carry, key
 
@@ -644,7 +704,7 @@ def _init_carry(seeds, env, config, capacity):
 @eqx.filter_jit
 def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
     """Algorithm 1, lines 3-7, for every seed (vmapped): real episodes, model fit, barrier fit, policy update (with
-    the traced `lam` for `config.lam`)."""
+    the traced `lam` for `config.lam`). The buffer holds every real step, so its size is the real steps so far."""
     _TRACES.append("iteration")
     spec = env.spec
 
@@ -660,9 +720,10 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
         B, b_metrics = _barrier._fit_unchecked(c["B"], tm, c["policy"], loop_unsafe, spec, k_b, config.barrier, coords)
         policy, p_opt, p_terms = policy_update(c["policy"], c["p_opt"], tm, B, env, k_p, config, lam)
         diag = barrier_diagnostics(B, tm, policy, env, k_diag)
+        unsafe = c["unsafe_trajectories"] + jnp.sum(eps["unsafe"], dtype=jnp.int32)
         out = {
-            "steps": jnp.sum(eps["alive"]),
-            "unsafe": jnp.sum(eps["unsafe"]),
+            "real_steps": size,
+            "unsafe_trajectories": unsafe,
             "train_unsafe_rate": jnp.mean(eps["unsafe"]),
             "train_return": jnp.mean(eps["ret"]),
             "model_nll": m_metrics["nll"],
@@ -676,7 +737,16 @@ def _iteration(carry, keys, env, config, loop_unsafe, coords, lam):
             "j_hat": p_terms["j_hat"][-1],
             "eta": p_terms["eta"][-1],
         }
-        new = {"policy": policy, "p_opt": p_opt, "model": model, "m_opt": m_opt, "B": B, "buffer": buffer, "size": size}
+        new = {
+            "policy": policy,
+            "p_opt": p_opt,
+            "model": model,
+            "m_opt": m_opt,
+            "B": B,
+            "buffer": buffer,
+            "size": size,
+            "unsafe_trajectories": unsafe,
+        }
         return new, key, out
 
     return eqx.filter_vmap(one)(carry, keys)

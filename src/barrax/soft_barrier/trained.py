@@ -2,8 +2,8 @@
 
 The run holds the policy, the neural SDE, the barrier B fitted on S_u for the final policy (eta*) and the barrier
 retrained on S_u + Delta (Remark 2's bound), per-iteration metrics, the final evaluation (`eval.json`: s_e, J, the
-bound, eta*, every real step and unsafe trajectory counted), paired system / model trajectories, figures and a
-report. Restored:
+bound, eta*, every real step and unsafe trajectory counted), paired system / model trajectories, figures, a report
+and, when trained with checkpoints, `training/` (the loop's last training checkpoint, `barrax.checkpoints`). Restored:
 
 - `.certificate(obs)`: h(s) = (1 - B(s)) - p with B the Remark 2 barrier and p a safety-probability level chosen at
   load (`load(run_dir, p=...)` or `.with_level(p)`; default: the run's bound, clipped into (0, 1)), h >= 0 certified;
@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
+from ..checkpoints import Checkpointing, begin
 from ..envs import make_jax
 from ..filters import NextStateShield
 from ..models import neural_sde as nsde
@@ -31,7 +32,7 @@ from ..report import figures, tables
 from ..runs import Run, RunWriter, read_checkpoint, read_config, read_record, record, writer
 from . import barrier as _barrier
 from .barrier import certificate
-from .train import SoftBarrierConfig, SoftBarrierResult, init_policy, train
+from .train import Progress, SoftBarrierConfig, SoftBarrierResult, init_policy, train
 
 METHOD = "soft-barrier"
 _EPS = 1e-6
@@ -117,12 +118,27 @@ def save(out: Path | str | RunWriter, result: SoftBarrierResult, seed: int, over
     )
 
 
-def train_run(config: SoftBarrierConfig, seed: int = 0, out: Path | str = "runs/soft-barrier", overwrite=False, progress=None):
-    """Train (Algorithm 1 + final evaluation) and write the run; returns the run and its evaluation."""
+def train_run(
+    config: SoftBarrierConfig,
+    seed: int = 0,
+    out: Path | str = "runs/soft-barrier",
+    overwrite: bool = False,
+    progress: Progress | None = None,
+    checkpointing: Checkpointing | None = None,
+) -> tuple[SoftBarrierRun, dict]:
+    """Train (Algorithm 1 + final evaluation) and write the run; returns the run and its evaluation with its times.
+
+    With `checkpointing` the loop's training state is checkpointed in `out/training` (kept in the run), and with its
+    `resume` an unfinished run in `out` continues (`barrax.checkpoints`), ending as the uninterrupted run ends.
+
+    Raises:
+        BarraxError: an invalid config, an `out` that cannot be written, or a resume with another config or seed."""
     config.validate()
-    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
-        result = train(config, seed, progress)
-        return save(w, result, seed), result.evaluation
+    resume = checkpointing is not None and checkpointing.resume
+    with RunWriter(out, overwrite, resume) as w:  # `out` is checked before training, and the run kept if it appears meanwhile
+        checkpointing = begin(w, checkpointing, METHOD, config, seed)
+        result = train(config, seed, progress, checkpointing)
+        return save(w, result, seed), dict(result.evaluation, **result.timing)
 
 
 def summary(config: SoftBarrierConfig, ev: dict) -> tuple[str, list[tuple[str, str]]]:
@@ -234,7 +250,7 @@ def barrier_curves(runs: dict[str, list[dict]], path: Path, env_id: str) -> Path
 
 def report(result: SoftBarrierResult, seed: int) -> str:
     """The run's report.md."""
-    c, e = result.config, result.evaluation
+    c, e, t = result.config, result.evaluation, result.timing
     rows = [
         ["empirical safe rate s_e", f"{100 * e['safe_rate']:.1f} % ({e['eval_unsafe']} unsafe of {e['eval_episodes']})"],
         ["practical lower bound 1 - eta (Remark 2, with the slack)", f"{100 * e['bound']:.1f} %"],
@@ -248,7 +264,7 @@ def report(result: SoftBarrierResult, seed: int) -> str:
         ["real trajectories / unsafe ones", f"{e['real_episodes']:,} / {e['unsafe_trajectories']:,}"],
         [
             "wall time (training loop / this seed's share)",
-            f"{e['train_time']:.0f} s / {e['wall_time']:.0f} s ({e.get('seeds_together', 1)} seeds vmapped)",
+            f"{t['train_time']:.0f} s / {t['wall_time']:.0f} s ({e.get('seeds_together', 1)} seeds vmapped)",
         ],
     ]
     it = [
