@@ -87,3 +87,15 @@ def test_a_resumed_loop_reuses_the_compiled_iteration_and_ends_as_the_uninterrup
     # progress: once for the restored iteration (no row), then each new iteration's row
     assert [(i, n, row and row["iteration"]) for i, n, row in calls] == [(1, 3, None), (2, 3, 2), (3, 3, 3)]
     assert calls[-1][2] == {**result.metrics[-1], "seed": 0}
+
+
+def test_vmapped_seeds_write_one_run_per_seed(whole, tmp_path):
+    import barrax
+
+    cfg, _ = whole
+    outs = [tmp_path / "seed-0", tmp_path / "seed-1"]
+    trained.train_runs(cfg, [0, 1], outs, checkpointing=Checkpointing.of(tmp_path / "group", every="1"))
+    runs = [barrax.load(o) for o in outs]
+    assert [r.seed for r in runs] == [0, 1] and (tmp_path / "group" / "training" / "run.json").is_file()
+    evals = [json.loads((o / "eval.json").read_text()) for o in outs]
+    assert evals[0] != evals[1]  # two seeds, two evaluations

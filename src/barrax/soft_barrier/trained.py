@@ -29,10 +29,10 @@ from ..envs import make_jax
 from ..filters import NextStateShield
 from ..models import neural_sde as nsde
 from ..report import figures, tables
-from ..runs import Run, RunWriter, read_checkpoint, read_config, read_record, record, writer
+from ..runs import Run, RunWriter, read_checkpoint, read_config, read_record, record, seed_runs, writer
 from . import barrier as _barrier
 from .barrier import certificate
-from .train import Progress, SoftBarrierConfig, SoftBarrierResult, init_policy, train
+from .train import Progress, SoftBarrierConfig, SoftBarrierResult, init_policy, train, train_seeds
 
 METHOD = "soft-barrier"
 _EPS = 1e-6
@@ -139,6 +139,24 @@ def train_run(
         checkpointing = begin(w, checkpointing, METHOD, config, seed)
         result = train(config, seed, progress, checkpointing)
         return save(w, result, seed), dict(result.evaluation, **result.timing)
+
+
+def train_runs(
+    config: SoftBarrierConfig,
+    seeds: list[int],
+    outs: list[Path],
+    checkpointing: Checkpointing | None = None,
+    progress: Progress | None = None,
+) -> list[Path]:
+    """Train `seeds` vmapped in one program (`train_seeds`: seed s gets `train(config, s)`'s keys) and write seed
+    `seeds[i]`'s run to `outs[i]` (`barrax.runs.seed_runs`: a run already there is kept).
+
+    Raises:
+        BarraxError: an invalid config, lengths that differ, or a resume with another config."""
+    config.validate()
+    write = lambda results, i, out: save(out, results[i], seeds[i])  # noqa: E731
+    train_all = lambda ck: train_seeds(config, seeds, progress, ck)  # noqa: E731
+    return seed_runs(METHOD, config, seeds, outs, checkpointing, train_all, write)
 
 
 def summary(config: SoftBarrierConfig, ev: dict) -> tuple[str, list[tuple[str, str]]]:
