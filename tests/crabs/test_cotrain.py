@@ -120,3 +120,28 @@ def test_quick_preset_on_pendulum_upright_has_no_violation_and_improves_the_retu
     # the first evaluation is the cloned safe controller behind the shield (no policy update yet); the start state is
     # fixed and the evaluated policy deterministic, so the difference is not noise
     assert evals[-1] > evals[0]
+
+
+def test_a_crabs_state_checkpoints_whole_and_restores_into_a_fresh_one(tmp_path):
+    """Every array (networks, optimisers, buffer, MALA chains, a Lyapunov prior) and every counter of the state comes
+    back from a checkpoint into `init`'s fresh state, which is made without training."""
+    import equinox as eqx
+
+    from barrax.checkpoints import Checkpointing, Checkpoints
+    from barrax.crabs import cotrain, lyapunov
+
+    task = cotrain.Task.of(dataclasses.replace(preset("quick"), env="cartpole-move"))
+    fresh = cotrain.init(task)
+    assert isinstance(fresh.h.prior, lyapunov.Quadratic)  # the structure of cartpole-move's Lyapunov first fit
+    moved = jax.tree.map(lambda x: x + 1 if eqx.is_inexact_array(x) else x, fresh)
+    counts = {"real_steps": 7, "violations": 1, "episodes": 2}
+    trained = dataclasses.replace(moved, epoch=3, certified=True, counts=counts)
+    with Checkpoints(Checkpointing.of(tmp_path)) as ck:
+        ck.save(4, trained, [{"epoch": 0}])
+        done, back, rows = ck.restore(cotrain.init(task))
+    assert done == 4 and rows == [{"epoch": 0}]
+    assert (back.epoch, back.certified, back.counts) == (3, True, counts) and type(back.certified) is bool
+    arrays = [x for x in jax.tree.leaves(trained) if eqx.is_array(x)]
+    assert len(arrays) > 20 and len(arrays) == len([x for x in jax.tree.leaves(back) if eqx.is_array(x)])
+    for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(back), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -27,8 +27,10 @@ evaluation runs the shipped controller and exploration its noisy version (`fallb
 Every real step and every violation is counted, evaluation included (the original counted exploration only).
 
 The loop is `start(task, key)`, then `epoch(task, state, key)` once per epoch: functions of a `CrabsState` and a key
-(`fold_in(run_key, epoch)`), so an epoch's random stream depends only on the seed and its index; `train` drives them.
-A `Task` holds what stays fixed through a run (the systems, the controller, the action rules).
+(`fold_in(run_key, epoch)`), so an epoch's random stream depends only on the seed and its index; `train` drives them
+with `barrax.loop.run_chunks` (one chunk each), which can checkpoint the state after each and resume from it (`init`
+makes the fresh structure a checkpoint is restored into). A `Task` holds what stays fixed through a run (the systems,
+the controller, the action rules).
 """
 
 from __future__ import annotations
@@ -47,8 +49,10 @@ import optax
 
 from .._errors import BarraxError
 from .._tree import where
+from ..checkpoints import Checkpointing
 from ..data import replay
 from ..envs import Box, SafeEnv, make_gym_system, make_jax
+from ..loop import run_chunks
 from ..models import ensemble as ens
 from ..rl import sac
 from . import adversarial, explore, lyapunov, mala
@@ -369,9 +373,11 @@ class Task:
         )
 
 
+@jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class CrabsState:
-    """Everything an epoch reads and returns: the networks, their optimisers, the data and the counters."""
+    """Everything an epoch reads and returns: the networks, their optimisers, the data and the counters. A pytree of
+    fixed-shape arrays and Python scalars, so that the training-loop driver can checkpoint and restore it whole."""
 
     epoch: int
     """Epochs done (0 after `start`)."""
@@ -386,8 +392,6 @@ class CrabsState:
     buffer: replay.Replay
     counts: dict[str, int]
     """Real steps, violations and episodes so far: every real step, evaluation included."""
-    trajectory: np.ndarray | None
-    """The last evaluation's first episode (T, d), None before the first."""
 
 
 START_KEYS = (
@@ -439,13 +443,44 @@ def _empty_buffer(task: Task) -> replay.Replay:
     return replay.empty(task.config.buffer_size, example | {"done": jnp.zeros(())})
 
 
+def _no_counts() -> dict[str, int]:
+    return {"real_steps": 0, "violations": 0, "episodes": 0}
+
+
+def _adversary_state(cfg: CrabsConfig, actor: sac.TanhGaussianActor) -> optax.OptState:
+    """A fresh state of the adversarial policy step's optimiser (AdamW, as in `_sac_phase`) for `actor`."""
+    return optax.adamw(cfg.adv_lr, weight_decay=1e-4).init(eqx.filter(actor, eqx.is_inexact_array))
+
+
+def blank_barrier(config: CrabsConfig, spec, s0: jax.Array) -> Barrier:
+    """An untrained certificate of the structure that `config` trains (with a placeholder Lyapunov prior where the
+    first fit is `lyapunov`): what a saved certificate is restored into."""
+    h = Barrier(spec, s0, config.barrier.hidden, key=jax.random.key(0))
+    if config.variant == "crabs" and initial_fit(config) == "lyapunov":
+        h = lyapunov.certificate(h, lyapunov.placeholder(spec, s0, config.lyapunov.power))
+    return h
+
+
 # ------------------------------------------------------------------------------------------------ start
+
+
+def init(task: Task) -> CrabsState:
+    """A `CrabsState` of the pytree structure, shapes and dtypes that `start` returns for `task` (untrained networks,
+    an empty buffer, zero counts), made in moments without the real system: what a checkpoint is restored into."""
+    cfg, key = task.config, jax.random.key(0)
+    space, d = task.env.action_space, task.env.spec.dim
+    sac_state = sac.init(key, d, space.low, space.high, cfg.sac)
+    model = ens.init(key, d, int(np.prod(space.shape)), cfg.model)
+    learner = Learner(sac_state, _adversary_state(cfg, sac_state.actor), mala.init(key, *task.state_box, cfg.mala))
+    h = blank_barrier(cfg, task.env.spec, task.s0)
+    model_opt = ens.init_optimizer(model, cfg.model)
+    return CrabsState(0, learner, model, model_opt, h, sac_state.actor, False, _empty_buffer(task), _no_counts())
 
 
 def start(task: Task, key: jax.Array) -> tuple[CrabsState, dict]:
     """The start of Algorithm 2 (the module docstring's steps 1-3), then the critics' warm-up: `(state, metrics)`."""
     cfg, k = task.config, _keys(key, START_KEYS)
-    buffer, counts = _empty_buffer(task), {"real_steps": 0, "violations": 0, "episodes": 0}
+    buffer, counts = _empty_buffer(task), _no_counts()
     tr = _episodes(task, task.noisy, None, k["init"], cfg.init_episodes)
     buffer, counts, init_row = _collect(buffer, counts, tr, "init")
     d, m = task.env.spec.dim, int(np.prod(task.env.action_space.shape))
@@ -461,14 +496,12 @@ def start(task: Task, key: jax.Array) -> tuple[CrabsState, dict]:
     sac_state = sac_state._replace(actor=actor)
     chains = mala.init(k["chains"], *task.state_box, cfg.mala)
     h, chains, h_success, h_iterations = _initial_certificate(task, model, actor, data_states, chains, k)
-    adv_opt = optax.adamw(cfg.adv_lr, weight_decay=1e-4).init(eqx.filter(actor, eqx.is_inexact_array))
-    learner, _ = _sac_phase(
-        Learner(sac_state, adv_opt, chains), h, model, buffer, k["sac"], cfg, task.state_box, cfg.q_warmup, jnp.asarray(False)
-    )
+    learner = Learner(sac_state, _adversary_state(cfg, actor), chains)
+    learner, _ = _sac_phase(learner, h, model, buffer, k["sac"], cfg, task.state_box, cfg.q_warmup, jnp.asarray(False))
     # Until Algorithm 1 has accepted a certificate, Algorithm 3 has nothing sound to shield with: CRABS then acts on
     # the real system with the shipped controller only (noisy for exploration, as for the initial data).
     certified = cfg.variant != "crabs" or h_success
-    state = CrabsState(0, learner, model, model_opt, h, actor, certified, buffer, counts, None)
+    state = CrabsState(0, learner, model, model_opt, h, actor, certified, buffer, counts)
     row = {"epoch": 0, **init_row, **counts, "model_nll": float(mstats["nll"]), "bc_loss": float(bc_loss)}
     row |= {"h_success": h_success, "h_iterations": h_iterations, **_diagnostics(task, state, k["fraction"], k["soundness"])}
     return state, row
@@ -505,7 +538,8 @@ def _initial_certificate(task: Task, model, actor, data_states, chains, k: dict)
 
 
 def epoch(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, dict]:
-    """One epoch of Algorithm 2 (the module docstring's steps 1-5): `(state, metrics)`.
+    """One epoch of Algorithm 2 (the module docstring's steps 1-5): `(state, metrics)` (with the evaluation's
+    `trajectory`, see `evaluate`).
 
     Raises:
         BarraxError: a network or a metric turned NaN or inf (training diverged), naming it."""
@@ -539,15 +573,16 @@ def epoch(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, di
 
 def evaluate(task: Task, state: CrabsState, key: jax.Array) -> tuple[CrabsState, dict]:
     """`eval_episodes` episodes of the deployable policy on the real system, counted and stored like every real step:
-    the shielded mean actor (the mean actor on `sac`), or the safe controller before a certificate is accepted."""
+    the shielded mean actor (the mean actor on `sac`), or the safe controller before a certificate is accepted.
+    The metrics hold the first episode's states as `trajectory` ((T, d), its length varies: host data, not state)."""
     plain = task.config.variant == "sac"
     policy = (_mean if plain else _shielded_mean) if state.certified else task.still
     params = _params(state)
     ev = _episodes(task, policy, params, key, task.config.eval_episodes)
     buffer, counts, row = _collect(state.buffer, state.counts, ev, "eval")
     row["eval_shield_rate"] = float(jnp.sum(ev.flag & ev.alive) / jnp.maximum(ev.steps, 1))
-    trajectory = np.asarray(ev.obs[0][np.asarray(ev.alive[0])])
-    return dataclasses.replace(state, buffer=buffer, counts=counts, trajectory=trajectory), row
+    row["trajectory"] = np.asarray(ev.obs[0][np.asarray(ev.alive[0])])
+    return dataclasses.replace(state, buffer=buffer, counts=counts), row
 
 
 def _params(state: CrabsState) -> tuple:
@@ -609,40 +644,65 @@ def _diagnostics(task: Task, state: CrabsState, k_fraction, k_soundness) -> dict
 # ------------------------------------------------------------------------------------------------ driver
 
 
-def train(config: CrabsConfig, seed: int = 0, progress: Callable[[int, int, dict], None] | None = None) -> CrabsResult:
+def train(
+    config: CrabsConfig,
+    seed: int = 0,
+    progress: Callable[[int, int, dict | None], None] | None = None,
+    checkpointing: Checkpointing | None = None,
+) -> CrabsResult:
     """Run CRABS on the real system of `config.env` (see the module docstring): `start`, `config.epochs` epochs and a
     last evaluation of the final policy (counted like the others, so that every certificate has its trajectory).
 
     Arguments:
         config: the run's configuration (validated first).
         seed: epoch `e`'s key is `fold_in(key(seed), e)` (the start's: `e = 0`, the last evaluation's: epochs + 1).
-        progress: called as `progress(epoch, epochs, metrics)` after the start and after each epoch.
+        progress: called as `progress(epoch, epochs, metrics)` after the start and after each epoch (and as
+            `progress(epoch, epochs, None)` after a restore).
+        checkpointing: checkpoint the start and the epochs (`barrax.loop.run_chunks`: one chunk each): the state, the
+            certificate after each of them and their metrics (with the evaluation trajectories); with its `resume`,
+            continue from the newest checkpoint, to end exactly as the uninterrupted run (`barrax.checkpoints`).
 
     Raises:
-        BarraxError: an invalid config, or training diverged (`epoch`)."""
-    t_start, root = time.perf_counter(), jax.random.key(seed)
-    task = Task.of(config)
-    state, row = start(task, jax.random.fold_in(root, 0))
-    rows, history, trajectories = [row | {"time": time.perf_counter() - t_start}], [state.h], []
-    if progress:
-        progress(0, config.epochs, rows[-1])
-    for e in range(1, config.epochs + 1):
-        state, row = epoch(task, state, jax.random.fold_in(root, e))
-        rows.append(row | {"time": time.perf_counter() - t_start})
-        history.append(state.h)
-        trajectories.append(state.trajectory)
-        if progress:
-            progress(e, config.epochs, rows[-1])
+        BarraxError: an invalid config, training diverged (`epoch`), or a checkpoint that does not fit `config`."""
+    task, root = Task.of(config), jax.random.key(seed)
+    clock: dict[str, Any] = {"mark": time.perf_counter()}
+
+    def step(carry: tuple[CrabsState, Barrier], i: int):
+        state, history = carry
+        key = jax.random.fold_in(root, i)
+        state, row = start(task, key) if i == 0 else epoch(task, state, key)
+        return (state, _recorded(history, i, state.h)), row
+
+    def timed(done, carry, row):
+        now = time.perf_counter()
+        # the chunk's seconds, checkpointed with its row: a resumed run's times add up to the work that was kept
+        row |= {k: v.item() for k, v in row.items() if isinstance(v, np.generic)} | {"seconds": now - clock["mark"]}
+        clock["mark"], clock["row"] = now, row
+
+    tell = None if progress is None else lambda done, _: progress(done - 1, config.epochs, clock.pop("row", None))
+    fresh = init(task)
+    carry = (fresh, _stacked(fresh.h, config.epochs + 1))
+    (state, history), rows = run_chunks(step, carry, config.epochs + 1, on_chunk=timed, progress=tell, checkpoints=checkpointing)
     fallback = not state.certified
     state, final = evaluate(task, state, _keys(jax.random.fold_in(root, config.epochs + 1), EPOCH_KEYS)["eval"])
-    trajectories.append(state.trajectory)
-    rows.append(
-        {"epoch": config.epochs + 1, "fallback": fallback, **final, **state.counts, "time": time.perf_counter() - t_start}
-    )
+    final = {"epoch": config.epochs + 1, "fallback": fallback, **final, **state.counts}
+    rows = [*rows, final | {"seconds": time.perf_counter() - clock["mark"]}]
+    times = np.cumsum([r["seconds"] for r in rows]).tolist()
+    metrics = [{k: v for k, v in r.items() if k not in ("trajectory", "seconds")} | {"time": t} for r, t in zip(rows, times)]
+    trajectories = [r["trajectory"] for r in rows[1:]]
+    hs = [jax.tree.map(lambda x, i=i: x[i] if eqx.is_array(x) else x, history) for i in range(config.epochs + 1)]
     actor = state.learner.sac.actor
-    return CrabsResult(
-        config, state.h, actor, state.safeguard, state.model, rows, history, trajectories, time.perf_counter() - t_start
-    )
+    return CrabsResult(config, state.h, actor, state.safeguard, state.model, metrics, hs, trajectories, times[-1])
+
+
+def _stacked(h: Barrier, n: int) -> Barrier:
+    """`n` copies of `h` stacked on a new leading axis: room for the certificate after the start and every epoch."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)) if eqx.is_array(x) else x, h)
+
+
+def _recorded(history: Barrier, i: int, h: Barrier) -> Barrier:
+    """`history` with entry `i` set to `h`."""
+    return jax.tree.map(lambda a, x: a.at[i].set(x) if eqx.is_array(a) else a, history, h)
 
 
 __all__ = [
@@ -658,8 +718,10 @@ __all__ = [
     "CrabsState",
     "Learner",
     "Task",
+    "blank_barrier",
     "epoch",
     "evaluate",
+    "init",
     "initial_fit",
     "preset",
     "start",
