@@ -90,7 +90,7 @@ def test_train_crabs_applies_the_tasks_preset_settings_unless_a_flag_overrides_t
 
     seen = {}
 
-    def fake_train_run(config, seed, out, overwrite, progress):
+    def fake_train_run(config, seed, out, overwrite, progress, checkpointing=None):  # crabs resumes
         seen["config"] = config
         return types.SimpleNamespace(run_dir=out), {"real_steps": 0, "violations": 0, "eval_return": 0.0, "time": 0.0}
 

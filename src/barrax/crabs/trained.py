@@ -1,10 +1,10 @@
 """`crabs` runs: a CRABS training (Algorithm 2) written as a run directory and restored by `barrax.load`.
 
 The run holds the final certificate h, the final actor (its mean is `.policy`), the safeguard (the last actor that
-h certified), the ensemble, h after every epoch (`history.eqx`, for Fig. 3) and one evaluation trajectory per
-epoch. `.filter` is the deployable shield: the nominal action if every ensemble mean of the next state is
-certified, else the safeguard's action. `.closed_loop()` is the proof obligation on the true dynamics: h with
-the safeguard, alpha = 1 (`barrax verify prove`).
+h certified), the ensemble, h after every epoch (`history.eqx`, for Fig. 3), one evaluation trajectory per epoch and
+the final evaluation (`eval.json`: the last metrics row without its wall time). `.filter` is the deployable shield:
+the nominal action if every ensemble mean of the next state is certified, else the safeguard's action.
+`.closed_loop()` is the proof obligation on the true dynamics: h with the safeguard, alpha = 1 (`barrax verify prove`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import BarraxError
+from ..checkpoints import Checkpointing, begin
 from ..envs import Box, make_jax
 from ..filters import NextStateShield
 from ..models import ensemble as ens
@@ -25,9 +26,8 @@ from ..report import figures, tables
 from ..rl import sac
 from ..runs import Run, RunWriter, read_checkpoint, read_config, record, writer
 from ..verify.prove import ClosedLoop
-from . import lyapunov
-from .certificate import Barrier
-from .cotrain import CrabsConfig, CrabsResult, initial_fit, train, twin
+from . import cotrain
+from .cotrain import CrabsConfig, CrabsResult, twin
 
 METHOD = "crabs"
 
@@ -57,10 +57,7 @@ def _skeleton(config: CrabsConfig, n_history: int = 0):
     if not isinstance(env.action_space, Box):
         raise BarraxError(f"CRABS needs a continuous action box; {config.env} has {env.action_space}")
     d, m = env.spec.dim, int(np.prod(env.action_space.shape))
-    s0 = env.reset(jax.random.key(0)).s
-    h = Barrier(env.spec, s0, config.barrier.hidden, key=jax.random.key(0))
-    if config.variant == "crabs" and initial_fit(config) == "lyapunov":
-        h = lyapunov.certificate(h, lyapunov.placeholder(env.spec, s0, config.lyapunov.power))
+    h = cotrain.blank_barrier(config, env.spec, env.reset(jax.random.key(0)).s)
     actor = sac.init(jax.random.key(0), d, env.action_space.low, env.action_space.high, config.sac).actor
     model = ens.init(jax.random.key(0), d, m, config.model)
     return (h, actor, actor, model), [h] * n_history
@@ -73,6 +70,7 @@ def save(out: Path | str | RunWriter, result: CrabsResult, seed: int, overwrite:
     with writer(out, overwrite) as w:
         w.json("config.json", record(METHOD, config, seed, history=len(result.history)))
         w.jsonl("metrics.jsonl", [dict(r, seed=seed) for r in result.metrics])
+        w.json("eval.json", {k: v for k, v in result.metrics[-1].items() if k != "time"})
         networks = (result.h, result.actor, result.safeguard, result.model)
         for name, tree in (("checkpoint.eqx", networks), ("history.eqx", result.history)):
             buf = io.BytesIO()
@@ -88,11 +86,26 @@ def save(out: Path | str | RunWriter, result: CrabsResult, seed: int, overwrite:
     return CrabsRun(path, config, *networks, seed, result.history, result.trajectories)
 
 
-def train_run(config: CrabsConfig, seed: int = 0, out: Path | str = "runs/crabs", overwrite: bool = False, progress=None):
-    """Train CRABS on the real system and write the run; returns the run and its last metrics row."""
+def train_run(
+    config: CrabsConfig,
+    seed: int = 0,
+    out: Path | str = "runs/crabs",
+    overwrite: bool = False,
+    progress=None,
+    checkpointing: Checkpointing | None = None,
+):
+    """Train CRABS on the real system and write the run; returns the run and its last metrics row.
+
+    With `checkpointing` the training state is checkpointed in `out/training` (kept in the run), and with its
+    `resume` an unfinished run in `out` continues (`barrax.checkpoints`).
+
+    Raises:
+        BarraxError: an invalid config, an `out` that cannot be written, or a resume with another config."""
     config.validate()
-    with RunWriter(out, overwrite) as w:  # `out` is checked before training, and the run kept if `out` appears meanwhile
-        result = train(config, seed, progress)
+    resume = checkpointing is not None and checkpointing.resume
+    with RunWriter(out, overwrite, resume) as w:  # `out` is checked before training, and the run kept if it appears meanwhile
+        checkpointing = begin(w, checkpointing, METHOD, config, seed)
+        result = cotrain.train(config, seed, progress, checkpointing=checkpointing)
         return save(w, result, seed), result.metrics[-1]
 
 
