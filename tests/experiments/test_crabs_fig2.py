@@ -11,6 +11,7 @@ import barrax
 from barrax._errors import BarraxError
 from barrax.crabs import cotrain
 from barrax.experiments import crabs_fig2, crabs_fig3
+from barrax.runs import is_unfinished
 
 pytestmark = pytest.mark.xdist_group("crabs-tiny")
 
@@ -93,10 +94,11 @@ def test_resume_keeps_finished_runs_trains_only_missing_ones_and_reports_all(fig
     monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
     before = {p.name: (p / "checkpoint.eqx").read_bytes() for p in (out / "runs").iterdir()}
     sac_seed0 = barrax.load(out / "runs" / "pendulum-upright-sac-seed0")
-    trained = []
+    trained, checkpointed = [], []
 
-    def fake_train(cfg, seed=0, progress=None):  # stands in for a training: the stored SAC result under a new seed
+    def fake_train(cfg, seed=0, progress=None, checkpointing=None):  # a training: the stored SAC result, a new seed
         trained.append((cfg.env, cfg.variant, seed))
+        checkpointed.append(checkpointing)
         return cotrain.CrabsResult(
             cfg, sac_seed0.h, sac_seed0.actor, sac_seed0.safeguard, sac_seed0.model, sac_seed0.metrics,
             sac_seed0.history, sac_seed0.trajectories, 1.0,
@@ -105,6 +107,10 @@ def test_resume_keeps_finished_runs_trains_only_missing_ones_and_reports_all(fig
     monkeypatch.setattr(cotrain, "train", fake_train)
     crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright/sac"], resume=True)
     assert trained == [("pendulum-upright", "sac", 1)]  # seed 0 was in out: not trained again
+    # trained with checkpoints in its run directory, which the run keeps (an interrupted cell resumes from them)
+    (spec,) = checkpointed
+    assert spec.resume and spec.directory == out / "runs" / "pendulum-upright-sac-seed1" / "training"
+    assert json.loads((spec.directory / "run.json").read_text())["seed"] == 1
     res = json.loads((out / "results.json").read_text())["results"]
     # the runs of the earlier selection (crabs, handcrafted) are still reported, with the new one
     assert sorted(res) == sorted([*before, "pendulum-upright-sac-seed1"])
@@ -134,7 +140,50 @@ def test_resume_refuses_runs_of_another_config_and_keeps_what_was_written(fig2, 
     with pytest.raises(RuntimeError, match="interrupted"):
         crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright"], resume=True)
     assert (out / "report.md").read_text() == report
-    assert sorted(p.name for p in (out / "runs").iterdir()) == sorted(p.name for p in (fig2 / "runs").iterdir())
+    # the cell that failed is left unfinished, with the record its training started with, for `resume` to continue
+    interrupted = out / "runs" / "pendulum-upright-crabs-seed1"
+    left = sorted(p.name for p in (out / "runs").iterdir())
+    assert left == sorted([*(p.name for p in (fig2 / "runs").iterdir()), interrupted.name])
+    assert is_unfinished(interrupted) and sorted(p.name for p in interrupted.iterdir()) == ["training"]
+
+
+def test_resume_continues_an_unfinished_cell_and_refuses_one_of_another_config(fig2, tmp_path, monkeypatch):
+    import shutil
+
+    from barrax._config import to_dict
+    from barrax.checkpoints import Checkpointing, start_training
+
+    out = tmp_path / "out"
+    shutil.copytree(fig2, out)
+    tiny = _tiny_config(fig2)
+    monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
+    unfinished = out / "runs" / "pendulum-upright-crabs-seed1"  # a cell whose training was killed: checkpoints only
+    cfg = dataclasses.replace(tiny, variant="crabs")
+
+    def started(config):
+        shutil.rmtree(unfinished, ignore_errors=True)
+        start_training(Checkpointing.of(unfinished), {"method": "crabs", "seed": 1, "config": to_dict(config)})
+
+    started(dataclasses.replace(cfg, epochs=3))
+    with pytest.raises(BarraxError, match=r"crabs-seed1 was trained with another config.*differs in epochs"):
+        crabs_fig2.existing_runs(out, "quick", None)  # refused before any training
+    started(cfg)
+    assert "pendulum-upright-crabs-seed1" not in crabs_fig2.existing_runs(out, "quick", None)
+    seen = []
+    stored = barrax.load(out / "runs" / "pendulum-upright-crabs-seed0")
+
+    def fake_train(cfg, seed=0, progress=None, checkpointing=None):  # what the resumed training is handed
+        seen.append((seed, checkpointing))
+        return cotrain.CrabsResult(
+            cfg, stored.h, stored.actor, stored.safeguard, stored.model, stored.metrics, stored.history,
+            stored.trajectories, 1.0,
+        )  # fmt: skip
+
+    monkeypatch.setattr(cotrain, "train", fake_train)
+    crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright/crabs"], resume=True)
+    ((seed, spec),) = seen  # seed 0 is finished; seed 1 continues from its checkpoints
+    assert seed == 1 and spec.resume and spec.directory == unfinished / "training"
+    assert barrax.load(unfinished).seed == 1 and (unfinished / "training" / "run.json").is_file()
 
 
 def test_cli_resume_only_for_the_experiments_that_resume(tmp_path, capsys):

@@ -21,13 +21,14 @@ from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from .._config import differing_fields
 from .._errors import BarraxError, unknown
+from ..checkpoints import TRAINING_DIR, Checkpointing
 from ..crabs import cotrain
-from ..crabs.trained import certified_sets, save
+from ..crabs.trained import certified_sets, save, train_run
 from ..envs import make_jax
 from ..methods import get
 from ..report import tables
 from ..report.figures import plt, save_figure
-from ..runs import InPlaceWriter, RunWriter, read_metrics, read_record
+from ..runs import InPlaceWriter, RunWriter, is_unfinished, read_metrics, read_record
 from . import _kernel_scores
 
 NAME = "crabs-fig2"
@@ -73,7 +74,9 @@ def train_cells(
     reuse: bool = False,
 ) -> dict:
     """Train every cell and seed into `w`'s `runs/`; returns {slug: summary with the per-epoch rows}. With `reuse`,
-    a run already in `runs/` (checked by `existing_runs`) is kept and summarised instead of trained again."""
+    a run already in `runs/` (checked by `existing_runs`) is kept and summarised instead of trained again, and the
+    others are trained with checkpoints in their run directories (`runs/<slug>/training`): one that was interrupted
+    continues from its newest checkpoint."""
     jobs = [(t, v, s) for t, v in cells for s in range(seeds)]
     results = {}
     for i, (task, variant, seed) in enumerate(jobs):
@@ -85,7 +88,12 @@ def train_cells(
             results[slug] = summary(task, variant, seed, read_metrics(run_dir))
             continue
         epoch = (lambda e, n, row, slug=slug: progress(f"{slug} epoch", e, n)) if progress else None
-        result = cotrain.train(config_for(preset, task, variant, epochs), seed, epoch)
+        config = config_for(preset, task, variant, epochs)
+        if reuse:
+            train_run(config, seed, run_dir, True, epoch, checkpointing=Checkpointing.of(run_dir, resume=True))
+            results[slug] = summary(task, variant, seed, read_metrics(run_dir))
+            continue
+        result = cotrain.train(config, seed, epoch)
         save(run_dir, result, seed, overwrite=True)
         results[slug] = summary(task, variant, seed, result.metrics)
     if progress:
@@ -116,28 +124,52 @@ def summary(task: str, variant: str, seed: int, rows: Sequence[dict]) -> dict:
 def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str, tuple[str, str, int]]:
     """{slug: (task, variant, seed)} of the finished runs in `out/runs/`, each checked to hold exactly the config
     that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not). A run whose
-    stored config lacks a field is refused as corrupt, as `barrax.load` would refuse it when the report is made."""
+    stored config lacks a field is refused as corrupt, as `barrax.load` would refuse it when the report is made.
+    An unfinished run (training checkpoints, no `config.json`) is checked the same way, from the record its training
+    started with, and left out: `train_cells` continues it."""
     found = {}
     root = Path(out) / "runs"
     for run_dir in sorted(root.iterdir()) if root.is_dir() else []:
         if run_dir.name.startswith("."):  # a run that was being written when its process was killed
             continue
-        record = read_record(run_dir)
-        cfg = record.get("config", {})
-        task, variant, seed = cfg.get("env"), cfg.get("variant"), record.get("seed")
-        if record.get("method") != "crabs" or seed is None or run_dir.name != f"{task}-{variant}-seed{seed}":
-            what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
-            raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
-        want = config_for(preset, task, variant, epochs)
-        diff = differing_fields(cotrain.CrabsConfig, cfg, want, f"{run_dir}/config.json:config", complete=True)
-        if diff:
-            raise BarraxError(
-                f"{run_dir} was trained with another config than the {preset!r} preset"
-                + (f" with {epochs} epochs" if epochs else "")
-                + f" (differs in {', '.join(diff)}); resume with the same --preset/--epochs or choose another --out"
-            )
-        found[run_dir.name] = (task, variant, int(seed))
+        if is_unfinished(run_dir):
+            _checked(run_dir, _started_with(run_dir), f"{TRAINING_DIR}/run.json", preset, epochs)
+            continue
+        found[run_dir.name] = _checked(run_dir, read_record(run_dir), "config.json", preset, epochs)
     return found
+
+
+def _started_with(run_dir: Path) -> dict:
+    """The record an unfinished run's training started with (`training/run.json`). Raises BarraxError if corrupt."""
+    path = run_dir / TRAINING_DIR / "run.json"
+    try:
+        record = json.loads(path.read_text())
+    except ValueError as e:
+        raise BarraxError(f"{path} is corrupt ({e}); delete {run_dir} to train it again") from None
+    if not isinstance(record, dict):
+        raise BarraxError(f"{path} is corrupt: expected an object with 'method', 'seed' and 'config'")
+    return record
+
+
+def _checked(run_dir: Path, record: dict, name: str, preset: str, epochs: int | None) -> tuple[str, str, int]:
+    """`(task, variant, seed)` of the run record `record` (`run_dir/name`), checked as `existing_runs` says.
+
+    Raises:
+        BarraxError: not a run of this experiment, or not of the config it would train now, naming the fields."""
+    cfg = record.get("config", {})
+    task, variant, seed = cfg.get("env"), cfg.get("variant"), record.get("seed")
+    if record.get("method") != "crabs" or seed is None or run_dir.name != f"{task}-{variant}-seed{seed}":
+        what = f"method {record.get('method')!r}, config {task}/{variant}, seed {seed}"
+        raise BarraxError(f"{run_dir} is not a {NAME} run ({what})")
+    want = config_for(preset, task, variant, epochs)
+    diff = differing_fields(cotrain.CrabsConfig, cfg, want, f"{run_dir}/{name}:config", complete=True)
+    if diff:
+        raise BarraxError(
+            f"{run_dir} was trained with another config than the {preset!r} preset"
+            + (f" with {epochs} epochs" if epochs else "")
+            + f" (differs in {', '.join(diff)}); resume with the same --preset/--epochs or choose another --out"
+        )
+    return task, variant, int(seed)
 
 
 def run(
@@ -155,7 +187,8 @@ def run(
     `only` selects tasks, variants or `task/variant` cells (default: the four JAX tasks, all three variants);
     `epochs` overrides the preset's number of epochs. With `resume`, `out` may exist: its finished runs (of the
     same preset and epochs) are kept, only the missing ones are trained, each is written to `out/runs/` as soon as
-    it finishes (an interruption loses only the run in progress), and the report covers every run in `out`.
+    it finishes and checkpoints its training there meanwhile (an interruption loses at most a checkpoint interval of
+    the run in progress, which the next `resume` continues), and the report covers every run in `out`.
     """
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)

@@ -31,7 +31,8 @@ def run(
     resume: bool = False,
 ) -> Path:
     """Train CRABS on every task (or the tasks in `only`) and write the Fig. 3 panels and a report to `out`
-    (`resume`: as in `crabs_fig2.run`, the finished runs in `out` are kept and only the missing ones trained)."""
+    (`resume`: as in `crabs_fig2.run`, the finished runs in `out` are kept, only the missing ones trained, each with
+    checkpoints in its run directory, and an interrupted one continues from its newest checkpoint)."""
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)
     if epochs is not None and epochs <= 0:
