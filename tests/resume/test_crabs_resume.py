@@ -33,6 +33,9 @@ def test_a_killed_and_resumed_crabs_run_is_the_uninterrupted_run(tmp_path):
     rows = _rows(a)
     assert [r["epoch"] for r in rows] == [0, 1, 2, 3] and rows[-1]["real_steps"] > rows[0]["real_steps"] > 0
     assert _rows(b) == rows  # every real step, violation and metric of every epoch, the restored ones included
+    # the start ran once, in the first (killed) process: its row, wall time included, was restored, not made again
+    first = json.loads((b / "training" / "checkpoints" / "1" / "host" / "metadata").read_text())["rows"][0]
+    assert json.loads((b / "metrics.jsonl").read_text().splitlines()[0])["time"] == first["seconds"]
     assert (a / "history.eqx").read_bytes() == (b / "history.eqx").read_bytes()  # the certificate after every epoch
     with np.load(a / "trajectories.npz") as ta, np.load(b / "trajectories.npz") as tb:
         assert len(ta.files) == len(tb.files) == 3
