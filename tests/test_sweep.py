@@ -101,7 +101,9 @@ def test_vmapped_seeds_train_a_cell_group_in_one_task_and_each_seed_is_a_run(tmp
 
 
 def test_vmap_seeds_is_refused_for_a_method_that_trains_one_seed_per_run(cli, tmp_path):
-    proc = cli("sweep", "crabs-pretrain", "--vmap-seeds", "--out", str(tmp_path / "s"), check=False)
+    proc = cli("sweep", "crabs", "--vmap-seeds", "--out", str(tmp_path / "s"), check=False)
+    assert proc.returncode == 2 and "error: --vmap-seeds: crabs trains one seed per run" in proc.stderr, proc.stderr
+    proc = cli("sweep", "crabs-pretrain", "--out", str(tmp_path / "s"), check=False)
     assert proc.returncode == 2 and "error: barrax sweep runs resumable methods" in proc.stderr
 
 
