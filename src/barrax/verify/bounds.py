@@ -8,7 +8,8 @@ relaxations over the value's interval (tangents and chords of convex and concave
 interval rule and the concretised affine bounds. It is jittable and vmappable over boxes.
 
 Float32 rounding is covered by an outward slack of `SLACK` (relative) at every operation, not by directed
-rounding. Unsupported primitives raise a `BarraxError` that names them.
+rounding; matrix products run at full float32 precision on every device (`lax.Precision.HIGHEST`), whatever
+`jax_default_matmul_precision` says. Unsupported primitives raise a `BarraxError` that names them.
 """
 
 from __future__ import annotations
@@ -167,9 +168,12 @@ def _structural(ctx, prim, params, args: list[Bound]) -> Bound:
 
 
 def _dot(ctx, prim, params, lhs, rhs) -> Bound:
-    """dot_general with one constant operand (a weight matrix)."""
+    """dot_general with one constant operand (a weight matrix), in full float32 whatever the default precision.
+
+    Why: `SLACK` covers float32 rounding only; a GPU's default float32 matmul may round its inputs to TF32."""
     if _is_bound(lhs) and _is_bound(rhs):
         raise BarraxError("bound propagation: dot_general of two bounded operands is not supported")
+    params = {**params, "precision": (lax.Precision.HIGHEST, lax.Precision.HIGHEST)}
     x, w, x_left = (lhs, rhs, True) if _is_bound(lhs) else (rhs, lhs, False)
     wp, wn = jnp.maximum(w, 0), jnp.minimum(w, 0)
 
