@@ -6,12 +6,14 @@ config and seed are trained by `train_run` into fresh directories with `checkpoi
 times, after one untimed run without checkpoints (so that the programs every arm shares, e.g. the evaluation's,
 are compiled before the first timed run); each arm's fastest run counts.
 
-Reported per arm: the training time (from the call to the last `progress` call, which comes after the last chunk
-and its checkpoint: evaluation and writing the run excluded), the whole `train_run`, both as ratios to the run
-without checkpoints, the number of checkpoints written, the time per save (each `barrax.checkpoints.Checkpoints.save`
-that wrote a step, timed around the call) and the size of one checkpoint on disk. The projected overhead at the
-default interval is the time per save / the interval: the fraction of every interval of training spent saving,
-whatever the run's length.
+Reported per arm: the training time, wall and this process's CPU time (from the call to the last `progress`
+call, which comes after the last chunk and its checkpoint: evaluation and writing the run excluded), each as a
+ratio to the run without checkpoints; the number of checkpoints written and the time per save (each
+`barrax.checkpoints.Checkpoints.save` that wrote a step, timed around the call); the fraction of the training time
+spent checkpointing in the same run (the saves, and opening and closing the Orbax checkpoint directory: a ratio
+that the machine's load changes far less than the ratio of two runs); the size of one checkpoint on disk. The
+projected overhead at the default interval is the median time per save / the interval: the fraction of every
+interval of training spent saving, whatever the run's length. The whole `train_run` is in the JSON (`total_s`).
 Run: `nice -n 10 taskset -c 1 .venv/bin/python benchmarks/checkpoint_overhead.py [--methods svf] [--budget quick]`.
 """
 
@@ -37,23 +39,34 @@ ARMS = {"none": None, "default": DEFAULT_EVERY, "every chunk": "1"}
 
 
 @contextmanager
-def timed_saves() -> Iterator[list[float]]:
-    """While the block runs, the seconds of every `Checkpoints.save` call that wrote a new step."""
-    seconds: list[float] = []
-    original = Checkpoints.save
+def timed_checkpoints() -> Iterator[dict[str, Any]]:
+    """While the block runs: the seconds of every `Checkpoints.save` call that wrote a new step (`save_s`), and of
+    opening and closing the checkpoint directory (`open_s`: the Orbax manager's set-up and `close`)."""
+    timing: dict[str, Any] = {"save_s": [], "open_s": 0.0}
+    save, init, close = Checkpoints.save, Checkpoints.__init__, Checkpoints.__exit__
 
-    def save(self: Checkpoints, done: int, state: Any, rows: list[dict]) -> None:
+    def timed_save(self: Checkpoints, done: int, state: Any, rows: list[dict]) -> None:
         new = done not in self.manager.all_steps()
         start = time.perf_counter()
-        original(self, done, state, rows)
+        save(self, done, state, rows)
         if new:
-            seconds.append(time.perf_counter() - start)
+            timing["save_s"].append(time.perf_counter() - start)
 
-    Checkpoints.save = save
+    def timed_init(self: Checkpoints, spec: Checkpointing) -> None:
+        start = time.perf_counter()
+        init(self, spec)
+        timing["open_s"] += time.perf_counter() - start
+
+    def timed_close(self: Checkpoints, *exc) -> None:
+        start = time.perf_counter()
+        close(self, *exc)
+        timing["open_s"] += time.perf_counter() - start
+
+    Checkpoints.save, Checkpoints.__init__, Checkpoints.__exit__ = timed_save, timed_init, timed_close
     try:
-        yield seconds
+        yield timing
     finally:
-        Checkpoints.save = original
+        Checkpoints.save, Checkpoints.__init__, Checkpoints.__exit__ = save, init, close
 
 
 def size_of(path: Path) -> int:
@@ -63,22 +76,26 @@ def size_of(path: Path) -> int:
 
 def one_run(name: str, config: Any, options: dict[str, Any], every: str | None, out: Path) -> dict[str, Any]:
     """Train `name` into `out` with checkpoints `every` (None: none): times, saves and the checkpoint's size."""
-    last = [0.0]
+    last = [0.0, 0.0]
 
     def progress(*_):
-        last[0] = time.perf_counter()
+        last[:] = [time.perf_counter(), time.process_time()]
 
-    ck = None if every is None else {"checkpointing": Checkpointing.of(out, every)}
-    with timed_saves() as saves:
-        start = time.perf_counter()
-        METHODS[name].train_run(config, 0, out, False, progress, **options, **(ck or {}))
+    ck = {} if every is None else {"checkpointing": Checkpointing.of(out, every)}
+    with timed_checkpoints() as timing:
+        start, cpu = time.perf_counter(), time.process_time()
+        METHODS[name].train_run(config, 0, out, False, progress, **options, **ck)
         total = time.perf_counter() - start
     steps = sorted((out / TRAINING_DIR / "checkpoints").glob("[0-9]*"), key=lambda p: int(p.name))
+    train = last[0] - start
     return {
-        "train_s": last[0] - start,
+        "train_s": train,
+        "train_cpu_s": last[1] - cpu,
         "total_s": total,
-        "saves": len(saves),
-        "save_s": saves,
+        "saves": len(timing["save_s"]),
+        "save_s": timing["save_s"],
+        "open_s": timing["open_s"],
+        "checkpointing_fraction": (sum(timing["save_s"]) + timing["open_s"]) / train,
         "checkpoint_bytes": size_of(steps[-1]) if steps else 0,
     }
 
@@ -115,14 +132,15 @@ def report(m: dict[str, Any]) -> str:
     base = m["best"]["none"]
     lines = [
         f"{m['method']} ({m['budget']}), fastest of {len(m['all']['none'])} per arm",
-        f"  {'arm':12s} {'train s':>9s} {'/ none':>7s} {'train_run s':>12s} {'/ none':>7s} {'saves':>6s} {'s per save':>11s} "
-        f"{'MiB per checkpoint':>19s}",
+        f"  {'arm':12s} {'train s':>8s} {'/ none':>6s} {'train CPU s':>11s} {'/ none':>6s} {'saves':>5s} {'s per save':>10s} "
+        f"{'checkpointing / train':>21s} {'MiB per checkpoint':>18s}",
     ]
     for arm, b in m["best"].items():
         per = statistics.median(b["save_s"]) if b["save_s"] else float("nan")
         lines.append(
-            f"  {arm:12s} {b['train_s']:9.1f} {b['train_s'] / base['train_s']:7.3f} {b['total_s']:12.1f} "
-            f"{b['total_s'] / base['total_s']:7.3f} {b['saves']:6d} {per:11.3f} {b['checkpoint_bytes'] / 2**20:19.2f}"
+            f"  {arm:12s} {b['train_s']:8.1f} {b['train_s'] / base['train_s']:6.3f} {b['train_cpu_s']:11.1f} "
+            f"{b['train_cpu_s'] / base['train_cpu_s']:6.3f} {b['saves']:5d} {per:10.3f} {b['checkpointing_fraction']:21.2%} "
+            f"{b['checkpoint_bytes'] / 2**20:18.2f}"
         )
     lines.append(
         f"  projected overhead at the default interval ({DEFAULT_EVERY}): {m['median_save_s']:.3f} s per save / interval "

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -164,6 +165,7 @@ def main() -> None:
             config, options = config_and_options(name, args.budget, Path(tmp) / "data")
             for dev in devices:
                 rows.append(timed_run(name, config, options, dev, Path(tmp) / f"{name}-{dev.platform}{dev.id}"))
+                print(f"{name} on {rows[-1]['device']}: {rows[-1]['seconds']:.1f} s", file=sys.stderr, flush=True)
     rows = with_ratios(rows)
     print(table(rows))
     if args.out:
