@@ -123,6 +123,11 @@ def device(name: str) -> jax.Device:
     return jax.devices(platform)[int(index or 0)]
 
 
+def widths(hidden: tuple[int, ...]) -> str:
+    """`(256, 256, 256)` as `3x256`, `(64, 32)` as `64-32`."""
+    return f"{len(hidden)}x{hidden[0]}" if len(set(hidden)) == 1 else "-".join(map(str, hidden))
+
+
 def on_device(dev: jax.Device, variants, args) -> dict[str, dict[str, float]]:
     """The matmul peaks and every variant's update measured on `dev`, printed; returns each variant's figures."""
     reps = args.matmul_repeats
@@ -136,7 +141,7 @@ def on_device(dev: jax.Device, variants, args) -> dict[str, dict[str, float]]:
         print(f"  7936x256 @ 256x256, chain of 4  {cql_rows:8.1f} GFLOP/s  ({cql_rows / peak:5.1%} of peak)")
         data = _offline.to_device(dataset(jax.random.key(0)))
         c = variants[0][1]
-        nets = f"Q {'x'.join(map(str, c.critic_hidden))} twin, policy {'x'.join(map(str, c.actor_hidden))}"
+        nets = f"Q {widths(c.critic_hidden)} twin, policy {widths(c.actor_hidden)}"
         print(f"CQL update, obs {OBS}, act {ACT}, {nets}, {c.n_actions} actions, batch {c.batch_size}; scan of K={args.updates}")
         head = f"{'variant':42s} {'updates/s':>10s} {'ms/update':>10s} {'GFLOP/upd (XLA / analytic)':>27s}"
         print(f"{head} {'GFLOP/s':>8s} {'of peak':>8s}")
