@@ -32,6 +32,7 @@ nav:
   - Safety filters: filters.md
   - Long runs and sweeps: long-runs.md
   - Tracking: tracking.md
+  - Devices: devices.md
   - Systems: systems.md
   - Your own system: your-own-system.md
   - API reference: api.md
