@@ -25,6 +25,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from .._config import check_fields, integer, widths
@@ -139,8 +140,8 @@ def init(key: jax.Array, obs_dim: int, action_low, action_high, cfg: SafetyCriti
     cfg.validate()
     if int(obs_dim) != obs_dim or obs_dim < 1:
         raise BarraxError(f"obs_dim must be a positive integer, got {obs_dim!r}")
-    low, high = jnp.atleast_1d(jnp.asarray(action_low, jnp.float32)), jnp.atleast_1d(jnp.asarray(action_high, jnp.float32))
-    if low.shape != high.shape or low.ndim != 1 or not bool(jnp.all(jnp.isfinite(low) & jnp.isfinite(high) & (low < high))):
+    low, high = np.atleast_1d(np.asarray(action_low, np.float64)), np.atleast_1d(np.asarray(action_high, np.float64))
+    if low.shape != high.shape or low.ndim != 1 or not np.all(np.isfinite(low) & np.isfinite(high) & (low < high)):
         raise BarraxError(f"the action box needs finite low < high of the same 1-D shape; got {action_low} and {action_high}")
     critic = SafetyCritic(int(obs_dim), low.tolist(), high.tolist(), cfg, key=key)
     return CriticState(critic, critic, optax.adam(cfg.lr).init(_params(critic)), jnp.zeros((), jnp.int32))
