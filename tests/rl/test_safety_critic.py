@@ -14,6 +14,7 @@ from scipy.stats import spearmanr
 from barrax import BarraxError
 from barrax.data import offline_mixed as om
 from barrax.envs import Box, SafeEnv, SafetySpec
+from barrax.rl import recovery_rl, sqrl
 from barrax.rl import safety_critic as sc
 
 STEP = 0.1  # the chain moves 0.1 per step
@@ -73,12 +74,13 @@ SMALL = sc.SafetyCriticConfig(hidden=(64, 64), tau=0.005)
 RecoveryRL's for its 10K-step pretraining)."""
 
 
-@pytest.mark.parametrize("loss,gamma", [("mse", 0.65), ("bce", 0.7)], ids=["recovery_rl", "sqrl"])
-def test_pretrained_critic_ranks_states_as_the_true_discounted_failure_probability(loss, gamma):
+@pytest.mark.parametrize("method", [recovery_rl.RecoveryRLConfig().critic, sqrl.SQRLConfig().critic], ids=["recovery_rl", "sqrl"])
+def test_pretrained_critic_ranks_states_as_the_true_discounted_failure_probability(method: sc.SafetyCriticConfig):
     """Pretrained on 6,000 chain steps of `push` (mixed: failing and never-failing episodes), Q_risk(x, push(x))
     ranks states x in (0, 1) as gamma^(k(x) - 1) does: Spearman >= RANK_BOUND (measured 0.995 for both losses);
     and every never-failing state x <= -0.2 is rated below every state one step from failure."""
     env = make_chain()
+    loss, gamma = method.loss, method.gamma_risk  # each method's own: mse at 0.65 (RecoveryRL), bce at 0.7 (SQRL)
     cfg = replace(SMALL, loss=loss, gamma_risk=gamma)
     data = om.collect(env, jax.random.key(0), om.MixedDataConfig(steps=6_000, unsafe_fraction=0.0), push, 0.0)
     assert 0 < data.unsafe_episodes < data.episodes  # both kinds of episode are in the data
