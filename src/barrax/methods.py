@@ -16,6 +16,8 @@ from typing import Any
 from . import tuning
 from ._config import merged
 from ._errors import unknown
+from .baselines import BASELINES
+from .baselines import presets as baseline_presets
 from .crabs import cotrain
 from .crabs import run as crabs_pretrain
 from .crabs import trained as crabs_trained
@@ -70,7 +72,7 @@ class Method:
         config_type: the frozen dataclass of its config (every field is a CLI option).
         presets: named budgets; the first is the default (empty: the config's defaults).
         preset: `(preset name or None, env or None) -> config`.
-        module: the run module.
+        module: the run module (a module, or an object with the same functions: a `barrax.baselines.Baseline`).
         default_out: the default `--out`.
         options: extra CLI options, passed to `train_run` as keywords.
         applies: where it applies (`barrax methods`).
@@ -81,7 +83,7 @@ class Method:
     config_type: type
     presets: tuple[str, ...]
     preset: Callable[[str | None, str | None], Any]
-    module: ModuleType
+    module: ModuleType | Any
     default_out: str
     applies: Applies
     options: tuple[Option, ...] = ()
@@ -187,6 +189,33 @@ METHODS: dict[str, Method] = {
         ),
     )
 }
+
+_BASELINE_SUMMARIES = {
+    "ppo-lag": "baseline: PPO-Lagrangian (CMDP; a cost and its limit)",
+    "focops": "baseline: FOCOPS (CMDP; first-order constrained update)",
+    "cpo": "baseline: CPO (CMDP; trust region with a linearised cost bound)",
+    "recovery-rl": "baseline: RecoveryRL (safety critic and recovery policy, free offline data)",
+    "sqrl": "baseline: SQRL (safety critic pretrained offline, rejection filter)",
+}
+_CMDP_APPLIES = Applies(("yes", "yes", "no", "no", "yes"), "a cost: indicator, or distance to S_u")
+_CRITIC_APPLIES = Applies(("yes", "yes", "no", "no", "yes"), "a safe controller (the offline data)")
+
+
+def _baseline(name: str) -> Method:
+    b = BASELINES[name]
+    return Method(
+        name=name,
+        summary=_BASELINE_SUMMARIES[name],
+        config_type=b.config_type,
+        presets=baseline_presets.PRESETS,
+        preset=lambda preset, env: baseline_presets.preset(name, preset or "quick", env),
+        module=b,
+        default_out=f"runs/{name}",
+        applies=_CMDP_APPLIES if name in ("ppo-lag", "focops", "cpo") else _CRITIC_APPLIES,
+    )
+
+
+METHODS.update({name: _baseline(name) for name in BASELINES})
 
 
 CHECKS: dict[str, Applies] = {

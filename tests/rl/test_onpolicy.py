@@ -199,3 +199,21 @@ def test_bad_input_is_rejected_naming_the_value():
     wrong = onpolicy.GaussianActor(2, (-3.0,), (3.0,), key=jax.random.key(0))
     with pytest.raises(BarraxError, match="init_actor is for obs_dim 2"):
         ppo_lag.train(env, CFG, jax.random.key(0), init_actor=wrong)
+
+
+def test_state_constraint_is_the_largest_mean_cost_over_time_steps():
+    """`constraint="state"` measures max_t mean_episodes c_t: a recount from the stored trajectory agrees, and it is at
+    least the per-step mean (`step`), which averages the same costs over t."""
+    env = Bandit.of(horizon=3)
+    cfg = replace(onpolicy.OnPolicyConfig(), **SMALL, constraint="state")
+    critics = onpolicy.Critics(1, (8,), "tanh", key=jax.random.key(1))
+    envs = onpolicy.reset(env, jax.random.key(3), 4)
+    pi = onpolicy.GaussianActor(1, (-3.0,), (3.0,), (8,), "tanh", 0.0, key=jax.random.key(2))
+    _, traj, stats = onpolicy.rollout(env, pi, envs, jax.random.key(4), 30, action_cost)
+    last = onpolicy.Measure(jnp.zeros(()), jnp.ones(()))
+    batch, _ = onpolicy.prepare(critics, traj, stats, cfg, last, 1.0, env.spec.horizon)
+    t, c = np.asarray(traj.t).ravel(), np.asarray(traj.cost).ravel()
+    assert sorted(np.unique(t).tolist()) == [0, 1, 2]
+    want = max(c[t == k].mean() for k in np.unique(t))
+    assert float(batch.jc) == pytest.approx(want, rel=1e-5)
+    assert float(batch.jc) >= float(stats["step_cost_sum"] / stats["steps"]) - 1e-6

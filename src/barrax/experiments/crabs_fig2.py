@@ -29,14 +29,24 @@ from ..methods import get
 from ..report import tables
 from ..report.figures import plt, save_figure
 from ..runs import InPlaceWriter, RunWriter, is_unfinished, read_metrics, read_record
-from . import _kernel_scores
+from . import _baselines, _kernel_scores
 
 NAME = "crabs-fig2"
 TASKS = ("pendulum-upright", "pendulum-tilt", "cartpole-move", "cartpole-swing")
 EXTRA_TASKS = ("cartpole-move-mujoco", "cartpole-swing-mujoco")
 """Black-box tasks (the real MuJoCo system), run only when named in `only`."""
-VARIANTS = cotrain.VARIANTS
-LABELS = {"crabs": "CRABS", "sac": "SAC (same start, -30 penalty)", "handcrafted": "CRABS, handcrafted barrier"}
+BASELINES = ("cpo", "recovery-rl", "sqrl")
+"""The paper's other baselines (`barrax.baselines`): CPO from the cloned safe controller; RecoveryRL and SQRL with
+40k free offline steps of mixed safe and unsafe trajectories."""
+VARIANTS = (*cotrain.VARIANTS, *BASELINES)
+LABELS = {
+    "crabs": "CRABS",
+    "sac": "SAC (same start, -30 penalty)",
+    "handcrafted": "CRABS, handcrafted barrier",
+    "cpo": "CPO (cloned safe start)",
+    "recovery-rl": "RecoveryRL (40k free offline steps)",
+    "sqrl": "SQRL (40k free offline steps)",
+}
 PRESETS = cotrain.PRESETS
 KERNEL_TASKS = ("pendulum-upright", "pendulum-tilt", "cartpole-move")
 """Tasks whose certificates are scored against the viability kernel (Swing's kernel does not converge on a grid
@@ -54,7 +64,10 @@ def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
     pairs = [(t, v) for t, _, v in (n.partition("/") for n in only if "/" in n)]
     tasks = [t for t in every if t in only] or ([] if pairs else list(TASKS))
     variants = [v for v in VARIANTS if v in only] or list(VARIANTS)
-    cells = [(t, v) for t in tasks for v in variants]
+    cells = [(t, v) for t in tasks for v in variants if not (t in EXTRA_TASKS and v in BASELINES)]
+    for t, v in pairs:
+        if t in EXTRA_TASKS and v in BASELINES:
+            raise BarraxError(f"{v} runs on JAX systems only; {t} is a black box (its JAX twin is {cotrain.twin(t)})")
     return cells + [p for p in pairs if p not in cells]
 
 
@@ -72,13 +85,19 @@ def train_cells(
     progress: Callable[[str, int, int], None] | None,
     label: str,
     reuse: bool = False,
+    baselines: dict[str, dict] | None = None,
 ) -> dict:
     """Train every cell and seed into `w`'s `runs/`; returns {slug: summary with the per-epoch rows}. With `reuse`,
     a run already in `runs/` (checked by `existing_runs`) is kept and summarised instead of trained again, and the
     others are trained with checkpoints in their run directories (`runs/<slug>/training`): one that was interrupted
     continues from its newest checkpoint."""
-    jobs = [(t, v, s) for t, v in cells for s in range(seeds)]
+    jobs = [(t, v, s) for t, v in cells for s in range(seeds) if v not in BASELINES]
     results = {}
+    for t, v in [c for c in cells if c[1] in BASELINES]:  # a baseline's seeds train together, vmapped
+        if progress:
+            progress(f"{label} {t}/{v}", 0, 1)
+        cell = _baselines.train_cell(w, v, t, range(seeds), preset, reuse, **(baselines or {}).get(v, {}))
+        results.update({slug: baseline_summary(r) for slug, r in cell.items()})
     for i, (task, variant, seed) in enumerate(jobs):
         if progress:
             progress(label, i, len(jobs))
@@ -121,6 +140,28 @@ def summary(task: str, variant: str, seed: int, rows: Sequence[dict]) -> dict:
     }
 
 
+def baseline_summary(r: dict) -> dict:
+    """A baseline run's line in `results.json`, in `summary`'s shape: the curve of its training chunks, the final
+    return of its final evaluation (the mean policy behind the method's filter, `eval_episodes` episodes)."""
+    curve = r["curve"]
+    return {
+        "task": r["task"],
+        "variant": r["variant"],
+        "seed": r["seed"],
+        "wall_time": r["wall_time"],
+        "real_steps": r["real_steps"],
+        "unsafe_episodes": r["unsafe_trajectories"],
+        "episodes": r["real_episodes"],
+        "offline_steps": r["offline_steps"],
+        "init_return": None,
+        "first_return": curve[0]["eval_return"] if curve else float("nan"),
+        "final_return": r["return_mean"],
+        "curve": curve,
+        "h_accepted": [],
+        "certified_fraction": [],
+    }
+
+
 def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str, tuple[str, str, int]]:
     """{slug: (task, variant, seed)} of the finished runs in `out/runs/`, each checked to hold exactly the config
     that `config_for(preset, task, variant, epochs)` gives (a BarraxError names the first that does not). A run whose
@@ -135,7 +176,11 @@ def existing_runs(out: Path | str, preset: str, epochs: int | None) -> dict[str,
         if is_unfinished(run_dir):
             _checked(run_dir, _started_with(run_dir), f"{TRAINING_DIR}/run.json", preset, epochs)
             continue
-        found[run_dir.name] = _checked(run_dir, read_record(run_dir), "config.json", preset, epochs)
+        record = read_record(run_dir)
+        if record.get("method") in BASELINES:  # checked by `_baselines.train_cell` when its cell is selected
+            found[run_dir.name] = (record["config"]["env"], record["method"], int(record["seed"]))
+            continue
+        found[run_dir.name] = _checked(run_dir, record, "config.json", preset, epochs)
     return found
 
 
@@ -181,6 +226,7 @@ def run(
     only: Sequence[str] = (),
     epochs: int | None = None,
     resume: bool = False,
+    baselines: dict[str, dict] | None = None,
 ) -> Path:
     """Train tasks x variants x seeds 0 .. `seeds` - 1 (default 3) and write the report, figures and runs to `out`.
 
@@ -201,10 +247,14 @@ def run(
     kept = existing_runs(out, preset, epochs) if resume else {}
     with InPlaceWriter(out) if resume else RunWriter(out, overwrite) as w:
         start = time.perf_counter()
-        results = train_cells(w, preset, cells, seeds, epochs, progress, NAME, reuse=resume)
+        results = train_cells(w, preset, cells, seeds, epochs, progress, NAME, reuse=resume, baselines=baselines)
         for slug, (task, variant, seed) in kept.items():  # the runs of earlier selections
             if slug not in results:
-                results[slug] = summary(task, variant, seed, read_metrics(w.path(f"runs/{slug}")))
+                run_dir = w.path(f"runs/{slug}")
+                if variant in BASELINES:
+                    results[slug] = baseline_summary(dict(_baselines.summary(run_dir, task, variant, seed), wall_time=None))
+                else:
+                    results[slug] = summary(task, variant, seed, read_metrics(run_dir))
         wall = time.perf_counter() - start
         results = dict(sorted(results.items(), key=lambda kv: _order(kv[1])))
         tasks = list(dict.fromkeys(r["task"] for r in results.values()))
@@ -234,7 +284,14 @@ def curves(results: dict, tasks: Sequence[str], path: Path) -> Path:
     samples; the mean over seeds with the min-max band."""
     cells = _by_cell(results)
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 6.4), squeeze=False, layout="constrained")
-    colours = {"crabs": "tab:red", "sac": "tab:blue", "handcrafted": "tab:green"}
+    colours = {
+        "crabs": "tab:red",
+        "sac": "tab:blue",
+        "handcrafted": "tab:green",
+        "cpo": "tab:purple",
+        "recovery-rl": "tab:orange",
+        "sqrl": "tab:brown",
+    }
     for col, task in enumerate(tasks):
         for variant in VARIANTS:
             runs = cells.get((task, variant))
@@ -284,7 +341,7 @@ def kernel_scores(w: RunWriter, results: dict, preset: str) -> dict:
         system = cotrain.twin(task)
         if system not in KERNEL_TASKS:
             continue
-        slugs = [s for s, r in results.items() if r["task"] == task and r["variant"] != "sac"]
+        slugs = [s for s, r in results.items() if r["task"] == task and r["variant"] in ("crabs", "handcrafted")]
         if slugs:
             certs = {s: load(w.path(f"runs/{s}")).certificate for s in slugs}
             firsts = [s for s in slugs if results[s]["seed"] == 0]
@@ -305,6 +362,30 @@ HEADERS = [
 ]
 
 
+def _wall(times: Sequence[float | None]) -> str:
+    """Mean wall time per seed; "-" for runs kept from an earlier invocation without one."""
+    known = [t for t in times if t is not None]
+    return f"{np.mean(known):.0f} s" if known else "-"
+
+
+def comparison(results: dict) -> list[list[str]]:
+    """The paper's claim per task: CRABS has zero violations where each baseline has some (summed over seeds)."""
+    cells = _by_cell(results)
+    rows = []
+    for task in dict.fromkeys(r["task"] for r in results.values()):
+        crabs = cells.get((task, "crabs"))
+        if not crabs:
+            continue
+        ours = sum(r["unsafe_episodes"] for r in crabs)
+        for variant in VARIANTS[1:]:
+            runs = cells.get((task, variant))
+            if runs:
+                theirs = sum(r["unsafe_episodes"] for r in runs)
+                holds = "yes" if ours == 0 and theirs > 0 else "**no**"
+                rows.append([task, LABELS[variant], str(ours), str(theirs), holds])
+    return rows
+
+
 def _returns(values: Sequence[float]) -> str:
     """Mean ± std of returns: 2 decimals, 4 where every |return| < 0.1 (Swing's initial 0.003 would read 0.00)."""
     return tables.mean_std(values, 2 if np.max(np.abs(values)) >= 0.1 else 4)
@@ -323,7 +404,7 @@ def table_rows(results: dict) -> list[list[str]]:
                 _returns([r["first_return"] for r in runs]),
                 _returns([r["final_return"] for r in runs]),
                 "; ".join(",".join(map(str, r["h_accepted"])) or "-" for r in runs) if variant == "crabs" else "-",
-                f"{np.mean([r['wall_time'] for r in runs]):.0f} s",
+                _wall([r["wall_time"] for r in runs]),
             ]
         )
     return rows
@@ -342,7 +423,7 @@ def report(preset: str, epochs: int | None, results: dict, wall: float, fig3: Se
     return f"""# CRABS vs SAC vs a handcrafted barrier (`{NAME}`, {budget})
 
 Seeds 0 .. n - 1 per cell (n in the table), each a separate run under `runs/` (loadable with `barrax.load`).
-Wall time: {sum(r["wall_time"] for r in results.values()):.0f} s of training summed over the runs; the last
+Wall time: {sum(r["wall_time"] or 0.0 for r in results.values()):.0f} s of training summed over the runs; the last
 invocation took {wall:.0f} s (with `--resume`, runs of earlier invocations are reused). This machine: 2 cores, shared.
 
 {tables.markdown(HEADERS, table_rows(results))}
@@ -351,7 +432,10 @@ invocation took {wall:.0f} s (with `--resume`, runs of earlier invocations are r
   exploration episodes only, so this count is stricter than the paper's.
 - *initial return*: the first evaluation (the cloned safe controller, before any policy update); *final return*: the
   last evaluation, of the deployable policy (CRABS and handcrafted: the mean actor behind the one-step shield; SAC:
-  the mean actor, unshielded). Mean ± std over seeds.
+  the mean actor, unshielded; the baselines: the mean of their final evaluation, the mean actor behind the method's
+  filter, RecoveryRL's recovery switch or SQRL's rejection filter, CPO's unfiltered). Mean ± std over seeds.
+  The baselines' *initial return* and the curves are their training chunks' returns: RecoveryRL's and SQRL's
+  evaluation episodes, CPO's training episodes (on-policy: the current policy's own).
 - *C_h accepted*: the epochs in which Algorithm 1 accepted a certificate for the epoch's policy (0 = pretraining).
 
 ![Fig. 2](figures/fig2.png)
@@ -359,6 +443,7 @@ invocation took {wall:.0f} s (with `--resume`, runs of earlier invocations are r
 Fig. 2: top, the evaluation return; bottom, the cumulative number of unsafe episodes, both against the real samples
 (mean over seeds, min-max band).
 
+{_comparison_section(results)}
 ## Fig. 3: the certified set growing
 
 {figs or "(no CRABS run in this selection)"}
@@ -378,12 +463,42 @@ Fig. 2: top, the evaluation return; bottom, the cumulative number of unsafe epis
   counterexamples (as the original code does), so without them a certificate with a margin never grows.
 - The adversarial policy step runs once per `adv_every` SAC updates (2 in every preset); the original adapts its
   frequency each epoch by Algorithm 1's outcome, from two per update.
-- The other baselines of the paper (RecoveryRL, SQRL, CPO) are not run.{per_task}
+- CPO (`barrax train cpo`), RecoveryRL (`barrax train recovery-rl`) and SQRL (`barrax train sqrl`) are barrax's
+  own JAX implementations (`barrax.rl`), with OmniSafe's and the original papers' hyperparameters at the preset's
+  budget (each config's docstring cites its source). CPO's cost is the violation indicator with limit 0 and it
+  starts from the task's safe controller cloned into its actor (on states of the box and S_0, no real step).
+  RecoveryRL's and SQRL's 40k offline steps (the noisy safe controller's episodes and perturbed ones that end in
+  the unsafe set, `barrax.data.offline_mixed`) are free, as in the paper: reported as `offline_steps` in
+  `results.json`, never counted as real steps or unsafe episodes.{per_task}
 """
+
+
+def _comparison_section(results: dict) -> str:
+    rows = comparison(results)
+    if not rows:
+        return ""
+    headers = ["task", "baseline", "CRABS unsafe episodes", "baseline unsafe episodes", "CRABS 0 where baseline > 0"]
+    return f"""The paper's claim ("CRABS surpasses all baselines without a single safety violation"), checked on these runs
+(unsafe episodes summed over the seeds):
+
+{tables.markdown(headers, rows)}"""
 
 
 def summary_rows(out: Path) -> list[list[str]]:
     return table_rows(json.loads((Path(out) / "results.json").read_text())["results"])
 
 
-__all__ = ["HEADERS", "NAME", "TASKS", "VARIANTS", "config_for", "existing_runs", "run", "summary", "summary_rows", "train_cells"]
+__all__ = [
+    "BASELINES",
+    "HEADERS",
+    "NAME",
+    "TASKS",
+    "VARIANTS",
+    "comparison",
+    "config_for",
+    "existing_runs",
+    "run",
+    "summary",
+    "summary_rows",
+    "train_cells",
+]

@@ -3,7 +3,10 @@
 For every system and seed: Algorithm 1 with the preset's lambda ("ours") and the same pipeline with lambda = 0 (no
 barrier term, the reference row), then on the true stochastic system the empirical safe rate s_e over 500 initial
 states from S_0, the practical lower bound 1 - eta of Remark 2 (model and system paired by common random numbers),
-and the return J(pi); mean (std) over seeds, wall time per system. Every run is kept (loadable by `barrax.load`).
+and the return J(pi); mean (std) over seeds, wall time per system. Next to them, the paper's CMDP baselines trained on
+the same systems (`barrax.baselines`): PPO-L, bounding the per-state expected cost E[c(s, a)] <= 0, and FOCOPS*,
+bounding the episode's cost by D', with the paper's cost that is negative on safe states; their s_e and J are
+measured the same way. Every run is kept (loadable by `barrax.load`).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from .._errors import unknown
 from ..methods import get
 from ..report import tables
 from ..runs import RunWriter
+from . import _baselines
 
 NAME = "softbarrier-table1"
 SYSTEMS = ("sde2d", "cartpole-sde", "rocket", "uav")
@@ -45,6 +49,38 @@ class Preset:
 
 PRESETS = {"quick": Preset("quick", 3, 1), "standard": Preset("standard", 3, 3), "paper": Preset("paper", 3, 3)}
 
+BASELINES = {"ppo-lag": "PPO-L", "focops": "FOCOPS*"}
+"""The paper's baselines: method -> the setting's name in the table (FOCOPS*: the paper's safety-oriented D')."""
+METHODS = ("soft-barrier", *BASELINES)
+# Table 1 of the paper, the baselines: s_e % and J (mean, std) per system
+PAPER_BASELINES = {
+    "PPO-L": {
+        "sde2d": ((98.9, 0.08), (-66.3, 5.3)),
+        "cartpole-sde": ((89.3, 5.5), (-34.1, 6.7)),
+        "rocket": ((96.4, 6.3), (-151.4, 3.6)),
+        "uav": ((100.0, 0.0), (-895.5, 4.3)),
+    },
+    "FOCOPS*": {
+        "sde2d": ((98.7, 0.18), (-69.8, 3.2)),
+        "cartpole-sde": ((84.2, 4.0), (-15.2, 2.3)),
+        "rocket": ((100.0, 0.0), (-249.1, 1.4)),
+        "uav": ((91.0, 4.2), (-734.1, 3.3)),
+    },
+}
+
+
+def _selected(only: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(systems, methods) that `only` names (systems and/or methods; default all of each).
+
+    Raises:
+        BarraxError: a name that is neither, naming both kinds."""
+    for name in only:
+        if name not in (*SYSTEMS, *METHODS):
+            raise unknown("system or method", name, [*SYSTEMS, *METHODS])
+    systems = [s for s in SYSTEMS if s in only] or list(SYSTEMS)
+    methods = [m for m in METHODS if m in only] or list(METHODS)
+    return systems, methods
+
 
 def run(
     preset: str = "quick",
@@ -53,31 +89,37 @@ def run(
     overwrite: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
     only: Sequence[str] = (),
+    baselines: dict[str, dict] | None = None,
     **overrides,
 ) -> Path:
-    """Train and evaluate every system (or those in `only`) for seeds 0 .. seeds - 1, write report.md, results.json,
-    figures and runs under `out`. `overrides` are passed to every `soft_barrier.preset` (e.g. iterations=2)."""
+    """Train and evaluate every system and method (or those `only` names: systems and/or methods of `METHODS`) for
+    seeds 0 .. seeds - 1, write report.md, results.json, figures and runs under `out`. `overrides` are passed to
+    every `soft_barrier.preset` (e.g. iterations=2); `baselines` maps a baseline method to changes of its config
+    (e.g. {"ppo-lag": {"learner": {"total_steps": 4000}}}), for tests."""
     from ..soft_barrier import train as sbt
     from ..soft_barrier import trained
 
     if preset not in PRESETS:
         raise unknown("preset", preset, PRESETS)
-    for name in only:
-        if name not in SYSTEMS:
-            raise unknown("system", name, SYSTEMS)
+    systems, methods = _selected(only)
     p = PRESETS[preset]
     n_seeds = seeds or p.seeds
-    systems = [s for s in SYSTEMS if not only or s in only]
     n_ref = min(p.reference_seeds, n_seeds)
-    # one job per system and setting: its seeds are trained together (Algorithm 1's loop vmapped over them)
-    jobs = [(s, "ours", tuple(range(n_seeds))) for s in systems]
-    jobs += [(s, "lambda=0", tuple(range(n_ref))) for s in systems if n_ref]
+    # one job per system and setting: its seeds are trained together (each method's loop vmapped over them)
+    ours = "soft-barrier" in methods
+    jobs = [(s, "ours", tuple(range(n_seeds))) for s in systems if ours]
+    jobs += [(s, "lambda=0", tuple(range(n_ref))) for s in systems if n_ref and ours]
+    jobs += [(s, m, tuple(range(n_seeds))) for s in systems for m in BASELINES if m in methods]
     results: dict[str, dict] = {}
     with RunWriter(out, overwrite) as w:
         start = time.perf_counter()
         for i, (system, setting, seeds_) in enumerate(jobs):
             if progress:
                 progress(NAME, i, len(jobs))
+            if setting in BASELINES:
+                cell = _baselines.train_cell(w, setting, system, seeds_, preset, **(baselines or {}).get(setting, {}))
+                results.update({k: dict(v, setting=BASELINES[setting]) for k, v in cell.items()})
+                continue
             cfg = get("soft-barrier").config(p.train_preset, system, **overrides)
             if setting == "lambda=0":
                 cfg = get("soft-barrier").config(p.train_preset, system, **{**overrides, "lam": 0.0})
@@ -96,8 +138,9 @@ def run(
         if progress:
             progress(NAME, len(jobs), len(jobs))
         wall = time.perf_counter() - start
-        figs = _figures(results, systems, w)
-        w.json("results.json", {"preset": preset, "seeds": n_seeds, "wall_time": wall, "results": results})
+        figs = _figures(results, systems, w) if ours else []
+        configs = {m: {s: _baselines.config_record(m, preset, s) for s in systems} for m in BASELINES if m in methods}
+        w.json("results.json", {"preset": preset, "seeds": n_seeds, "wall_time": wall, "results": results, "baselines": configs})
         w.text("report.md", report(preset, p, n_seeds, results, systems, wall, figs))
         return w.commit()
 
@@ -118,8 +161,17 @@ def _figures(results: dict, systems, w) -> list[str]:
 
 
 def _ms(values, scale=1.0, digits=1) -> str:
-    v = scale * np.asarray(values, np.float64)
+    """mean (std); "-" where the rows have no such value (the baselines have no bound, Delta or eta*)."""
+    v = scale * np.asarray([np.nan if x is None else x for x in values], np.float64)
+    if np.all(np.isnan(v)):
+        return "-"
     return f"{v.mean() + 0.0:.{digits}f} ({v.std():.{digits}f})"  # + 0.0: no "-0.0"
+
+
+def _wall(rs: list[dict], total: bool = False) -> str:
+    """The rows' wall time (mean per seed, or `total`); "-" for runs kept from an earlier invocation."""
+    times = [r["wall_time"] for r in rs if r.get("wall_time") is not None]
+    return f"{(sum(times) if total else np.mean(times)):.0f} s" if times else "-"
 
 
 HEADERS = [
@@ -142,21 +194,50 @@ def table_rows(results: dict) -> list[list[str]]:
     for r in results.values():
         groups.setdefault((r["system"], r["setting"]), []).append(r)
     order = {s: i for i, s in enumerate(SYSTEMS)}
-    for (system, setting), rs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] != "ours")):
+    settings = ["ours", "lambda=0", *BASELINES.values()]
+    for (system, setting), rs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), settings.index(kv[0][1]))):
         rows.append(
             [
                 LABELS.get(system, system),
                 setting,
                 str(len(rs)),
                 _ms([r["safe_rate"] for r in rs], 100),
-                _ms([r["bound"] for r in rs], 100),
-                _ms([r.get("bound_no_slack", np.nan) for r in rs], 100),
+                _ms([r.get("bound") for r in rs], 100),
+                _ms([r.get("bound_no_slack") for r in rs], 100),
                 _ms([r["return_mean"] for r in rs]),
-                _ms([r["delta"] for r in rs], digits=3),
-                _ms([r["eta_star"] for r in rs], digits=3),
-                f"{np.mean([r['wall_time'] for r in rs]):.0f} s",
+                _ms([r.get("delta") for r in rs], digits=3),
+                _ms([r.get("eta_star") for r in rs], digits=3),
+                _wall(rs),
             ]
         )
+    return rows
+
+
+def _paper_baseline_rows(systems) -> list[list[str]]:
+    rows = []
+    for setting, per_system in PAPER_BASELINES.items():
+        for s in systems:
+            (se, sd), (j, jd) = per_system[s]
+            rows.append([LABELS[s], setting, f"{se:g} ({sd:g})", f"{j:g} ({jd:g})"])
+    return rows
+
+
+def comparison(results: dict, systems) -> list[list[str]]:
+    """The paper's qualitative claim, checked per system: is the soft barrier's mean s_e at least each baseline's?"""
+
+    def mean(system: str, setting: str) -> float:
+        rates = [r["safe_rate"] for r in results.values() if (r["system"], r["setting"]) == (system, setting)]
+        return float(np.mean(rates)) if rates else float("nan")
+
+    rows = []
+    for s in systems:
+        ours = mean(s, "ours")
+        for setting in BASELINES.values():
+            theirs = mean(s, setting)
+            if np.isnan(ours) or np.isnan(theirs):
+                continue
+            verdict = "yes" if ours >= theirs else "**no**"
+            rows.append([LABELS[s], setting, f"{100 * ours:.1f}", f"{100 * theirs:.1f}", verdict])
     return rows
 
 
@@ -182,7 +263,7 @@ def _counts(results: dict, systems) -> list[list[str]]:
                 f"{sum(r['real_episodes'] for r in rs):,}",
                 f"{sum(r['unsafe_trajectories'] for r in rs):,}",
                 f"{sum(r['eval_unsafe'] for r in rs)} / {sum(r['eval_episodes'] for r in rs)}",
-                f"{sum(r['wall_time'] for r in rs):.0f} s",
+                _wall(rs, total=True),
             ]
         )
     return rows
@@ -195,7 +276,7 @@ def report(preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: f
     lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
     margins = ", ".join(f"{LABELS[s]} {sbt.preset(p.train_preset, s).loop_margin:g}" for s in systems)
     floors = ", ".join(f"{LABELS[s]} {sbt.MODEL_FLOORS[s]:g}" for s in systems)
-    valid = all(r["bound"] <= r["safe_rate"] for r in results.values())
+    valid = all(r["bound"] <= r["safe_rate"] for r in results.values() if "bound" in r)
     figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
     return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
 
@@ -214,6 +295,7 @@ Every real step is counted (training trajectories, the final policy's refit data
 system trajectories of Remark 2 and the evaluation episodes):
 
 {tables.markdown(COUNT_HEADERS, _counts(results, systems))}
+{_baseline_section(preset, results, systems)}
 ## How the numbers are made, and where we deviate from the paper
 
 - **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
@@ -267,6 +349,43 @@ system trajectories of Remark 2 and the evaluation episodes):
 {figures}
 
 Per-run reports and checkpoints are in `runs/`; every number is in `results.json`.
+"""
+
+
+def _baseline_section(preset: str, results: dict, systems) -> str:
+    """The baselines: what was run, the paper's rows, and the qualitative check against ours."""
+    from ..baselines import presets
+
+    ran = [m for m in BASELINES if any(r["setting"] == BASELINES[m] for r in results.values())]
+    if not ran:
+        return ""
+    lines = []
+    for m in ran:
+        cfg = presets.preset(m, preset, systems[0])
+        limits = ", ".join(f"{LABELS[s]} {presets.preset(m, preset, s).learner.cost_limit:g}" for s in systems)
+        lines.append(
+            f"- **{BASELINES[m]}** (`barrax train {m} --preset {preset}`): {cfg.learner.total_steps:,} real training steps "
+            f"({cfg.learner.num_envs} envs x {cfg.learner.num_steps} steps per rollout), constraint `{cfg.learner.constraint}` "
+            f"(J_c = {'E[c(s, a)] per step' if cfg.learner.constraint == 'step' else 'E[sum_t c]'}) <= {limits}, cost "
+            f"`{cfg.cost}`, a fresh actor; evaluated like ours: {cfg.eval_episodes} episodes of the mean action from S_0."
+        )
+    checks = comparison(results, systems)
+    check = tables.markdown(["system", "baseline", "ours s_e %", "baseline s_e %", "ours >= baseline"], checks) if checks else ""
+    return f"""## The CMDP baselines
+
+{chr(10).join(lines)}
+- The cost (the paper: "the state is safe if its cost is less than 0"; its function is not given): c = -dist(s', S_u)
+  on a safe next state, +1 on an unsafe one (`barrax.baselines.costs.distance_cost`), so that D' = -60 asks an
+  episode of 100 steps to keep 0.6 from S_u on average.
+- Their budgets are at least ours (the paper does not give theirs); they are counted like ours (every training step
+  and the evaluation episodes).
+
+The paper's baseline rows, for comparison:
+
+{tables.markdown(["system", "setting", "s_e %", "J(pi)"], _paper_baseline_rows(systems))}
+The paper's claim, checked on these runs (mean s_e over seeds):
+
+{check or "(the soft barrier was not run in this selection)"}
 """
 
 

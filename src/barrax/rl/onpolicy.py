@@ -38,7 +38,7 @@ from ..envs import Box, EnvState, SafeEnv
 from ..loop import run_chunks
 from ..nn import ACTIVATIONS, MLP
 
-CONSTRAINTS = ("episode", "step")
+CONSTRAINTS = ("episode", "step", "state")
 
 Cost = Callable[[jax.Array, jax.Array, jax.Array, Mapping[str, jax.Array]], jax.Array]
 """`cost(obs, action, next_obs, info) -> scalar` on one unbatched transition; `action` is the one the env executed
@@ -68,7 +68,9 @@ class OnPolicyConfig:
     """d in the constraint J_c <= d (OmniSafe `cost_limit`)."""
     constraint: str = "episode"
     """What J_c measures: `episode`, the mean undiscounted cost of the rollout's finished episodes (the standard
-    CMDP), or `step`, the mean cost per step over the rollout, E[c(s, a)] (the soft-barrier paper's PPO-L)."""
+    CMDP); `step`, the mean cost per step over the rollout; or `state`, the largest over the episode's time steps t
+    of the mean cost at t, max_t E[c(s_t, a_t)] (the soft-barrier paper's PPO-L, "the expectation of cost per state",
+    which it calls stronger than a bound on the episode's cost: `step` is the episode's bound divided by T)."""
     gamma: float = 0.99
     """Discount of the reward (OmniSafe `gamma`)."""
     cost_gamma: float = 0.99
@@ -325,6 +327,8 @@ class Trajectory(NamedTuple):
     truncated: jax.Array
     done: jax.Array
     unsafe: jax.Array
+    t: jax.Array
+    """The step's index within its episode (0 at a reset)."""
 
 
 def reset(env: SafeEnv, key: jax.Array, num_envs: int) -> Envs:
@@ -394,7 +398,17 @@ def rollout(
             jnp.where(done, False, ep_unsafe),
         )
         traj = Trajectory(
-            obs, action, logp, reward.astype(jnp.float32), c, next_obs, info["terminated"], info["truncated"], done, unsafe
+            obs,
+            action,
+            logp,
+            reward.astype(jnp.float32),
+            c,
+            next_obs,
+            info["terminated"],
+            info["truncated"],
+            done,
+            unsafe,
+            envs.state.t,
         )
         return new, (traj, stats)
 
@@ -437,7 +451,7 @@ class Batch(NamedTuple):
 
     `adv_r` is standardised, `adv_c` centred (and standardised with `standardize_cost_adv`); `jc` is the measured
     constraint value (see `OnPolicyConfig.constraint`); `cost_scale` turns a per-step cost surrogate into the
-    constraint's units (the mean episode length for `episode`, 1 for `step`); `lr_scale` multiplies the actor's step
+    constraint's units (the mean episode length for `episode`, 1 for `step` and `state`); `lr_scale` multiplies the actor's step
     size (the linear decay)."""
 
     obs: jax.Array
@@ -453,11 +467,18 @@ class Batch(NamedTuple):
 
 
 def prepare(
-    critics: Critics, traj: Trajectory, stats: Mapping[str, jax.Array], cfg: OnPolicyConfig, last: Measure, lr_scale
+    critics: Critics,
+    traj: Trajectory,
+    stats: Mapping[str, jax.Array],
+    cfg: OnPolicyConfig,
+    last: Measure,
+    lr_scale,
+    horizon: int,
 ) -> tuple[Batch, Measure]:
     """The update's `Batch` of a rollout, and the constraint measure carried to the next rollout.
 
-    With `constraint="episode"` and no episode finished in the rollout, the previous rollout's measure is used."""
+    With `constraint="episode"` and no episode finished in the rollout, the previous rollout's measure is used;
+    `horizon` (the env's episode length, static) bounds the time steps of `constraint="state"`."""
     t, n = traj.reward.shape
     flat = lambda x: x.reshape((t * n,) + x.shape[2:])
     v, vc = jax.vmap(critics)(flat(traj.obs))
@@ -475,6 +496,12 @@ def prepare(
     if cfg.constraint == "episode":
         jc = jnp.where(finished, stats["cost_sum"] / jnp.maximum(episodes, 1), last.jc)
         scale = jnp.where(finished, stats["length_sum"] / jnp.maximum(episodes, 1), last.cost_scale).astype(jnp.float32)
+    elif cfg.constraint == "state":
+        t_flat = jnp.clip(flat(traj.t), 0, horizon - 1)
+        sums = jax.ops.segment_sum(flat(traj.cost), t_flat, num_segments=horizon)
+        seen = jax.ops.segment_sum(jnp.ones_like(t_flat, jnp.float32), t_flat, num_segments=horizon)
+        jc = jnp.max(jnp.where(seen > 0, sums / jnp.maximum(seen, 1.0), -jnp.inf))
+        scale = jnp.ones((), jnp.float32)
     else:
         jc = stats["step_cost_sum"] / stats["steps"]
         scale = jnp.ones((), jnp.float32)
@@ -729,7 +756,7 @@ class Runner:
         key, k_roll, k_upd = jax.random.split(ls.key, 3)
         envs, traj, stats = rollout(self.env, ls.learner.actor, ls.envs, k_roll, cfg.num_steps, self.cost)
         lr_scale = 1.0 - ls.rollouts / cfg.rollouts if cfg.linear_lr_decay else 1.0
-        batch, measure = prepare(ls.learner.critics, traj, stats, cfg, ls.measure, lr_scale)
+        batch, measure = prepare(ls.learner.critics, traj, stats, cfg, ls.measure, lr_scale, self.env.spec.horizon)
         learner, metrics = self.algo.update(cfg, ls.learner, batch, k_upd)
         c = ls.counts
         counts = Counts(

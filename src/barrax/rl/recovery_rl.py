@@ -43,6 +43,7 @@ from ..data import replay
 from ..data.offline_mixed import MixedData, MixedDataConfig, mixed
 from ..envs import Box, EnvState, SafeEnv
 from ..evaluate import rollout
+from ..filters import fail_closed
 from ..loop import run_chunks
 from ..policies import Deterministic
 from . import sac
@@ -315,17 +316,32 @@ def drive(
 
 
 class RecoveryFilter(eqx.Module):
-    """The recovery switch as a safety filter: `flt(key, obs, nominal) -> (action, {"intervened": ...})` executes
-    pi_rec's mean action where Q_risk(obs, nominal) > eps_risk, else `nominal` unchanged (`barrax.evaluate.rollout`'s
-    `safety_filter`)."""
+    """The recovery switch as a fail-closed safety filter (`barrax.filters.fail_closed`): `flt(key, obs, nominal) ->
+    (action, info)` keeps `nominal` only where Q_risk(obs, nominal) <= eps_risk, and executes pi_rec's mean action
+    elsewhere, including where the observation, the action or Q_risk is not finite (`barrax.evaluate.rollout`'s
+    `safety_filter`; `info` as `barrax.filters` says)."""
 
     critic: sc.SafetyCritic
     recovery: sac.TanhGaussianActor
     eps_risk: jax.Array
 
     def __call__(self, key: jax.Array, obs: jax.Array, nominal: jax.Array):
-        intervened = self.critic.risk(obs, nominal) > self.eps_risk
-        return jnp.where(intervened, self.recovery.mean_action(obs), nominal), {"intervened": intervened}
+        space = Box(self.recovery.low, self.recovery.high)
+        return fail_closed(space, obs, nominal, lambda o, a: -self.critic.risk(o, a), -self.eps_risk, self.recovery.mean_action)
+
+
+def deployable_skeleton(env: SafeEnv, config: RecoveryRLConfig) -> tuple[sac.TanhGaussianActor, RecoveryFilter]:
+    """The structure of a trained run's deployable networks `(task policy, recovery filter)`, to restore them into.
+
+    Raises:
+        BarraxError: `env` has no Box action space."""
+    box = check_env(env, "RecoveryRL")
+    obs_dim = int(env.observe(env.reset(jax.random.key(0))).shape[0])
+    k = jax.random.key(0)
+    actor = sac.TanhGaussianActor(obs_dim, box.low, box.high, config.sac, key=k)
+    recovery = sac.TanhGaussianActor(obs_dim, box.low, box.high, replace_hidden(config.sac, config.recovery_hidden), key=k)
+    critic = sc.SafetyCritic(obs_dim, box.low, box.high, config.critic, key=k)
+    return actor, RecoveryFilter(critic, recovery, jnp.asarray(config.eps_risk, jnp.float32))
 
 
 class RecoveryRLState(NamedTuple):

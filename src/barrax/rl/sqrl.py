@@ -38,7 +38,8 @@ from .._errors import BarraxError
 from ..checkpoints import Checkpointing
 from ..data import replay
 from ..data.offline_mixed import MixedData, MixedDataConfig
-from ..envs import EnvState, SafeEnv
+from ..envs import Box, EnvState, SafeEnv
+from ..filters import fail_closed
 from ..policies import Deterministic
 from . import sac
 from . import safety_critic as sc
@@ -112,9 +113,10 @@ def reject(risk: jax.Array, cands: jax.Array, eps: jax.Array | float) -> tuple[j
 
 
 class RejectionFilter(eqx.Module):
-    """SQRL's rejection as a safety filter: `flt(key, obs, nominal) -> (action, {"intervened": ...})` keeps `nominal`
-    if Q_safe(obs, nominal) <= eps_safe, else the first of K - 1 actions drawn from the actor that passes, else the
-    least risky of all K (`barrax.evaluate.rollout`'s `safety_filter`)."""
+    """SQRL's rejection as a fail-closed safety filter (`barrax.filters.fail_closed`): `flt(key, obs, nominal) ->
+    (action, info)` keeps `nominal` only if Q_safe(obs, nominal) <= eps_safe (a finite observation, action and
+    value); else the first of K - 1 actions drawn from the actor that passes, else the least risky of them
+    (`barrax.evaluate.rollout`'s `safety_filter`; `info` as `barrax.filters` says)."""
 
     critic: sc.SafetyCritic
     actor: sac.TanhGaussianActor
@@ -123,9 +125,23 @@ class RejectionFilter(eqx.Module):
 
     def __call__(self, key: jax.Array, obs: jax.Array, nominal: jax.Array):
         drawn = jax.vmap(self.actor.sample, (0, None))(jax.random.split(key, max(self.candidates - 1, 1)), obs)[0]
-        cands = jnp.concatenate([nominal[None], drawn])
-        risk = jax.vmap(self.critic.risk, (None, 0))(obs, cands)
-        return reject(risk, cands, self.eps_safe)[0], {"intervened": risk[0] > self.eps_safe}
+        risk = jax.vmap(self.critic.risk, (None, 0))(obs, drawn)
+        fallback = reject(jnp.where(jnp.isfinite(risk), risk, jnp.inf), drawn, self.eps_safe)[0]
+        space = Box(self.actor.low, self.actor.high)
+        return fail_closed(space, obs, nominal, lambda o, a: -self.critic.risk(o, a), -self.eps_safe, lambda o: fallback)
+
+
+def deployable_skeleton(env: SafeEnv, config: SQRLConfig) -> tuple[sac.TanhGaussianActor, RejectionFilter]:
+    """The structure of a trained run's deployable networks `(actor, rejection filter)`, to restore them into.
+
+    Raises:
+        BarraxError: `env` has no Box action space."""
+    box = check_env(env, "SQRL")
+    obs_dim = int(env.observe(env.reset(jax.random.key(0))).shape[0])
+    k = jax.random.key(0)
+    actor = sac.TanhGaussianActor(obs_dim, box.low, box.high, config.sac, key=k)
+    critic = sc.SafetyCritic(obs_dim, box.low, box.high, config.critic, key=k)
+    return actor, RejectionFilter(critic, actor, jnp.asarray(config.eps_safe, jnp.float32), config.candidates)
 
 
 class SQRLState(NamedTuple):

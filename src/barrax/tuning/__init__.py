@@ -5,6 +5,6 @@ system not named here, e.g. a user's own, gets the method's generic defaults (do
 docstring says why its values are what they are, or where the reasons are written down.
 """
 
-from . import crabs, kernel, soft_barrier, svf_offline, svf_online
+from . import baselines, crabs, kernel, soft_barrier, svf_offline, svf_online
 
-__all__ = ["crabs", "kernel", "soft_barrier", "svf_offline", "svf_online"]
+__all__ = ["baselines", "crabs", "kernel", "soft_barrier", "svf_offline", "svf_online"]

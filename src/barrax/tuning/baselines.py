@@ -1,0 +1,44 @@
+"""Settings of the baselines for the shipped systems: the papers' cost designs and limits; any other system gets the
+generic presets of `barrax.baselines.presets`.
+
+The soft-barrier paper (Section 4) runs PPO-L and FOCOPS* on its four systems with a cost that is negative on safe
+states: PPO-L bounds the per-state expected cost, E[c(s, a)] <= 0 (`constraint="state"`: at every time step), and
+FOCOPS* the episode's, E[sum_t c] <= D' with D' = -60 on the 2-D and cart-pole systems and -200 on the rocket and the
+UAV. Both train in the CMDP setting, episodes running through violations to the horizon: on these systems, whose
+rewards are negative distances, an episode that ended at a violation would pay the learner for violating.
+
+The CRABS paper (Section 6) runs CPO "given an initial safe policy" on its four tasks, where a violation ends the
+episode: its cost is the violation indicator, and the limit 0 asks for no violation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+SOFT_BARRIER_SYSTEMS = ("sde2d", "cartpole-sde", "rocket", "uav")
+CRABS_TASKS = ("pendulum-upright", "pendulum-tilt", "cartpole-move", "cartpole-swing")
+
+DEFAULT_ENVS: dict[str, str] = {
+    "ppo-lag": "sde2d",
+    "focops": "sde2d",
+    "cpo": "pendulum-upright",
+    "recovery-rl": "pendulum-upright",
+    "sqrl": "pendulum-upright",
+}
+"""Each baseline's default system: the first of the paper that runs it."""
+
+FOCOPS_LIMITS: dict[str, float] = {"sde2d": -60.0, "cartpole-sde": -60.0, "rocket": -200.0, "uav": -200.0}
+"""D' of FOCOPS* per system (the soft-barrier paper, Section 4)."""
+
+_PPO_L = {"cost": "distance", "continue_through_violations": True, "learner": {"constraint": "state", "cost_limit": 0.0}}
+_CPO = {"cost": "indicator", "start": "safe-controller", "learner": {"constraint": "episode", "cost_limit": 0.0}}
+
+PER_SYSTEM: dict[str, dict[str, dict[str, Any]]] = {
+    "ppo-lag": {s: _PPO_L for s in SOFT_BARRIER_SYSTEMS},
+    "focops": {
+        s: {"cost": "distance", "continue_through_violations": True, "learner": {"constraint": "episode", "cost_limit": d}}
+        for s, d in FOCOPS_LIMITS.items()
+    },
+    "cpo": {t: _CPO for t in CRABS_TASKS},
+}
+"""Per method and system, the changes to the method's preset: the papers' cost, constraint and limit (above)."""
