@@ -16,17 +16,30 @@ from .config import CPORunConfig, FOCOPSRunConfig, PPOLagRunConfig, RecoveryRLRu
 
 _ONPOLICY_QUICK = {"total_steps": 400_000, "num_envs": 8, "num_steps": 500, "chunk_rollouts": 10}
 _ONPOLICY_STANDARD = {"total_steps": 2_000_000, "num_envs": 8, "num_steps": 1_000, "chunk_rollouts": 10}
-_CRITIC_QUICK = {"sac": {"total_steps": 20_000}}
-_CRITIC_STANDARD = {"sac": {"total_steps": 100_000}}
+_FAST_MULTIPLIER = {"lr": 0.5}
+"""PPO-L's multiplier step at the short budgets: OmniSafe's 0.035 is made for 500 updates; in `quick`'s 100 it left
+lambda at 3.4 while the per-state constraint was violated at every rollout (sde2d, 3 seeds: s_e 0.2-3 % against
+100 % at 0.5; docs/notes/baselines.md)."""
+_CPO_QUICK = {"total_steps": 20_000, "num_envs": 4, "num_steps": 250, "chunk_rollouts": 2}
+_CPO_STANDARD = {"total_steps": 100_000, "num_envs": 4, "num_steps": 500, "chunk_rollouts": 5}
+_CRITIC_QUICK = {"sac": {"total_steps": 20_000, "chunk_steps": 2_000}, "eval_episodes": 4}
+_CRITIC_STANDARD = {"sac": {"total_steps": 100_000, "chunk_steps": 5_000}, "eval_episodes": 5}
 
 BUDGETS: dict[str, dict[str, dict[str, Any]]] = {
-    "ppo-lag": {"quick": {"learner": _ONPOLICY_QUICK}, "standard": {"learner": _ONPOLICY_STANDARD}, "paper": {}},
+    "ppo-lag": {
+        "quick": {"learner": {**_ONPOLICY_QUICK, "lagrange": _FAST_MULTIPLIER}},
+        "standard": {"learner": {**_ONPOLICY_STANDARD, "lagrange": _FAST_MULTIPLIER}},
+        "paper": {},
+    },
     "focops": {"quick": {"learner": _ONPOLICY_QUICK}, "standard": {"learner": _ONPOLICY_STANDARD}, "paper": {}},
-    "cpo": {"quick": {"learner": _ONPOLICY_QUICK}, "standard": {"learner": _ONPOLICY_STANDARD}, "paper": {}},
+    "cpo": {"quick": {"learner": _CPO_QUICK}, "standard": {"learner": _CPO_STANDARD}, "paper": {}},
     "recovery-rl": {"quick": {"learner": _CRITIC_QUICK}, "standard": {"learner": _CRITIC_STANDARD}, "paper": {}},
     "sqrl": {"quick": {"learner": _CRITIC_QUICK}, "standard": {"learner": _CRITIC_STANDARD}, "paper": {}},
 }
-"""Per method and preset, the changes to its config's defaults (`paper`: none)."""
+"""Per method and preset, the changes to its config's defaults (`paper`: none). The CMDP learners of the soft-barrier
+paper (PPO-L, FOCOPS) get at least the soft barrier's real steps at the same preset (its `quick` takes 50k-120k);
+the CRABS paper's baselines (CPO, RecoveryRL, SQRL) get about CRABS' real steps at the same preset (20,800 on
+pendulum-upright at `quick`), with as many evaluations as CRABS' epochs."""
 
 PRESETS = ("quick", "standard", "paper")
 

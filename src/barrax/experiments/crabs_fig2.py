@@ -71,6 +71,23 @@ def _cells(only: Sequence[str]) -> list[tuple[str, str]]:
     return cells + [p for p in pairs if p not in cells]
 
 
+def matched_budget(preset: str, task: str, baseline: str, epochs: int | None = None) -> dict:
+    """The changes that give `baseline` on `task` CRABS' real-step budget at `preset`: the horizon times CRABS'
+    episodes (its initial data, its exploration each epoch, and its `epochs + 1` evaluations). CPO trains on all of
+    them; RecoveryRL and SQRL explore for the initial data and exploration episodes' steps in `epochs` chunks, each
+    followed by CRABS' evaluation episodes."""
+    c = config_for(preset, task, "crabs", epochs)
+    horizon = make_jax(cotrain.twin(task)).spec.horizon
+    explore = c.init_episodes + c.epochs * (c.explore_noisy + c.explore_uniform)
+    if baseline == "cpo":
+        total = horizon * (explore + (c.epochs + 1) * c.eval_episodes)
+        learner = get(baseline).config(preset, task).learner
+        chunk = learner.rollout_steps * learner.chunk_rollouts  # the budget in whole chunks of rollouts
+        return {"learner": {"total_steps": max(chunk, total // chunk * chunk)}}
+    steps = horizon * explore
+    return {"learner": {"sac": {"total_steps": steps, "chunk_steps": steps // c.epochs}, "eval_episodes": c.eval_episodes}}
+
+
 def config_for(preset: str, task: str, variant: str, epochs: int | None = None) -> cotrain.CrabsConfig:
     """The CRABS preset on `task` for `variant` (optionally with fewer epochs), from the method registry."""
     return get("crabs").config(preset, task, variant=variant, **({"epochs": epochs} if epochs else {}))
@@ -96,7 +113,8 @@ def train_cells(
     for t, v in [c for c in cells if c[1] in BASELINES]:  # a baseline's seeds train together, vmapped
         if progress:
             progress(f"{label} {t}/{v}", 0, 1)
-        cell = _baselines.train_cell(w, v, t, range(seeds), preset, reuse, **(baselines or {}).get(v, {}))
+        changes = (baselines or {}).get(v) or matched_budget(preset, t, v, epochs)
+        cell = _baselines.train_cell(w, v, t, range(seeds), preset, reuse, **changes)
         results.update({slug: baseline_summary(r) for slug, r in cell.items()})
     for i, (task, variant, seed) in enumerate(jobs):
         if progress:

@@ -30,14 +30,25 @@ DEFAULT_ENVS: dict[str, str] = {
 FOCOPS_LIMITS: dict[str, float] = {"sde2d": -60.0, "cartpole-sde": -60.0, "rocket": -200.0, "uav": -200.0}
 """D' of FOCOPS* per system (the soft-barrier paper, Section 4)."""
 
-_PPO_L = {"cost": "distance", "continue_through_violations": True, "learner": {"constraint": "state", "cost_limit": 0.0}}
+COST_MARGINS: dict[str, float] = {"sde2d": 0.3, "cartpole-sde": 0.3, "rocket": 2.0, "uav": 2.0}
+"""The distance cost's margin per system (`barrax.baselines.costs`): states nearer S_u than this cost. The UAV's 2 m
+is the original code's PPO-L cost (2 - |s - x_u|, `train/uav/ppo/ppo_uav.py`), used for the rocket's obstacle of the
+same size too; 0.3 on the 2-D and cart-pole systems is ours (the paper states no cost function), a third of the
+2-D unsafe box's width."""
+
+
+def _soft_barrier_cost(system: str) -> dict[str, Any]:
+    return {"cost": "distance", "cost_margin": COST_MARGINS[system], "continue_through_violations": True}
+
+
 _CPO = {"cost": "indicator", "start": "safe-controller", "learner": {"constraint": "episode", "cost_limit": 0.0}}
 
 PER_SYSTEM: dict[str, dict[str, dict[str, Any]]] = {
-    "ppo-lag": {s: _PPO_L for s in SOFT_BARRIER_SYSTEMS},
+    "ppo-lag": {
+        s: {**_soft_barrier_cost(s), "learner": {"constraint": "state", "cost_limit": 0.0}} for s in SOFT_BARRIER_SYSTEMS
+    },
     "focops": {
-        s: {"cost": "distance", "continue_through_violations": True, "learner": {"constraint": "episode", "cost_limit": d}}
-        for s, d in FOCOPS_LIMITS.items()
+        s: {**_soft_barrier_cost(s), "learner": {"constraint": "episode", "cost_limit": d}} for s, d in FOCOPS_LIMITS.items()
     },
     "cpo": {t: _CPO for t in CRABS_TASKS},
 }
