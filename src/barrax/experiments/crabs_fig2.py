@@ -75,7 +75,8 @@ def matched_budget(preset: str, task: str, baseline: str, epochs: int | None = N
     """The changes that give `baseline` on `task` CRABS' real-step budget at `preset`: the horizon times CRABS'
     episodes (its initial data, its exploration each epoch, and its `epochs + 1` evaluations). CPO trains on all of
     them; RecoveryRL and SQRL explore for the initial data and exploration episodes' steps in `epochs` chunks, each
-    followed by CRABS' evaluation episodes."""
+    followed by CRABS' evaluation episodes. The final evaluation has CRABS' evaluation episodes too, so that both
+    count about the same real steps."""
     c = config_for(preset, task, "crabs", epochs)
     horizon = make_jax(cotrain.twin(task)).spec.horizon
     explore = c.init_episodes + c.epochs * (c.explore_noisy + c.explore_uniform)
@@ -83,9 +84,10 @@ def matched_budget(preset: str, task: str, baseline: str, epochs: int | None = N
         total = horizon * (explore + (c.epochs + 1) * c.eval_episodes)
         learner = get(baseline).config(preset, task).learner
         chunk = learner.rollout_steps * learner.chunk_rollouts  # the budget in whole chunks of rollouts
-        return {"learner": {"total_steps": max(chunk, total // chunk * chunk)}}
+        return {"learner": {"total_steps": max(chunk, total // chunk * chunk)}, "eval_episodes": c.eval_episodes}
     steps = horizon * explore
-    return {"learner": {"sac": {"total_steps": steps, "chunk_steps": steps // c.epochs}, "eval_episodes": c.eval_episodes}}
+    learner = {"sac": {"total_steps": steps, "chunk_steps": steps // c.epochs}, "eval_episodes": c.eval_episodes}
+    return {"learner": learner, "eval_episodes": c.eval_episodes}
 
 
 def config_for(preset: str, task: str, variant: str, epochs: int | None = None) -> cotrain.CrabsConfig:
