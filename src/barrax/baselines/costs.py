@@ -19,16 +19,12 @@ reach the learner and the report.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import jax
 import jax.numpy as jnp
 
 from .._errors import unknown
 from ..envs import SafetySpec
-
-Cost = Callable[[jax.Array, jax.Array, jax.Array, dict], jax.Array]
-"""`cost(obs, action, next_obs, info) -> float32 scalar` on one unbatched transition."""
+from ..rl.onpolicy import Cost
 
 COSTS = ("indicator", "distance")
 

@@ -73,10 +73,20 @@ HEADLINES: dict[str, tuple[Headline, ...]] = {
         Headline("return", ("return_mean",)),
         Headline("real steps", ("real_steps",)),
     ),
+    **{
+        baseline: (
+            Headline("safe rate", ("safe_rate",)),
+            Headline("return", ("return_mean",)),
+            Headline("unsafe episodes", ("unsafe_trajectories",)),
+            Headline("real steps", ("real_steps",)),
+        )
+        for baseline in ("ppo-lag", "focops", "cpo", "recovery-rl", "sqrl")
+    },
 }
 """Each method's headline numbers, in column order. The filtered or shielded numbers are the random nominal policy's
 through the run's filter, in the run's own evaluation (a violation, an entry into the unsafe set, ends an episode);
-`crabs`' violations are those of its whole training. A method without an entry shows none."""
+`crabs`' violations are those of its whole training, the baselines' unsafe episodes those of training and their final
+evaluation. A method without an entry shows none."""
 
 
 @dataclass
