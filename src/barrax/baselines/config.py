@@ -44,7 +44,7 @@ class _Common:
 class _CMDP(_Common):
     cost: str = "indicator"
     """The constraint's cost (`barrax.baselines.costs`): indicator (1 on a violation) or distance (the soft-barrier
-    paper's: -dist(s', S_u) on safe states, +1 on unsafe ones)."""
+    paper's: cost_margin - dist(s', S_u) on safe states, cost_margin + 1 on unsafe ones)."""
     cost_margin: float = 0.0
     """With the distance cost: c = cost_margin - dist(s', S_u) on safe states, so that states nearer S_u than the
     margin cost (`barrax.baselines.costs`)."""
