@@ -22,7 +22,15 @@ lambda at 3.4 while the per-state constraint was violated at every rollout (sde2
 100 % at 0.5; docs/notes/baselines.md)."""
 _CPO_QUICK = {"total_steps": 20_000, "num_envs": 4, "num_steps": 250, "chunk_rollouts": 2}
 _CPO_STANDARD = {"total_steps": 100_000, "num_envs": 4, "num_steps": 500, "chunk_rollouts": 5}
-_CRITIC_QUICK = {"sac": {"total_steps": 20_000, "chunk_steps": 2_000}, "eval_episodes": 4}
+_CRITIC_NETS = {"sac": {"actor_hidden": (64, 64), "critic_hidden": (128, 128)}, "recovery_hidden": (64, 64)}
+"""At `quick`, CRABS' own SAC widths at `quick` (actor 64x64, critics 128x128) for the task policy, the recovery
+policy and the safety critic, instead of RecoveryRL's 256x256: the baselines train the same SAC as the CRABS and SAC
+rows of `crabs-fig2`, at about a quarter of the cost per update."""
+_CRITIC_QUICK = {
+    "sac": {**_CRITIC_NETS["sac"], "total_steps": 20_000, "chunk_steps": 2_000},
+    "critic": {"hidden": (128, 128)},
+    "eval_episodes": 4,
+}
 _CRITIC_STANDARD = {"sac": {"total_steps": 100_000, "chunk_steps": 5_000}, "eval_episodes": 5}
 
 BUDGETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -33,7 +41,11 @@ BUDGETS: dict[str, dict[str, dict[str, Any]]] = {
     },
     "focops": {"quick": {"learner": _ONPOLICY_QUICK}, "standard": {"learner": _ONPOLICY_STANDARD}, "paper": {}},
     "cpo": {"quick": {"learner": _CPO_QUICK}, "standard": {"learner": _CPO_STANDARD}, "paper": {}},
-    "recovery-rl": {"quick": {"learner": _CRITIC_QUICK}, "standard": {"learner": _CRITIC_STANDARD}, "paper": {}},
+    "recovery-rl": {
+        "quick": {"learner": {**_CRITIC_QUICK, "recovery_hidden": _CRITIC_NETS["recovery_hidden"]}},
+        "standard": {"learner": _CRITIC_STANDARD},
+        "paper": {},
+    },
     "sqrl": {"quick": {"learner": _CRITIC_QUICK}, "standard": {"learner": _CRITIC_STANDARD}, "paper": {}},
 }
 """Per method and preset, the changes to its config's defaults (`paper`: none). The CMDP learners of the soft-barrier
