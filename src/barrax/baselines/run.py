@@ -155,7 +155,9 @@ def _host(x) -> Any:
 
 
 def _seed_slice(tree, i: int | None):
-    return tree if i is None else jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, tree)
+    """Seed `i`'s part of vmapped `tree` (arrays with a leading seed axis; a scalar made outside the vmap, such as a
+    filter's threshold from the config, is every seed's)."""
+    return tree if i is None else jax.tree.map(lambda x: x[i] if eqx.is_array(x) and x.ndim > 0 else x, tree)
 
 
 def _rows(rows: list[dict], i: int | None) -> list[dict]:
