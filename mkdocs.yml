@@ -28,6 +28,7 @@ nav:
       - Safe value functions: methods/svf.md
       - CRABS: methods/crabs.md
       - Soft barriers: methods/soft-barriers.md
+      - Constrained-RL baselines: methods/baselines.md
       - Verification: methods/verification.md
   - Safety filters: filters.md
   - Long runs and sweeps: long-runs.md
