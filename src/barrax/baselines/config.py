@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 from .. import tuning
 from .._config import check_fields, integer
-from .._errors import unknown
-from ..envs import make_jax
+from .._errors import BarraxError, unknown
+from ..envs import Box, make_jax
 from ..rl import cpo, focops, ppo_lag, recovery_rl, sqrl
 from . import costs
 
@@ -36,7 +36,11 @@ class _Common:
     """Final evaluation episodes of the deployable policy on the true system (counted as real steps)."""
 
     def _check(self, what: str) -> None:
-        make_jax(self.env)  # an unknown system names the known ones
+        env = make_jax(self.env)  # an unknown system names the known ones
+        if not isinstance(env.action_space, Box):
+            raise BarraxError(
+                f"{what}: the baselines need a Box (continuous) action space; {self.env} has {env.action_space.describe()}"
+            )
         check_fields(self, what, {"eval_episodes": integer(self.eval_episodes)}, {"eval_episodes": "an integer >= 1"})
 
 
@@ -50,6 +54,9 @@ class _CMDP(_Common):
     margin cost (`barrax.baselines.costs`)."""
     start: str = "fresh"
     """fresh (a new actor) or safe-controller (the system's safe controller cloned into the actor's mean)."""
+    controller: str = "auto"
+    """With start=safe-controller: auto (a shipped task's), lqr or an import path
+    (`barrax.crabs.controllers.safe_controller`)."""
     continue_through_violations: bool = False
     """Train on episodes that run to the horizon through violations (`barrax.baselines.continuing`: the CMDP
     setting, each step in S_u costs) instead of ending at the first (the system's own episodes). Evaluation always

@@ -94,7 +94,7 @@ def _clone_start(config, env: SafeEnv, runner: onpolicy.Runner, key: jax.Array) 
     """The system's safe controller cloned into a fresh actor's mean (states from the box and S_0, no real step)."""
     from ..crabs.controllers import safe_controller
 
-    controller = safe_controller(config.env)
+    controller = safe_controller(config.env, config.controller)
     k_actor, k_box, k_init, k_fit = jax.random.split(key, 4)
     box = env.spec.sample_box(k_box, CLONE_STATES // 2)
     init = jax.vmap(env.spec.sample_initial)(jax.random.split(k_init, CLONE_STATES // 2))
@@ -134,8 +134,10 @@ class SafetyCritic:
     module: ModuleType
 
     def train(self, config, env: SafeEnv, key: jax.Array, progress, checkpointing) -> Trained:
-        result = self.module.train(env, config.learner, key, progress=progress, checkpointing=checkpointing)
-        return Trained((result.policy, result.filter), result.rows, result.offline_steps, result.offline_unsafe_episodes)
+        result = self.module.train(env, config.learner, key, progress=progress, checkpointing=checkpointing, task=config.env)
+        seeds = int(jnp.shape(key)[0]) if jnp.ndim(key) else 1  # the learner sums the offline data over the seeds
+        offline = (result.offline_steps // seeds, result.offline_unsafe_episodes // seeds)
+        return Trained((result.policy, result.filter), result.rows, *offline)
 
     def skeleton(self, config, env: SafeEnv):
         return self.module.deployable_skeleton(env, config.learner)

@@ -88,9 +88,9 @@ def summary(run_dir: Path, env: str, method: str, seed: int) -> dict:
     }
 
 
-def config_record(method: str, preset: str, env: str) -> dict:
-    """The config a cell's runs get, as JSON (for the experiment's report)."""
-    return to_dict(get(method).config(preset, env))
+def config_record(method: str, preset: str, env: str, **changes) -> dict:
+    """The config a cell's runs get (the preset with `changes`), as JSON (for the experiment's report)."""
+    return to_dict(get(method).config(preset, env, **changes))
 
 
 __all__ = ["config_record", "summary", "train_cell"]

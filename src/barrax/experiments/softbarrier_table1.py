@@ -139,9 +139,14 @@ def run(
             progress(NAME, len(jobs), len(jobs))
         wall = time.perf_counter() - start
         figs = _figures(results, systems, w) if ours else []
-        configs = {m: {s: _baselines.config_record(m, preset, s) for s in systems} for m in BASELINES if m in methods}
+        changes = baselines or {}
+        configs = {
+            m: {s: _baselines.config_record(m, preset, s, **changes.get(m, {})) for s in systems}
+            for m in BASELINES
+            if m in methods
+        }
         w.json("results.json", {"preset": preset, "seeds": n_seeds, "wall_time": wall, "results": results, "baselines": configs})
-        w.text("report.md", report(preset, p, n_seeds, results, systems, wall, figs))
+        w.text("report.md", report(preset, p, n_seeds, results, systems, wall, figs, baselines))
         return w.commit()
 
 
@@ -269,14 +274,18 @@ def _counts(results: dict, systems) -> list[list[str]]:
     return rows
 
 
-def report(preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: float, figs: list[str]) -> str:
+def report(
+    preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: float, figs: list[str], changes: dict | None = None
+) -> str:
     from ..soft_barrier import train as sbt
 
     cfg = sbt.preset(p.train_preset, systems[0])
     lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
     margins = ", ".join(f"{LABELS[s]} {sbt.preset(p.train_preset, s).loop_margin:g}" for s in systems)
     floors = ", ".join(f"{LABELS[s]} {sbt.MODEL_FLOORS[s]:g}" for s in systems)
-    valid = all(r["bound"] <= r["safe_rate"] for r in results.values() if "bound" in r)
+    bounded = [r for r in results.values() if "bound" in r]
+    valid = "yes" if all(r["bound"] <= r["safe_rate"] for r in bounded) else "NO"
+    valid = valid if bounded else "no soft-barrier run in this selection"
     figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
     return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
 
@@ -285,7 +294,7 @@ lambda ("ours"; {lams}) and {min(p.reference_seeds, n_seeds)} with lambda = 0 (t
 barrier term; the "seeds" column says how many). s_e: the fraction of {cfg.eval_episodes}
 episodes from S_0 on the **true stochastic system** that never enter S_u; 1 - eta: the practical lower bound of
 Remark 2; J(pi): the undiscounted return of those episodes. mean (std) over seeds. Total wall time {wall:.0f} s on
-this machine (2 cores, shared). Bound <= s_e in every run: **{"yes" if valid else "NO"}**.
+this machine (2 cores, shared). Bound <= s_e in every run: **{valid}**.
 
 {tables.markdown(HEADERS, table_rows(results))}
 The paper's Table 1 (Ours), for comparison:
@@ -295,7 +304,7 @@ Every real step is counted (training trajectories, the final policy's refit data
 system trajectories of Remark 2 and the evaluation episodes):
 
 {tables.markdown(COUNT_HEADERS, _counts(results, systems))}
-{_baseline_section(preset, results, systems)}
+{_baseline_section(preset, results, systems, changes or {})}
 ## How the numbers are made, and where we deviate from the paper
 
 - **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
@@ -352,31 +361,39 @@ Per-run reports and checkpoints are in `runs/`; every number is in `results.json
 """
 
 
-def _baseline_section(preset: str, results: dict, systems) -> str:
-    """The baselines: what was run, the paper's rows, and the qualitative check against ours."""
-    from ..baselines import presets
+_MEASURES = {"episode": "E[sum_t c]", "step": "the mean cost per step", "state": "max_t E[c(s_t, a_t)]"}
 
+
+def _baseline_section(preset: str, results: dict, systems, changes: dict) -> str:
+    """The baselines: what was run (the configs of `results.json`'s `baselines`), the paper's rows, and the
+    qualitative check against ours."""
     ran = [m for m in BASELINES if any(r["setting"] == BASELINES[m] for r in results.values())]
     if not ran:
         return ""
     lines = []
     for m in ran:
-        cfg = presets.preset(m, preset, systems[0])
-        limits = ", ".join(f"{LABELS[s]} {presets.preset(m, preset, s).learner.cost_limit:g}" for s in systems)
+        cfgs = {s: get(m).config(preset, s, **changes.get(m, {})) for s in systems}
+        cfg = cfgs[systems[0]]
+        limits = ", ".join(f"{LABELS[s]} {c.learner.cost_limit:g}" for s, c in cfgs.items())
+        margins = ", ".join(f"{LABELS[s]} {c.cost_margin:g}" for s, c in cfgs.items())
+        episodes = (
+            "episodes running through violations to the horizon" if cfg.continue_through_violations else "the system's episodes"
+        )
         lines.append(
             f"- **{BASELINES[m]}** (`barrax train {m} --preset {preset}`): {cfg.learner.total_steps:,} real training steps "
-            f"({cfg.learner.num_envs} envs x {cfg.learner.num_steps} steps per rollout), constraint `{cfg.learner.constraint}` "
-            f"(J_c = {'E[c(s, a)] per step' if cfg.learner.constraint == 'step' else 'E[sum_t c]'}) <= {limits}, cost "
-            f"`{cfg.cost}`, a fresh actor; evaluated like ours: {cfg.eval_episodes} episodes of the mean action from S_0."
+            f"({cfg.learner.num_envs} envs x {cfg.learner.num_steps} steps per rollout) on {episodes}, constraint "
+            f"`{cfg.learner.constraint}` (J_c = {_MEASURES[cfg.learner.constraint]}) <= {limits}, cost `{cfg.cost}` "
+            f"with margin {margins}, a {cfg.start} actor; evaluated like ours: {cfg.eval_episodes} episodes of the mean "
+            "action from S_0 on the system itself."
         )
     checks = comparison(results, systems)
     check = tables.markdown(["system", "baseline", "ours s_e %", "baseline s_e %", "ours >= baseline"], checks) if checks else ""
     return f"""## The CMDP baselines
 
 {chr(10).join(lines)}
-- The cost (the paper: "the state is safe if its cost is less than 0"; its function is not given): c = -dist(s', S_u)
-  on a safe next state, +1 on an unsafe one (`barrax.baselines.costs.distance_cost`), so that D' = -60 asks an
-  episode of 100 steps to keep 0.6 from S_u on average.
+- The cost (the paper: "the state is safe if its cost is less than 0"; its function is not given): c = margin -
+  dist(s', S_u) on a safe next state, margin + 1 on an unsafe one (`barrax.baselines.costs.distance_cost`; the
+  margins are `barrax.tuning.baselines.COST_MARGINS`, the UAV's 2 m from the original code's PPO-L cost).
 - Their budgets are at least ours (the paper does not give theirs); they are counted like ours (every training step
   and the evaluation episodes).
 

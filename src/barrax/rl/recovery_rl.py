@@ -257,14 +257,17 @@ def check_env(env: SafeEnv, what: str) -> Box:
     return env.action_space
 
 
-def offline_data(env: SafeEnv, key: jax.Array, seeds: bool, offline: MixedData | None, config: MixedDataConfig):
+def offline_data(
+    env: SafeEnv, key: jax.Array, seeds: bool, offline: MixedData | None, config: MixedDataConfig, task: str | None = None
+):
     """The offline transitions per seed (a leading seed axis if `seeds`) and the free steps and unsafe episodes they
-    hold (summed over seeds). Given `offline` is shared by every seed; else each seed's is made from its key."""
+    hold (summed over seeds). Given `offline` is shared by every seed; else each seed's is made from its key, on the
+    system `task` names (default `env.id`)."""
     if offline is not None:
         datas = [offline] * (int(jnp.shape(key)[0]) if seeds else 1)
     else:
         keys = list(key) if seeds else [key]
-        datas = [mixed(env.id, jax.random.fold_in(k, 1), config) for k in keys]
+        datas = [mixed(task or env.id, jax.random.fold_in(k, 1), config) for k in keys]
     transitions = jax.tree.map(lambda *x: jnp.stack(x), *[d.transitions for d in datas]) if seeds else datas[0].transitions
     return transitions, sum(d.steps for d in datas), sum(d.unsafe_episodes for d in datas)
 
@@ -562,6 +565,7 @@ def train(
     init_actor: sac.TanhGaussianActor | None = None,
     progress: Callable[[int, int], None] | None = None,
     checkpointing: Checkpointing | None = None,
+    task: str | None = None,
 ) -> Result:
     """Train RecoveryRL on `env` for `config.sac.total_steps` exploration steps (plus the evaluations' steps).
 
@@ -574,6 +578,8 @@ def train(
         init_actor: a task policy to start from (unbatched, the same for every seed).
         progress: `progress(done, total)` between chunks.
         checkpointing: checkpoint (and resume) the loop state through `barrax.loop.run_chunks`.
+        task: how `barrax.make_jax` names the system, for the offline data's safe controller (default `env.id`;
+            give the import path of a user's system that is not registered).
 
     Returns:
         `Result` (state, deployable policy and filter, rows, offline_steps, offline_unsafe_episodes).
@@ -585,7 +591,7 @@ def train(
     config.validate()
     check_env(env, "RecoveryRL")
     seeds = check_key(key)
-    data, offline_steps, offline_unsafe = offline_data(env, key, seeds, offline, config.offline)
+    data, offline_steps, offline_unsafe = offline_data(env, key, seeds, offline, config.offline, task)
     if jnp.shape(data["obs"])[-2] > config.risk_buffer_size:
         raise BarraxError(
             f"bad RecoveryRL config value risk_buffer_size={config.risk_buffer_size}; allowed: >= the offline steps "

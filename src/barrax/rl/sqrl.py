@@ -311,6 +311,7 @@ def train(
     init_actor: sac.TanhGaussianActor | None = None,
     progress: Callable[[int, int], None] | None = None,
     checkpointing: Checkpointing | None = None,
+    task: str | None = None,
 ) -> Result:
     """Train SQRL on `env` for `config.sac.total_steps` exploration steps (plus the evaluations' steps).
 
@@ -322,6 +323,8 @@ def train(
         init_actor: a policy to start from (unbatched, the same for every seed).
         progress: `progress(done, total)` between chunks.
         checkpointing: checkpoint (and resume) the loop state through `barrax.loop.run_chunks`.
+        task: how `barrax.make_jax` names the system, for the offline data's safe controller (default `env.id`;
+            give the import path of a user's system that is not registered).
 
     Returns:
         `barrax.rl.recovery_rl.Result`: the state, the deployable policy (the actor) and `rejection_filter`, the
@@ -334,7 +337,7 @@ def train(
     config.validate()
     check_env(env, "SQRL")
     seeds = check_key(key)
-    data, offline_steps, offline_unsafe = offline_data(env, key, seeds, offline, config.offline)
+    data, offline_steps, offline_unsafe = offline_data(env, key, seeds, offline, config.offline, task)
     missing = [k for k in sc.BATCH_KEYS if k not in data]
     if missing:
         raise BarraxError(f"SQRL offline data lacks {', '.join(missing)}")
