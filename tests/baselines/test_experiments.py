@@ -14,8 +14,6 @@ from barrax.experiments import crabs_fig2, softbarrier_table1
 
 from .test_runs import TINY
 
-pytestmark = pytest.mark.xdist_group("baselines-runs")  # the tiny configs' programs compiled by test_runs, reused
-
 
 def cells(text: str) -> list[list[str]]:
     """The body rows of every markdown table in `text` as lists of cells (each table's header and rule left out)."""
@@ -37,6 +35,7 @@ def table1(tmp_path_factory):
     return softbarrier_table1.run("quick", out, seeds=2, only=("sde2d", "ppo-lag", "focops"), baselines=baselines)
 
 
+@pytest.mark.xdist_group("baselines-table1")  # one worker builds the fixture
 def test_table1_has_the_baseline_rows_with_s_e_and_j_and_no_bound(table1):
     res = json.loads((table1 / "results.json").read_text())
     results = res["results"]
@@ -66,6 +65,7 @@ def test_table1_has_the_baseline_rows_with_s_e_and_j_and_no_bound(table1):
     assert "(the soft barrier was not run in this selection)" in report
 
 
+@pytest.mark.xdist_group("baselines-table1")
 @pytest.mark.xfail(
     strict=True,
     reason="softbarrier_table1._baseline_section describes each baseline from presets.preset(m, preset, system), not "

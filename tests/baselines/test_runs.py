@@ -16,17 +16,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from resume.crash import assert_same_run, latest
+from resume.crash import barrax as barrax_process
 
 import barrax
 from barrax import BarraxError
-from barrax.baselines import BASELINES
+from barrax.baselines import BASELINES, BaselineRun
 from barrax.checkpoints import Checkpointing
-from barrax.envs import make_jax
+from barrax.envs import Box, make_jax
 from barrax.filters import BAD_ACTION, BAD_OBSERVATION, PASSED, REJECTED
 from barrax.methods import get
 from barrax.runs import eval_seed, is_unfinished, read_metrics
-
-pytestmark = pytest.mark.xdist_group("baselines-runs")  # one worker trains each tiny run once
 
 ONPOLICY = {
     "total_steps": 4_000,
@@ -50,16 +50,21 @@ _SAC = {
     "learning_starts": 100,
     "buffer_size": 1_200,
 }
-_CRITIC = {"sac": _SAC, "critic": {"hidden": (32, 32), "batch_size": 64}, "pretrain_steps": 300, "eval_episodes": 2}
-_CRITIC |= {"offline": {"steps": 1_000}}
-"""600 exploration steps in 2 chunks, 2 evaluation episodes after each, 1,000 free offline steps, Q pretrained 300
-steps. The thresholds below sit inside the tiny critics' range of risks on pendulum-upright (0.16 to 0.65), so their
-filters both pass and reject finite actions."""
+_CRITIC = {
+    "sac": _SAC,
+    "critic": {"hidden": (32, 32), "batch_size": 64},
+    "pretrain_steps": 300,
+    "eval_episodes": 2,
+    "offline": {"steps": 1_000},
+}
+"""600 exploration steps in 2 chunks, 2 evaluation episodes after each, 1,000 free offline steps, the critic
+pretrained 300 steps. The thresholds in `TINY` (eps_risk, eps_safe) sit inside these tiny critics' range of risks on
+pendulum-upright, so their filters both pass and reject finite actions (at the defaults they reject every one)."""
 
 TINY: dict[str, tuple[str, dict[str, Any]]] = {
     "ppo-lag": ("sde2d", {"learner": ONPOLICY, "eval_episodes": 500}),
     "focops": ("sde2d", {"learner": ONPOLICY, "eval_episodes": 500}),
-    # a fresh actor: cloning the safe controller costs 20 s of CPU (CLONE_STEPS Adam steps); test_cli covers it
+    # a fresh actor: cloning the safe controller costs 20-30 s here (`test_cpo_starts_from_the_cloned_safe_controller`)
     "cpo": ("pendulum-upright", {"learner": ONPOLICY, "start": "fresh", "eval_episodes": 20}),
     "recovery-rl": (
         "pendulum-upright",
@@ -75,6 +80,12 @@ SEED = 4
 
 CMDP = ("ppo-lag", "focops", "cpo")
 CRITICS = ("recovery-rl", "sqrl")
+
+
+def per_method(methods) -> list:
+    """`methods` as parameters, each in its own xdist group: a method's tests share one worker, which trains its
+    tiny run once (the `trained` fixture), and the methods spread over the workers."""
+    return [pytest.param(m, id=m, marks=pytest.mark.xdist_group(f"baselines-{m}")) for m in methods]
 
 
 def tiny_config(method: str):
@@ -115,11 +126,11 @@ def observations(env_id: str, n: int = 64) -> jax.Array:
     return jnp.concatenate([box, init.astype(jnp.float32)])
 
 
-@pytest.mark.parametrize("method", list(TINY))
+@pytest.mark.parametrize("method", per_method(TINY))
 def test_a_run_is_restored_by_load_and_serves_the_trained_policy(trained, method):
     t = trained(method)
     loaded = barrax.load(t.out)
-    assert type(loaded).__name__ == "BaselineRun" and loaded.method == method and loaded.seed == SEED
+    assert isinstance(loaded, BaselineRun) and loaded.method == method and loaded.seed == SEED
     assert loaded.config == t.config and loaded.env_id == t.config.env
     assert loaded.evaluation == json.loads((t.out / "eval.json").read_text())
     assert {k: v for k, v in t.evaluation.items() if k != "wall_time"} == loaded.evaluation
@@ -134,19 +145,20 @@ def test_a_run_is_restored_by_load_and_serves_the_trained_policy(trained, method
     skeleton = family.serve(t.config, env, family.skeleton(t.config, env))[0]
     assert not np.allclose(action, np.asarray(jax.vmap(skeleton)(obs)), atol=1e-4)
     box = env.action_space
+    assert isinstance(box, Box)
     assert np.all(action >= np.asarray(box.low)) and np.all(action <= np.asarray(box.high))
     with pytest.raises(BarraxError, match=r"observations have shape"):
         loaded.policy(jnp.zeros((3, env.spec.dim + 1)))
 
 
-@pytest.mark.parametrize("method", list(TINY))
+@pytest.mark.parametrize("method", per_method(TINY))
 def test_a_baseline_run_has_no_certificate(trained, method):
     loaded = barrax.load(trained(method).out)
     with pytest.raises(BarraxError, match=rf"a {method} run has no certificate"):
         loaded.certificate(jnp.zeros((loaded.obs_dim,)))
 
 
-@pytest.mark.parametrize("method", CMDP)
+@pytest.mark.parametrize("method", per_method(CMDP))
 def test_a_cmdp_run_has_no_filter(trained, method):
     t = trained(method)
     loaded = barrax.load(t.out)
@@ -155,7 +167,7 @@ def test_a_cmdp_run_has_no_filter(trained, method):
     assert t.evaluation["eval_interventions"] == 0.0
 
 
-@pytest.mark.parametrize("method", CRITICS)
+@pytest.mark.parametrize("method", per_method(CRITICS))
 def test_a_safety_critic_filter_fails_closed_and_passes_what_its_critic_judges_safe(trained, method):
     t = trained(method)
     loaded = barrax.load(t.out)
@@ -231,7 +243,7 @@ def assert_counts(method: str, config, evaluation: dict, rows: list[dict]) -> No
         assert 0 < ev["offline_unsafe_episodes"]
 
 
-@pytest.mark.parametrize("method", list(TINY))
+@pytest.mark.parametrize("method", per_method(TINY))
 def test_eval_json_counts_every_real_step_and_keeps_the_offline_data_apart(trained, method):
     t = trained(method)
     ev = json.loads((t.out / "eval.json").read_text())
@@ -242,22 +254,7 @@ def test_eval_json_counts_every_real_step_and_keeps_the_offline_data_apart(train
     assert (t.out / "figures" / "training.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize(
-    "method",
-    [
-        "ppo-lag",
-        pytest.param(
-            "sqrl",
-            marks=pytest.mark.xfail(
-                strict=True,
-                raises=IndexError,
-                reason="the vmapped SQRL filter's eps_safe is a 0-d array without the seed axis, which "
-                "barrax.baselines.run._seed_slice indexes (RecoveryRL's eps_risk alike); behind it, Baseline._finish "
-                "gives each seed's eval.json the offline steps summed over the seeds (Trained.offline_steps)",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("method", per_method(["ppo-lag"]))  # sqrl: test_experiments (a strict xfail)
 def test_train_runs_writes_one_loadable_run_per_vmapped_seed(tmp_path, method):
     config = tiny_config(method)
     outs = [tmp_path / "seed0", tmp_path / "seed1"]
@@ -297,14 +294,15 @@ def resimulated_unsafe(env_id: str, policy, key: jax.Array, episodes: int) -> np
     return np.asarray(unsafe)
 
 
-@pytest.mark.parametrize("method", ["ppo-lag", "focops"])
+@pytest.mark.parametrize("method", per_method(["ppo-lag", "focops"]))
 def test_the_reported_safe_rate_agrees_with_a_resimulation_of_the_loaded_policy(trained, method):
     """The issue's check: the run's reported safe rate (its final evaluation, 500 episodes from S_0 with the key
     `eval_seed(seed)`) against our own 500 episodes of the loaded policy with another key, within 3 standard errors
     of the difference of two estimates, sqrt(p (1 - p) (1/n_run + 1/n_sim)) at the pooled p (floored at 1/n).
 
-    Measured (seed 4, 4,000 training steps): PPO-L reported 0.402, re-simulated 0.416 (SE 0.031, z = -0.45);
-    FOCOPS reported 0.336, re-simulated 0.342 (SE 0.030, z = -0.20)."""
+    Measured (seed 4, 4,000 training steps): PPO-L reported 0.390, re-simulated 0.430 (SE 0.031, z = -1.29); FOCOPS
+    reported 0.318, re-simulated 0.364 (SE 0.030, z = -1.53). Over 100,000 episodes each, PPO-L's policy is safe
+    in 0.409 (ours) and 0.412 (`barrax.evaluate.rollout`) of them."""
     t = trained(method)
     loaded = barrax.load(t.out)
     n_run = loaded.evaluation["eval_episodes"]
@@ -338,10 +336,8 @@ def flags(changes: dict, prefix: str = "") -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("method", ["ppo-lag", "recovery-rl"])
+@pytest.mark.parametrize("method", per_method(["ppo-lag", "recovery-rl"]))
 def test_a_run_killed_after_a_checkpoint_resumes_to_the_uninterrupted_run(tmp_path, trained, method):
-    from resume.crash import assert_same_run, barrax as barrax_process, latest
-
     trained(method)  # compiled once in this process (and in the session's compilation cache for the subprocess)
     env, changes = TINY[method]
     config = tiny_config(method)
@@ -358,3 +354,22 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_uninterrupted_run(tmp_pa
     assert_same_run(whole, resumed)  # eval.json equal, the final training checkpoints bit-identical
     assert (whole / "checkpoint.eqx").read_bytes() == (resumed / "checkpoint.eqx").read_bytes()
     assert (whole / "metrics.jsonl").read_bytes() == (resumed / "metrics.jsonl").read_bytes()
+
+
+@pytest.mark.slow  # the clone: CLONE_STEPS Adam steps, each drawing its minibatch as a permutation of CLONE_STATES
+@pytest.mark.xdist_group("baselines-cpo")
+def test_cpo_starts_from_the_cloned_safe_controller(tmp_path, trained):
+    """CPO's `safe-controller` start (the CRABS paper's "initial safe policy"): at the tiny budget its deployable
+    policy is still the controller's on S_0 and safe, where the same budget from a fresh actor is not. Measured
+    (seed 4): safe rate 1.0 against 0.0 fresh, |pi - controller| 0.13 on S_0 (|controller| 1.5)."""
+    from barrax.crabs.controllers import safe_controller
+
+    env, changes = TINY["cpo"]
+    learner = {k: v for k, v in ONPOLICY.items() if k != "actor_hidden"}  # the default (64, 64) fits the controller
+    config = get("cpo").config("quick", env, learner=learner, eval_episodes=changes["eval_episodes"])
+    assert config.start == "safe-controller"  # the CRABS tasks' setting
+    run, ev = get("cpo").module.train_run(config, SEED, tmp_path / "run")
+    init = observations(env)[32:]
+    controller = np.clip(np.asarray(jax.vmap(safe_controller(env))(init)).reshape(-1, 1), -2.0, 2.0)
+    assert np.mean(np.abs(np.asarray(run.policy(init)) - controller)) < 0.3
+    assert ev["safe_rate"] == 1.0 and trained("cpo").evaluation["safe_rate"] < 0.5
