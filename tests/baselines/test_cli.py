@@ -80,7 +80,7 @@ FOUND_AT_TRAINING_START = [
     ("discrete-env", train("ppo-lag", "--env", "cartpole-balance"), ["cartpole-balance has Discrete(2)", "Box"]),
     ("no-safe-controller", train("sqrl", "--env", "sde2d"), ["sde2d has no shipped safe controller", "pendulum-upright"]),
 ]
-"""Bad input the configs' `validate` does not catch: the learner or the offline data refuses it once training began."""
+"""Bad input found in the system itself (its action space, its safe controller): refused before anything is written."""
 
 
 def snapshot(root: Path) -> dict[str, str]:
@@ -109,12 +109,6 @@ def test_bad_input_is_one_error_line_naming_the_value_and_what_is_allowed(case, 
         assert snapshot(tmp_path) == {}  # nothing written
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the Box action space and the safe controller are checked by the learner once `begin` has written "
-    "out/training/run.json, so the refused run stays behind as an unfinished one: the same command again says "
-    "'new holds an unfinished run'",
-)
 @pytest.mark.parametrize("case", FOUND_AT_TRAINING_START, ids=[c[0] for c in FOUND_AT_TRAINING_START])
 def test_bad_input_found_at_training_start_writes_nothing(case, cli, tmp_path, monkeypatch):
     _, argv, expected = case

@@ -66,13 +66,6 @@ def test_table1_has_the_baseline_rows_with_s_e_and_j_and_no_bound(table1):
 
 
 @pytest.mark.xdist_group("baselines-table1")
-@pytest.mark.xfail(
-    strict=True,
-    reason="softbarrier_table1._baseline_section describes each baseline from presets.preset(m, preset, system), not "
-    "the config its runs were trained with (400,000 steps stated for runs of 4,000 given through `baselines`; "
-    "results.json's `baselines` records the same preset config), and names PPO-L's per-state constraint "
-    "(constraint='state', max_t E[c(s_t, a_t)]) 'E[sum_t c]', the episode's",
-)
 def test_table1_describes_the_baselines_as_they_were_run(table1):
     report = (table1 / "report.md").read_text()
     recorded = json.loads((table1 / "results.json").read_text())["baselines"]
@@ -143,14 +136,6 @@ def test_fig2_has_a_cpo_row_with_its_real_steps_and_unsafe_episodes(tmp_path):
     assert r["real_steps"] == 4_000 + barrax.load(out / "runs" / "pendulum-upright-cpo-seed0").evaluation["eval_steps"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=IndexError,
-    reason="a safety-critic baseline's seeds vmapped (train_runs, as every experiment cell trains them) crash writing "
-    "the runs: SQRL's RejectionFilter.eps_safe (RecoveryFilter.eps_risk) is a 0-d array without the seed axis, which "
-    "barrax.baselines.run._seed_slice indexes; behind it, each seed's eval.json gets the offline steps summed over "
-    "the seeds (Trained.offline_steps)",
-)
 def test_fig2_has_an_sqrl_row_with_its_offline_data_apart(tmp_path):
     out = fig2_run(tmp_path / "fig2", ("pendulum-upright/sqrl",), seeds=2)
     assert_baseline_rows(out, {f"pendulum-upright-sqrl-seed{s}": 1_000 for s in (0, 1)})

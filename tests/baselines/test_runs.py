@@ -254,7 +254,7 @@ def test_eval_json_counts_every_real_step_and_keeps_the_offline_data_apart(train
     assert (t.out / "figures" / "training.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("method", per_method(["ppo-lag"]))  # sqrl: test_experiments (a strict xfail)
+@pytest.mark.parametrize("method", per_method(["ppo-lag", "sqrl"]))
 def test_train_runs_writes_one_loadable_run_per_vmapped_seed(tmp_path, method):
     config = tiny_config(method)
     outs = [tmp_path / "seed0", tmp_path / "seed1"]

@@ -14,7 +14,7 @@ pytestmark = pytest.mark.xdist_group("sde2d-tiny")  # with tests/soft_barrier/te
 
 
 def test_table1_writes_both_rows_counts_and_figures(tmp_path, sde2d_tiny):
-    out = softbarrier_table1.run("quick", tmp_path / "t1", seeds=1, only=("sde2d",), **sde2d_tiny)
+    out = softbarrier_table1.run("quick", tmp_path / "t1", seeds=1, only=("sde2d", "soft-barrier"), **sde2d_tiny)
     res = json.loads((out / "results.json").read_text())["results"]
     assert sorted(r["setting"] for r in res.values()) == ["lambda=0", "ours"]
     assert {r["lam"] for r in res.values()} == {0.0, sbt.preset("quick", "sde2d").lam}
@@ -48,4 +48,6 @@ def test_experiments_are_registered_and_reject_bad_names(tmp_path):
         softbarrier_table1.run("huge", tmp_path / "x")
     with pytest.raises(BarraxError, match="unknown system 'pendulum'; allowed: cartpole-sde, rocket, sde2d, uav"):
         softbarrier_fig3.run("quick", tmp_path / "y", only=("pendulum",))
-    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    with pytest.raises(BarraxError, match="unknown system or method 'pendulum'; allowed: .*focops.*ppo-lag.*soft-barrier"):
+        softbarrier_table1.run("quick", tmp_path / "z", only=("pendulum",))
+    assert not any((tmp_path / name).exists() for name in ("x", "y", "z"))

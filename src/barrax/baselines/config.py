@@ -26,6 +26,16 @@ from . import costs
 STARTS = ("fresh", "safe-controller")
 
 
+def _check_controller(env: str, controller: str, what: str) -> None:
+    """The safe controller the run needs exists (`barrax.crabs.controllers.safe_controller` raises, naming the choices)."""
+    from ..crabs.controllers import safe_controller
+
+    try:
+        safe_controller(env, controller)
+    except BarraxError as e:
+        raise BarraxError(f"{what} needs a safe controller: {e}") from None
+
+
 @dataclass(frozen=True)
 class _Common:
     """Fields every baseline run has."""
@@ -69,6 +79,8 @@ class _CMDP(_Common):
         if self.start not in STARTS:
             raise unknown("start", self.start, STARTS)
         check_fields(self, what, {"cost_margin": self.cost_margin >= 0}, {"cost_margin": ">= 0"})
+        if self.start == "safe-controller":
+            _check_controller(self.env, self.controller, what)
 
 
 @dataclass(frozen=True)
@@ -121,6 +133,7 @@ class RecoveryRLRunConfig(_Common):
     def validate(self) -> None:
         self._check("recovery-rl run")
         self.learner.validate()
+        _check_controller(self.env, self.learner.offline.controller, "recovery-rl run")
 
 
 @dataclass(frozen=True)
@@ -136,6 +149,7 @@ class SQRLRunConfig(_Common):
     def validate(self) -> None:
         self._check("sqrl run")
         self.learner.validate()
+        _check_controller(self.env, self.learner.offline.controller, "sqrl run")
 
 
 CMDP_CONFIGS = (PPOLagRunConfig, FOCOPSRunConfig, CPORunConfig)

@@ -654,7 +654,7 @@ def _clone(actor: GaussianActor, goal, states, steps: int, lr: float, key, batch
 
     def step(carry, k):
         mlp, opt_state = carry
-        idx = jax.random.choice(k, states.shape[0], (batch_size,), replace=False)
+        idx = jax.random.randint(k, (batch_size,), 0, states.shape[0])
 
         def loss(m):
             return jnp.mean(jnp.sum((jax.vmap(m)(states[idx]) - goal[idx]) ** 2, axis=-1))
