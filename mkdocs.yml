@@ -55,3 +55,4 @@ nav:
       - Soft barriers: notes/soft-barrier-results.md
       - Verification: notes/verification-results.md
       - Speed: notes/speed.md
+      - Baselines: notes/baselines.md
