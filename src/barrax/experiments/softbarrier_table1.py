@@ -361,6 +361,16 @@ Per-run reports and checkpoints are in `runs/`; every number is in `results.json
 """
 
 
+def _multiplier(learner) -> str:
+    """How the learner's multiplier moves (PPO-L's lambda, FOCOPS' nu), as the report states it."""
+    for name, symbol in (("lagrange", "lambda"), ("nu", "nu")):
+        m = getattr(learner, name, None)
+        if m is not None:
+            cap = f", capped at {m.upper:g}" if m.upper is not None else ""
+            return f"{symbol} by {m.method} ascent with step {m.lr:g}{cap} (`barrax.baselines.presets`)"
+    return "no multiplier"
+
+
 _MEASURES = {"episode": "E[sum_t c]", "step": "the mean cost per step", "state": "max_t E[c(s_t, a_t)]"}
 
 
@@ -383,8 +393,8 @@ def _baseline_section(preset: str, results: dict, systems, changes: dict) -> str
             f"- **{BASELINES[m]}** (`barrax train {m} --preset {preset}`): {cfg.learner.total_steps:,} real training steps "
             f"({cfg.learner.num_envs} envs x {cfg.learner.num_steps} steps per rollout) on {episodes}, constraint "
             f"`{cfg.learner.constraint}` (J_c = {_MEASURES[cfg.learner.constraint]}) <= {limits}, cost `{cfg.cost}` "
-            f"with margin {margins}, a {cfg.start} actor; evaluated like ours: {cfg.eval_episodes} episodes of the mean "
-            "action from S_0 on the system itself."
+            f"with margin {margins}, a {cfg.start} actor, {_multiplier(cfg.learner)}; evaluated like ours: "
+            f"{cfg.eval_episodes} episodes of the mean action from S_0 on the system itself."
         )
     checks = comparison(results, systems)
     check = tables.markdown(["system", "baseline", "ours s_e %", "baseline s_e %", "ours >= baseline"], checks) if checks else ""
