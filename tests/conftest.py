@@ -180,7 +180,7 @@ def crabs_tiny(tmp_path_factory, crabs_tiny_config):
     mp.setattr(cotrain, "train", recording)
     try:
         out = tmp_path_factory.mktemp("fig2") / "out"
-        crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"])
+        crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright", *cotrain.VARIANTS])  # the baselines: tests/baselines
     finally:
         mp.undo()
     return out, results

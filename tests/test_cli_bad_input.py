@@ -20,7 +20,7 @@ SVF = ("train", "svf", *T)
 CASES = [
     # unknown names
     ("command", ("nope",), ["'nope'", "allowed: check-env, data, envs"]),
-    ("method", ("train", "nope"), ["'nope'", "allowed: crabs"]),
+    ("method", ("train", "nope"), ["'nope'", "allowed: cpo, crabs"]),
     ("svf-env", (*SVF, "--env", "nope"), ["'nope'", "allowed: cartpole-balance"]),
     ("svf-black-box-env", (*SVF, "--env", "hopper"), ["unknown JAX env (this needs known dynamics) 'hopper'"]),
     ("svf-preset", (*SVF, "--preset", "nope"), ["'nope'", "allowed: paper, quick"]),
@@ -99,7 +99,7 @@ CASES = [
     ("eval-no-config-fields", ("eval", "bad/cfg_noconfig"), ["cfg_noconfig/config.json:config is corrupt", "lacks the field"]),
     ("eval-config-truncated", ("eval", "bad/cfg_trunc"), ["cfg_trunc/config.json is corrupt"]),
     ("eval-format-2", ("eval", "bad/cfg_format2"), ["format 2", "reads format 1"]),
-    ("eval-method", ("eval", "bad/cfg_method"), ["'magic'", "allowed: crabs"]),
+    ("eval-method", ("eval", "bad/cfg_method"), ["'magic'", "allowed: cpo, crabs"]),
     ("eval-bitflip", ("eval", "bad/ckpt_bitflip"), ["ckpt_bitflip/checkpoint.eqx is corrupt", "sha256"]),
     ("eval-trailing-bytes", ("eval", "bad/ckpt_extra"), ["ckpt_extra/checkpoint.eqx is corrupt", "sha256"]),
     ("eval-checkpoint-missing", ("eval", "bad/ckpt_missing"), ["has no checkpoint.eqx"]),

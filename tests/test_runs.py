@@ -57,7 +57,7 @@ def test_corrupt_config(run_copy):
 def test_unknown_method_and_field(run_copy):
     record = json.loads((run_copy / "config.json").read_text())
     (run_copy / "config.json").write_text(json.dumps(dict(record, method="magic")))
-    allowed = "crabs, crabs-pretrain, soft-barrier, svf, svf-offline"
+    allowed = "cpo, crabs, crabs-pretrain, focops, ppo-lag, recovery-rl, soft-barrier, sqrl, svf, svf-offline"
     with pytest.raises(BarraxError, match=f"unknown method in config.json 'magic'; allowed: {allowed}"):
         barrax.load(run_copy)
     record["config"]["dqn"]["totl_steps"] = 3

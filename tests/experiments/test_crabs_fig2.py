@@ -50,7 +50,8 @@ def test_fig2_has_every_variant_counted_and_loadable(fig2):
 def test_cell_selection_and_errors(tmp_path):
     assert crabs_fig2._cells(["sac"]) == [(t, "sac") for t in crabs_fig2.TASKS]
     assert crabs_fig2._cells(["cartpole-move/crabs"]) == [("cartpole-move", "crabs")]
-    assert len(crabs_fig2._cells([])) == 12
+    assert len(crabs_fig2._cells([])) == 24  # 4 tasks x (3 CRABS variants + 3 baselines)
+    assert crabs_fig2._cells(["pendulum-tilt", "cpo"]) == [("pendulum-tilt", "cpo")]
     with pytest.raises(BarraxError, match="bogus"):
         crabs_fig2.run("quick", tmp_path / "a", only=["bogus"])
     with pytest.raises(BarraxError, match="preset"):
@@ -131,14 +132,14 @@ def test_resume_refuses_runs_of_another_config_and_keeps_what_was_written(fig2, 
     other = lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v, epochs=3)
     monkeypatch.setattr(crabs_fig2, "config_for", other)
     with pytest.raises(BarraxError, match="pendulum-upright-crabs-seed0.*differs in epochs"):
-        crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright"], resume=True)
+        crabs_fig2.run("quick", out, seeds=1, only=["pendulum-upright", *cotrain.VARIANTS], resume=True)
     with pytest.raises(BarraxError, match="resume.*overwrite"):
         crabs_fig2.run("quick", out, overwrite=True, resume=True)
     # a training that fails midway leaves every finished run and the last report in place
     monkeypatch.setattr(crabs_fig2, "config_for", lambda p, t, v, e=None: dataclasses.replace(tiny, env=t, variant=v))
     monkeypatch.setattr(cotrain, "train", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("interrupted")))
     with pytest.raises(RuntimeError, match="interrupted"):
-        crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright"], resume=True)
+        crabs_fig2.run("quick", out, seeds=2, only=["pendulum-upright", *cotrain.VARIANTS], resume=True)
     assert (out / "report.md").read_text() == report
     # the cell that failed is left unfinished, with the record its training started with, for `resume` to continue
     interrupted = out / "runs" / "pendulum-upright-crabs-seed1"
