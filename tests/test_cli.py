@@ -116,7 +116,11 @@ def test_envs_table_lists_every_system(cli):
         (["train", "svf", "--preset", "huge"], "unknown preset 'huge'; allowed: paper, quick"),
         (["train", "svf", "--dqn.total-stepz", "5"], "--dqn.total-stepz"),
         (["train", "svf", "--dqn.total-steps", "many"], "many"),
-        (["train", "magic"], "unknown method 'magic'; allowed: cpo, crabs, crabs-pretrain, focops, ppo-lag, recovery-rl, soft-barrier, sqrl, svf, svf-offline"),
+        (
+            ["train", "magic"],
+            "unknown method 'magic'; allowed: cpo, crabs, crabs-pretrain, focops, ppo-lag, recovery-rl, soft-barrier, sqrl, "
+            "svf, svf-offline",
+        ),
         (["eval", "/nonexistent/run"], "run directory '/nonexistent/run' does not exist"),
         (
             ["experiment", "nope"],
