@@ -356,20 +356,26 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_uninterrupted_run(tmp_pa
     assert (whole / "metrics.jsonl").read_bytes() == (resumed / "metrics.jsonl").read_bytes()
 
 
-@pytest.mark.slow  # the clone: CLONE_STEPS Adam steps, each drawing its minibatch as a permutation of CLONE_STATES
+@pytest.mark.slow  # a CPO training from the cloned start at the tiny budget
 @pytest.mark.xdist_group("baselines-cpo")
 def test_cpo_starts_from_the_cloned_safe_controller(tmp_path, trained):
-    """CPO's `safe-controller` start (the CRABS paper's "initial safe policy"): at the tiny budget its deployable
-    policy is still the controller's on S_0 and safe, where the same budget from a fresh actor is not. Measured
-    (seed 4): safe rate 1.0 against 0.0 fresh, |pi - controller| 0.13 on S_0 (|controller| 1.5)."""
+    """CPO's `safe-controller` start (the CRABS paper's "initial safe policy"): the actor it starts from is the
+    controller on S_0 and the box (measured: mean |pi - controller| 0.008 on S_0, 0.028 on the box, |controller| 1.2
+    and 1.9), and after the tiny budget its deployable policy is safe where the same budget from a fresh actor is not
+    (seed 4: safe rate 1.0 against 0.0)."""
+    from barrax.baselines.run import _clone_start
     from barrax.crabs.controllers import safe_controller
+    from barrax.envs import make_jax
+    from barrax.rl import cpo, onpolicy
 
     env, changes = TINY["cpo"]
     learner = {k: v for k, v in ONPOLICY.items() if k != "actor_hidden"}  # the default (64, 64) fits the controller
     config = get("cpo").config("quick", env, learner=learner, eval_episodes=changes["eval_episodes"])
     assert config.start == "safe-controller"  # the CRABS tasks' setting
+    system = make_jax(env)
+    start = _clone_start(config, system, onpolicy.Runner(cpo.ALGORITHM, system, config.learner), jax.random.key(0))
+    for states in (observations(env)[32:], system.spec.sample_box(jax.random.key(6), 256)):
+        controller = np.clip(np.asarray(jax.vmap(safe_controller(env))(states)).reshape(-1, 1), -2.0, 2.0)
+        assert np.mean(np.abs(np.asarray(jax.vmap(start)(states)) - controller)) < 0.05
     run, ev = get("cpo").module.train_run(config, SEED, tmp_path / "run")
-    init = observations(env)[32:]
-    controller = np.clip(np.asarray(jax.vmap(safe_controller(env))(init)).reshape(-1, 1), -2.0, 2.0)
-    assert np.mean(np.abs(np.asarray(run.policy(init)) - controller)) < 0.3
     assert ev["safe_rate"] == 1.0 and trained("cpo").evaluation["safe_rate"] < 0.5
