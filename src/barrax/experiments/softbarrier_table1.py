@@ -274,38 +274,15 @@ def _counts(results: dict, systems) -> list[list[str]]:
     return rows
 
 
-def report(
-    preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: float, figs: list[str], changes: dict | None = None
-) -> str:
+def _deviations(p: Preset, systems) -> str:
+    """The report's section on how the soft barrier's numbers are made and where they deviate from the paper."""
     from ..soft_barrier import train as sbt
 
     cfg = sbt.preset(p.train_preset, systems[0])
     lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
     margins = ", ".join(f"{LABELS[s]} {sbt.preset(p.train_preset, s).loop_margin:g}" for s in systems)
     floors = ", ".join(f"{LABELS[s]} {sbt.MODEL_FLOORS[s]:g}" for s in systems)
-    bounded = [r for r in results.values() if "bound" in r]
-    valid = "yes" if all(r["bound"] <= r["safe_rate"] for r in bounded) else "NO"
-    valid = valid if bounded else "no soft-barrier run in this selection"
-    figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
-    return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
-
-Algorithm 1 (`barrax train soft-barrier --preset {p.train_preset}`) per system: {n_seeds} seeds with the preset's
-lambda ("ours"; {lams}) and {min(p.reference_seeds, n_seeds)} with lambda = 0 (the same pipeline without the
-barrier term; the "seeds" column says how many). s_e: the fraction of {cfg.eval_episodes}
-episodes from S_0 on the **true stochastic system** that never enter S_u; 1 - eta: the practical lower bound of
-Remark 2; J(pi): the undiscounted return of those episodes. mean (std) over seeds. Total wall time {wall:.0f} s on
-this machine (2 cores, shared). Bound <= s_e in every run: **{valid}**.
-
-{tables.markdown(HEADERS, table_rows(results))}
-The paper's Table 1 (Ours), for comparison:
-
-{tables.markdown(["system", "s_e %", "1 - eta %", "J(pi)"], _paper_rows(systems))}
-Every real step is counted (training trajectories, the final policy's refit data, the {cfg.bound_trajectories} paired
-system trajectories of Remark 2 and the evaluation episodes):
-
-{tables.markdown(COUNT_HEADERS, _counts(results, systems))}
-{_baseline_section(preset, results, systems, changes or {})}
-## How the numbers are made, and where we deviate from the paper
+    return f"""## How the numbers are made, and where we deviate from the paper
 
 - **Delta** is measured with model and system driven by the same Brownian increments (common random numbers,
   `soft_barrier.paired_deviation`): it is the model's pathwise error, not the noise (with independent noise it is
@@ -353,7 +330,39 @@ system trajectories of Remark 2 and the evaluation episodes):
   trajectories, policy Adam 3e-3, 1e-3 on the UAV); the paper needed about 8 h (cart-pole) and 1 day (rocket, UAV)
   per run. The final model refit before the bound (`final_model_steps`) is 1000 Adam steps on sde2d and cart-pole,
   1500 on the UAV and 6000 on the rocket, whose model was underfit at 1500 (Delta up to 2.3 m, one seed in six with
-  bound 0; see `soft_barrier.train.preset`).
+  bound 0; see `soft_barrier.train.preset`)."""
+
+
+def report(
+    preset: str, p: Preset, n_seeds: int, results: dict, systems, wall: float, figs: list[str], changes: dict | None = None
+) -> str:
+    from ..soft_barrier import train as sbt
+
+    cfg = sbt.preset(p.train_preset, systems[0])
+    lams = ", ".join(f"{LABELS[s]} {sbt.LAMBDAS[s]:g}" for s in systems)
+    bounded = [r for r in results.values() if "bound" in r]
+    valid = "yes" if all(r["bound"] <= r["safe_rate"] for r in bounded) else "NO"
+    valid = valid if bounded else "no soft-barrier run in this selection"
+    figures = "\n\n".join(f"![{f}](figures/{f})" for f in figs)
+    return f"""# Table 1 of the soft-barrier paper (`{NAME}`, preset `{preset}`)
+
+Algorithm 1 (`barrax train soft-barrier --preset {p.train_preset}`) per system: {n_seeds} seeds with the preset's
+lambda ("ours"; {lams}) and {min(p.reference_seeds, n_seeds)} with lambda = 0 (the same pipeline without the
+barrier term; the "seeds" column says how many). s_e: the fraction of {cfg.eval_episodes}
+episodes from S_0 on the **true stochastic system** that never enter S_u; 1 - eta: the practical lower bound of
+Remark 2; J(pi): the undiscounted return of those episodes. mean (std) over seeds. Total wall time {wall:.0f} s on
+this machine (2 cores, shared). Bound <= s_e in every run: **{valid}**.
+
+{tables.markdown(HEADERS, table_rows(results))}
+The paper's Table 1 (Ours), for comparison:
+
+{tables.markdown(["system", "s_e %", "1 - eta %", "J(pi)"], _paper_rows(systems))}
+Every real step is counted (training trajectories, the final policy's refit data, the {cfg.bound_trajectories} paired
+system trajectories of Remark 2 and the evaluation episodes):
+
+{tables.markdown(COUNT_HEADERS, _counts(results, systems))}
+{_baseline_section(preset, results, systems, changes or {})}
+{_deviations(p, systems)}
 
 {figures}
 

@@ -545,10 +545,16 @@ class Result:
     """`rows` stacked per key: shape (chunks,) or (S, chunks)."""
 
 
-@functools.lru_cache(maxsize=8)
 def _compiled(env: SafeEnv, config: RecoveryRLConfig, seeds: bool, iterations: int):
-    """One learner and its jitted init, chunk and evaluation per (env, config, seed axis, chunk length)."""
-    learner = RecoveryRL(env, config)
+    """RecoveryRL's learner and its jitted init, chunk and evaluation (`compiled`)."""
+    return compiled(RecoveryRL, env, config, seeds, iterations)
+
+
+@functools.lru_cache(maxsize=16)
+def compiled(learner_type: type, env: SafeEnv, config: Any, seeds: bool, iterations: int):
+    """One learner of `learner_type` (RecoveryRL or SQRL: `init`, `run_chunk`, `evaluate`) and its jitted init, chunk
+    and evaluation per (type, env, config, seed axis, chunk length), vmapped over seeds if `seeds`."""
+    learner = learner_type(env, config)
     chunk = functools.partial(learner.run_chunk, iterations=iterations)
     init, evaluate_ = learner.init, learner.evaluate
     if seeds:

@@ -21,7 +21,6 @@ The loop, counts, evaluation and driver are RecoveryRL's (`barrax.rl.recovery_rl
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,7 +42,7 @@ from ..filters import fail_closed
 from ..policies import Deterministic
 from . import sac
 from . import safety_critic as sc
-from .recovery_rl import Counts, Result, check_env, check_key, drive, evaluate, offline_data, step_envs, summarize
+from .recovery_rl import Counts, Result, check_env, check_key, compiled, drive, evaluate, offline_data, step_envs, summarize
 
 SQRL_SAC = sac.SACConfig(
     actor_hidden=(256, 256), critic_hidden=(256, 256), learning_starts=100, total_steps=100_000, chunk_steps=5_000
@@ -291,15 +290,9 @@ class SQRL:
         return ts._replace(key=key, counts=counts), row
 
 
-@functools.lru_cache(maxsize=8)
 def _compiled(env: SafeEnv, config: SQRLConfig, seeds: bool, iterations: int):
-    """One learner and its jitted init, chunk and evaluation per (env, config, seed axis, chunk length)."""
-    learner = SQRL(env, config)
-    chunk = functools.partial(learner.run_chunk, iterations=iterations)
-    init, evaluate_ = learner.init, learner.evaluate
-    if seeds:
-        init, chunk, evaluate_ = jax.vmap(init, in_axes=(0, 0, None)), jax.vmap(chunk), jax.vmap(evaluate_)
-    return learner, eqx.filter_jit(init), eqx.filter_jit(chunk), eqx.filter_jit(evaluate_)
+    """SQRL's learner and its jitted init, chunk and evaluation (`barrax.rl.recovery_rl.compiled`)."""
+    return compiled(SQRL, env, config, seeds, iterations)
 
 
 def train(
