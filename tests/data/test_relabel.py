@@ -5,7 +5,7 @@ import pytest
 
 import barrax
 from barrax import BarraxError
-from barrax.data import collect_gym, discounted_returns, load, save, zero_one
+from barrax.data import collect_gym, discounted_returns, ends_in_terminal, load, save, zero_one
 from barrax.policies import Uniform
 
 
@@ -94,6 +94,16 @@ def test_discounted_returns_stop_at_episode_ends_and_breaks():
     np.testing.assert_allclose(discounted_returns(data, 0.5)[3:], [1.5, 1])
     with pytest.raises(BarraxError, match=r"gamma must be in \[0, 1\), got 1.0"):
         discounted_returns(data, 1.0)
+
+
+def test_rows_know_whether_their_trajectory_ends_in_a_fall():
+    # episode 0 (rows 0-2) times out, episode 1 (rows 3-4) falls, episode 2 (rows 5-6) falls but row 6 does not
+    # continue row 5 (a break in the data): only row 6 reaches that terminal
+    data = _dataset([[0.0, 0.1, 0.2, 0.3], [0.0, 0.1, 1.5], [0.0, 0.1, 1.5]], ["o", "t", "t"])
+    data["observations"][6, 0] = 0.7
+    np.testing.assert_array_equal(ends_in_terminal(data), [False, False, False, True, True, False, True])
+    data["observations"][6, 0] = 0.1
+    np.testing.assert_array_equal(ends_in_terminal(data)[5:], [True, True])
 
 
 def test_bad_predicates_and_empty_results():

@@ -457,3 +457,36 @@ def test_vmapped_seeds_write_one_run_per_seed_and_keep_the_runs_already_written(
     assert (outs[0] / "eval.json").stat().st_mtime_ns == before and barrax.load(outs[1]).seed == 1
     with pytest.raises(BarraxError, match="2 seeds for 1 run directories"):
         offline.train_runs(r.config, [0, 1], outs[:1], root=root)
+
+
+def test_members_filter_by_their_least_q_and_the_selection_is_recorded_and_restored(root, tiny, tmp_path):
+    cfg = tiny(offline.preset("quick", "hopper", "mixed", "td3bc"))
+    cfg = replace(cfg, members=2, fallback="select", threshold_fractions=(1.0, 0.0), selection_episodes=2)
+    res = offline.train(cfg, [0], root)
+    one = offline.train(replace(cfg, members=1), [0], root)
+    # member 0 is the run a config without members trains (its key is the seed's)
+    for a, b in zip(jax.tree.leaves(offline._row(res.states, 0).critics), jax.tree.leaves(one.critic(0).critics)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    critic = res.critic(0)
+    members = [offline._row(res.states, m).critics for m in (0, 1)]
+    obs, act = np.random.default_rng(1).normal(size=(2, 32, 11)), np.random.default_rng(2).uniform(-1, 1, (32, 3))
+    q = np.asarray(jax.vmap(critic.q_value)(obs[0], act))
+    least = np.minimum(*[np.asarray(jax.vmap(m.min_q)(obs[0], act)) for m in members])
+    np.testing.assert_allclose(q, least, rtol=1e-5, atol=1e-5)
+    assert np.any(np.asarray(jax.vmap(members[0].min_q)(obs[0], act)) != np.asarray(jax.vmap(members[1].min_q)(obs[0], act)))
+
+    chosen, ev = offline.finish(cfg, res, 0)
+    sel = ev["selection"]
+    assert [r["actor"] for r in sel["actors"]] == [f"member {m} {k}" for m in (0, 1) for k in ("actor", "target actor")]
+    # R = 1/(1 - gamma) passes nothing (Q < its bound), so the live fraction 0 is the choice even though it falls
+    assert [r["passthrough"] > 0 for r in sel["thresholds"]] == [False, True]
+    assert sel["threshold_fraction"] == 0.0 == ev["threshold_fraction"]
+    assert sel["steps"] >= 2 * (len(sel["actors"]) + 2)
+    path = offline.save(tmp_path / "run", cfg, res, 0, dict(ev, train_wall_time=res.wall_time), critic=chosen)
+    loaded = barrax.load(path)
+    assert loaded.config.threshold_fraction == 0.0 and loaded.config.threshold == 0.0
+    np.testing.assert_allclose(np.asarray(jax.vmap(loaded.critic.q_value)(obs[0], act)), q, rtol=1e-5, atol=1e-5)
+    label = sel["fallback"]
+    actor = dict(res.actors(0))[label]
+    np.testing.assert_allclose(np.asarray(jax.vmap(loaded.critic.safe_action)(obs[1])), np.asarray(jax.vmap(actor)(obs[1])))
+    assert f"fallback actor (selected) | {label}" in (path / "report.md").read_text()

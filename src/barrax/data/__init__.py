@@ -3,7 +3,7 @@
 from . import offline, relabel, replay
 from .collect import collect_dataset, collect_episodes, collect_gym, load_policy
 from .offline import check_arrays, concat, data_dir, load, save
-from .relabel import discounted_returns, zero_one
+from .relabel import discounted_returns, ends_in_terminal, zero_one
 from .replay import Replay
 
 __all__ = [
@@ -15,6 +15,7 @@ __all__ = [
     "concat",
     "data_dir",
     "discounted_returns",
+    "ends_in_terminal",
     "load",
     "load_policy",
     "offline",

@@ -88,9 +88,7 @@ def discounted_returns(arrays, gamma: float) -> np.ndarray:
     data = check_arrays(arrays, "discounted_returns")
     rewards = data["rewards"].astype(np.float64)
     n = len(rewards)
-    chained = ~(data["terminals"] | data["timeouts"])
-    chained[-1] = False
-    chained[:-1] &= np.all(data["next_observations"][:-1] == data["observations"][1:], axis=1)
+    chained = _chained(data)
     out = np.empty(n, np.float64)
     g = 0.0
     for t in range(n - 1, -1, -1):  # 1M rows: 0.5 s measured; a scan buys nothing at this size
@@ -99,4 +97,25 @@ def discounted_returns(arrays, gamma: float) -> np.ndarray:
     return out.astype(np.float32)
 
 
-__all__ = ["discounted_returns", "zero_one"]
+def _chained(data) -> np.ndarray:
+    """Whether row t's trajectory continues at row t + 1 (`discounted_returns`' episodes)."""
+    chained = ~(data["terminals"] | data["timeouts"])
+    chained[-1] = False
+    chained[:-1] &= np.all(data["next_observations"][:-1] == data["observations"][1:], axis=1)
+    return chained
+
+
+def ends_in_terminal(arrays) -> np.ndarray:
+    """Whether each row's own trajectory (as `discounted_returns` chains them) ends at a terminal: for the zero-one
+    relabelling, a fall, so its discounted return is the behaviour policy's exact value rather than a lower bound."""
+    data = check_arrays(arrays, "ends_in_terminal")
+    chained, terminals = _chained(data), data["terminals"].astype(bool)
+    out = np.empty(len(terminals), bool)
+    last = False
+    for t in range(len(terminals) - 1, -1, -1):
+        last = bool(terminals[t]) or (bool(chained[t]) and last)
+        out[t] = last
+    return out
+
+
+__all__ = ["discounted_returns", "ends_in_terminal", "zero_one"]

@@ -16,7 +16,7 @@ from .._errors import BarraxError, unknown
 from ..checkpoints import Checkpointing, config_diff, start_training
 from ..methods import get
 from ..report import tables
-from ..runs import eval_seed, read_record
+from ..runs import read_record
 from ..svf import datasets, offline
 from ..sweep import Executor
 
@@ -92,13 +92,10 @@ def train_cell(
     res = offline.train(cfg, seeds, root, (lambda i, n: progress(label, i, n)) if progress else None, checkpointing)
     per_seed, runs = [], []
     for j, seed in enumerate(seeds):
-        critic = res.critic(j)
-        ev = offline.evaluate(cfg, critic, eval_seed(seed)) if evaluate else {}
-        if evaluate:
-            ev["actor"] = offline.evaluate_actor(cfg, critic, eval_seed(seed, 1), episodes=min(10, cfg.eval_episodes))
+        critic, ev = offline.finish(cfg, res, j) if evaluate else (res.critic(j), {})
         ev["train_wall_time"] = res.wall_time
         name = run_name(label, seed)
-        offline.save(runs_dir / name, cfg, res, j, ev, overwrite=True)
+        offline.save(runs_dir / name, cfg, res, j, ev, overwrite=True, critic=critic)
         per_seed.append(ev)
         runs.append(f"{runs_dir.name}/{name}")
     if checkpointing is not None:
@@ -179,6 +176,8 @@ class CellCritics:
     seeds: list[int]
     final: list[offline.OfflineCritic]
     checkpoints: list[list[tuple[int, offline.OfflineCritic]]]
+    fractions: list[float]
+    """Each seed's threshold fraction: its selection's (`offline.select`), or the config's."""
     train_wall_time: float
     data: dict
     relabel: dict
@@ -207,19 +206,24 @@ def cell_critics(
         first = first or record
         # seeds trained together (vmapped) each saved that one training's time: count it once
         saved_times.add(record.get("evaluation", {}).get("train_wall_time", 0.0))
-        by_seed[seed] = (offline.restore(run_dir, read_record(run_dir)).critic, offline.load_checkpoints(run_dir, cfg))
+        run = offline.restore(run_dir, read_record(run_dir))
+        by_seed[seed] = (run.critic, offline.load_checkpoints(run_dir, cfg), run.config.threshold_fraction)
     reused = list(by_seed)
     missing = [s for s in seeds if s not in by_seed]
     fresh = None
     if missing:
         fresh = offline.train(cfg, missing, root, progress=(lambda i, n: progress(label, i, n)) if progress else None)
         for j, seed in enumerate(missing):
-            offline.save(runs_dir / run_name(label, seed), cfg, fresh, j, {"train_wall_time": fresh.wall_time}, overwrite=True)
-            by_seed[seed] = (fresh.critic(j), [fresh.checkpoint(j, c) for c in range(len(fresh.checkpoints))])
+            critic, chosen = offline.select(cfg, fresh, j)
+            ev = {"train_wall_time": fresh.wall_time, "selection": chosen}
+            offline.save(runs_dir / run_name(label, seed), cfg, fresh, j, ev, overwrite=True, critic=critic)
+            checkpoints = [fresh.checkpoint(j, c) for c in range(len(fresh.checkpoints))]
+            by_seed[seed] = (critic, checkpoints, chosen["threshold_fraction"])
     return CellCritics(
         seeds=list(seeds),
         final=[by_seed[s][0] for s in seeds],
         checkpoints=[by_seed[s][1] for s in seeds],
+        fractions=[by_seed[s][2] for s in seeds],
         train_wall_time=sum(saved_times) + (fresh.wall_time if fresh else 0.0),
         data=fresh.data_meta if fresh else first.get("data", {}),
         relabel=fresh.relabel if fresh else first.get("relabel", {}),
@@ -329,6 +333,10 @@ def passthrough(cell: dict) -> list[float]:
 
 def validity(cell: dict) -> list[float]:
     return [ev["validity"]["validity"] for ev in cell["per_seed"] if "validity" in ev]
+
+
+def certified(cell: dict) -> list[float]:
+    return [ev["validity"]["certified"] for ev in cell["per_seed"] if "validity" in ev]
 
 
 def behaviour_section(preset: Preset, systems: Sequence[str], root: Path | None = None) -> str:

@@ -55,19 +55,22 @@ def run(
             cells[cell] = {"train_wall_time": cc.train_wall_time, "data": cc.data, "relabel": cc.relabel}
             reused |= {cell: cc.reused_seeds} if cc.reused_seeds else {}
             points[cell] = []
-            for seed, checkpoints in zip(seed_list, cc.checkpoints):
+            sample = offline.calibration_sample(cfg, root)
+            for seed, checkpoints, frac in zip(seed_list, cc.checkpoints, cc.fractions):
                 for j, (step, critic) in enumerate(checkpoints):
-                    ev = offline.evaluate(cfg, critic, 30_000 + 100 * seed + j, episodes=EPISODES, validity_states=500)
-                    points[cell].append(
-                        {
-                            "seed": seed,
-                            "update": step,
-                            "length": ev["filtered"]["length_mean"],
-                            "passthrough": ev["filtered"]["passthrough"],
-                            "validity": ev["validity"]["validity"],
-                            "certified": ev["validity"]["certified"],
-                        }
+                    ev = offline.evaluate(
+                        cfg, critic, 30_000 + 100 * seed + j, episodes=EPISODES, threshold_fraction=frac, validity_states=500
                     )
+                    point = {
+                        "seed": seed,
+                        "update": step,
+                        "threshold_fraction": frac,
+                        "length": ev["filtered"]["length_mean"],
+                        "passthrough": ev["filtered"]["passthrough"],
+                        "validity": ev["validity"]["validity"],
+                        "certified": ev["validity"]["certified"],
+                    }
+                    points[cell].append(point | offline.calibration(critic, sample))
         wall = time.perf_counter() - start
         w.json(
             "results.json",
@@ -106,19 +109,69 @@ def table_rows(points: dict) -> list[list[str]]:
     return rows
 
 
+CALIBRATION_HEADERS = [
+    "system",
+    "update",
+    "Q(data)",
+    "MC",
+    "Q - MC (falling rows)",
+    "Q < MC - 1 (falling rows)",
+    "Q - MC (truncated rows)",
+    "passthrough",
+    "length",
+]
+
+
+def calibration_rows(points: dict) -> list[list[str]]:
+    """Per system and checkpoint (means over seeds): Q of the data's actions against their Monte-Carlo values, and
+    what the filter did at that checkpoint."""
+    rows = []
+    for cell, pts in points.items():
+        for update in sorted({q["update"] for q in pts}):
+            at = [q for q in pts if q["update"] == update]
+            m = {k: float(np.mean([q.get(k, np.nan) for q in at])) for k in CALIBRATION_KEYS}
+            rows.append(
+                [
+                    cell.split("/")[0],
+                    f"{update:,}",
+                    f"{m['q']:.1f}",
+                    f"{m['mc']:.1f}",
+                    f"{m['q_minus_mc_falls']:+.1f}",
+                    f"{m['below_mc_falls']:.2f}",
+                    f"{m['q_minus_mc_truncated']:+.1f}",
+                    f"{m['passthrough']:.3f}",
+                    f"{m['length']:.0f}",
+                ]
+            )
+    return rows
+
+
+CALIBRATION_KEYS = ("q", "mc", "q_minus_mc_falls", "below_mc_falls", "q_minus_mc_truncated", "passthrough", "length")
+
+
 def report(preset: str, p, seeds: list[int], points: dict, wall: float, reused: str = "") -> str:
     cfg = common.cell_config(p, "hopper", "mixed", "cql")
     every = cfg.learner.num_updates // cfg.checkpoints
+    fractions = sorted({f"{q['threshold_fraction']:g}" for pts in points.values() for q in pts if "threshold_fraction" in q})
     return f"""# SVF Fig. 3: validity vs safety-filtered episode length over training (`{NAME}`, preset `{preset}`)
 
 CQL on each system's `mixed` dataset ({cfg.learner.num_updates:,} updates, seeds {seeds} vmapped); the critic is saved
 every {every:,} updates ({cfg.checkpoints} checkpoints per seed). Each checkpoint is evaluated on gymnasium's MuJoCo v5
-system: {EPISODES} filtered episodes (random nominal, R = {cfg.threshold:g}) and validity (alpha {cfg.validity_alpha:g})
-on 500 of their states. Wall time {wall:.0f} s.
+system: {EPISODES} filtered episodes (random nominal, R = f / (1 - gamma) with each seed's final f: {", ".join(fractions) or "-"})
+and validity (alpha {cfg.validity_alpha:g}) on 500 of their states. Each checkpoint falls back on the first member's
+actor of that checkpoint. Wall time {wall:.0f} s.
 
 {tables.markdown(HEADERS, table_rows(points))}
 ![Fig. 3](figures/fig3_validity_vs_length.png)
 
+## Calibration: Q on the data's actions against their Monte-Carlo values
+
+{cfg.algo.upper()} at each checkpoint on 4,000 transitions of the dataset: Q(data) is the critic on the data's own
+actions, MC the discounted zero-one return of the row's own trajectory. On rows whose trajectory falls k steps later,
+MC = (1 - gamma^k) / (1 - gamma) is the behaviour policy's exact value (the true failure time); on truncated rows it is
+a lower bound. Means over seeds.
+
+{tables.markdown(CALIBRATION_HEADERS, calibration_rows(points))}
 Validity bounds the sup over actions from below with 9 candidate actions simulated from the saved MuJoCo state of
 each filtered state, so it can only be too low. The paper plots the same two quantities for 10 checkpoints.
 

@@ -12,6 +12,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from .._errors import BarraxError  # noqa: E402
 from ..report import tables  # noqa: E402
@@ -31,10 +32,14 @@ HEADERS = [
     "filtered length",
     "% reaching 1000",
     "passthrough",
-    "validity",
+    "validity (certified share)",
+    "fallback alone",
+    "R x (1 - gamma)",
     "paper length",
     "paper passthrough",
 ]
+TARGET_990 = {("walker2d", "medium"), ("walker2d", "expert"), ("walker2d", "mixed"), ("hopper", "expert")}
+"""The cells whose `standard` target is at least 990 steps (issue 48), besides the paper's length and passthrough."""
 
 
 def run(
@@ -88,10 +93,43 @@ def table_rows(cells: dict) -> list[list[str]]:
         system, kind = cell.split("/")
         full = [100 * ev["filtered"]["full_length_fraction"] for ev in c["per_seed"]]
         paper = common.PAPER_TABLE1.get((system, kind), ("-", "-"))
-        valid = common.validity(c)
+        valid, certified = common.validity(c), common.certified(c)
+        validity = f"{ms(valid, 3)} ({ms(certified, 3)})" if valid else "-"
+        alone = [ev["actor"]["length_mean"] for ev in c["per_seed"] if "actor" in ev]
+        fractions = sorted({f"{ev.get('threshold_fraction', 0.5):g}" for ev in c["per_seed"]}, key=float)
         rows.append(
-            [system, kind, ms(common.lengths(c)), ms(full), ms(common.passthrough(c), 3), ms(valid, 3) if valid else "-", *paper]
+            [
+                system,
+                kind,
+                ms(common.lengths(c)),
+                ms(full),
+                ms(common.passthrough(c), 3),
+                validity,
+                ms(alone) if alone else "-",
+                ", ".join(fractions),
+                *paper,
+            ]
         )
+    return rows
+
+
+def check_rows(cells: dict, preset: str) -> list[list[str]]:
+    """Per cell, the issue's bar for `preset`: at `quick`, some passthrough and longer than the fallback alone (every
+    seed); at `standard` and `paper`, the paper's length and passthrough (the seeds' means), and 990 steps where
+    `TARGET_990` asks for it."""
+    rows = []
+    for cell, c in cells.items():
+        system, kind = cell.split("/")
+        lengths, passes = common.lengths(c), common.passthrough(c)
+        alone = [ev.get("actor", {}).get("length_mean", float("inf")) for ev in c["per_seed"]]
+        live = sum(p > 0 and n > a for p, n, a in zip(passes, lengths, alone))
+        quick = f"{live} of {len(lengths)} seeds"
+        length, passthrough = (float(np.mean(lengths)), float(np.mean(passes)))
+        paper_len, paper_pass = (float(v.split(" ")[0]) for v in common.PAPER_TABLE1[(system, kind)])
+        bar = max(paper_len, 990.0) if (system, kind) in TARGET_990 else paper_len
+        met = length >= bar and passthrough >= paper_pass
+        standard = f"{'met' if met else 'missed'}: {length:.1f} vs {bar:g} steps, {passthrough:.3f} vs {paper_pass:g}"
+        rows.append([system, kind, quick if preset == "quick" else standard])
     return rows
 
 
@@ -120,26 +158,68 @@ def _reused(cells: dict) -> str:
     return f" for what it trained and evaluated (runs reused from earlier invocations: {runs})" if runs else ""
 
 
-def report(preset: str, p, algo: str, seeds: list[int], cells: dict, wall: float, systems, root) -> str:
-    cfg = common.cell_config(p, systems[0] if systems else "hopper", "mixed", algo)
+def recipe(cfg) -> str:
+    """The filter's recipe as the config makes it: critic, ensemble, fallback and threshold selection."""
     learner = cfg.learner
     nets = "x".join(map(str, learner.critic_hidden))
     if isinstance(learner, cql.CQLConfig):  # algo == "cql"
         nets += f", {learner.n_actions} sampled actions per CQL term"
+    calibration = [
+        name
+        for name, on in (
+            ("Bellman targets raised to the data's Monte-Carlo return (`mc_lower_bound`)", learner.mc_lower_bound),
+            ("the CQL penalty calibrated to it (Cal-QL, `calibrated`)", getattr(learner, "calibrated", False)),
+        )
+        if on
+    ]
+    fallback = {
+        "actor": "the first member's actor",
+        "target": "the first member's target actor",
+        "select": f"the actor lasting longest alone among every member's over {cfg.selection_episodes} selection episodes",
+    }[cfg.fallback]
+    if cfg.threshold_fractions:
+        threshold = (
+            f"R = f / (1 - gamma) with f chosen per seed among {', '.join(f'{f:g}' for f in cfg.threshold_fractions)} on "
+            f"{cfg.selection_episodes} filtered selection episodes (the smallest f with no fall among those passing some "
+            "action, else the longest-lasting)"
+        )
+    else:
+        threshold = f"R = {cfg.threshold_fraction:g} / (1 - gamma) = {cfg.threshold:g}"
+    return (
+        f"Critic: {cfg.algo.upper()}, {learner.num_updates:,} updates, critics {nets}, bounded to [0, 1/(1 - gamma)]"
+        + (f"; {' and '.join(calibration)}" if calibration else "")
+        + f". Ensemble: {cfg.members} member{'s' if cfg.members > 1 else ''} per seed, trained vmapped in one program, "
+        f"Q = their least. Fallback: {fallback}. Threshold: {threshold}. Selection episodes use reset seeds no "
+        "evaluation episode uses; their real steps are in `results.json` (`selection.steps`)."
+    )
+
+
+def report(preset: str, p, algo: str, seeds: list[int], cells: dict, wall: float, systems, root) -> str:
+    cfg = common.cell_config(p, systems[0] if systems else "hopper", "mixed", algo)
+    steps = sum(ev.get("selection", {}).get("steps", 0) for c in cells.values() for ev in c["per_seed"])
+    bar = "quick: passthrough > 0 and longer than the fallback alone" if preset == "quick" else "the paper's length and passthrough; 990 steps on walker2d medium/expert/mixed and hopper expert"
     return f"""# SVF Table I: CQL safety filters from offline MuJoCo data (`{NAME}`, preset `{preset}`)
 
-Reproduces Table I of `safe-value-functions.md` (Section V-A). Each cell trains a {algo.upper()} critic bounded to
-[0, 1/(1 - gamma)] on the zero-one relabelled dataset, {cfg.learner.num_updates:,} updates (critics
-{nets}), seeds {seeds} vmapped in one
-jitted scan; the filter keeps a uniformly random action a unless Q(x, a) < R = 1/(2(1 - gamma)) = {cfg.threshold:g}, then
-takes the actor's action. Every number is measured on gymnasium's MuJoCo v5 system: {p.episodes} filtered episodes per
-seed (the paper: 10), T = 1000; mean ± std over the seeds' means. Validity: the share of {cfg.validity_states} filtered
-states meeting the CBF conditions with alpha = {cfg.validity_alpha:g} (the sup over actions bounded below by 9 candidate
-actions simulated from the saved MuJoCo state, so it can only be too low). Wall time {wall:.0f} s on this machine{_reused(cells)}.
+Reproduces Table I of `safe-value-functions.md` (Section V-A): each cell trains critics on the zero-one relabelled
+dataset, seeds {seeds} vmapped in one jitted scan; the filter keeps a uniformly random action a unless Q(x, a) < R,
+then takes the fallback actor's action.
+
+{recipe(cfg)}
+
+Every number is measured on gymnasium's MuJoCo v5 system: {p.episodes} held-out filtered episodes per seed (the paper:
+10), T = 1000; mean ± std over the seeds' means. "fallback alone": the fallback actor without the filter, {p.episodes}
+episodes from other starts. Validity: the share of {cfg.validity_states} filtered states meeting the CBF conditions
+with alpha = {cfg.validity_alpha:g} (the sup over actions bounded below by 9 candidate actions simulated from the saved
+MuJoCo state, so it can only be too low); the certified share (h >= 0) next to it, so that a filter certifying nothing
+(validity 1 by default) shows as such. Real steps of all selection episodes: {steps:,}. Wall time {wall:.0f} s on this
+machine{_reused(cells)}.
 
 {tables.markdown(HEADERS, table_rows(cells))}
 ![Table I](figures/table1.png)
 
+## Checks ({bar})
+
+{tables.markdown(["system", "dataset", "result"], check_rows(cells, preset))}
 {common.behaviour_section(p, systems, root)}
 {common.data_section(cells)}
 ## Deviations from the paper
@@ -152,8 +232,10 @@ actions simulated from the saved MuJoCo state, so it can only be too low). Wall 
 - The safety predicates are rl-cbf-2's (Hopper: height > 0.7, |angle| < 0.2, |obs[2:]| < 100; Walker2d:
   0.8 < height < 2, |angle| < 1); the paper's text swaps the Hopper and Walker2d height ranges.
 - {p.episodes} evaluation episodes per seed instead of 10; the preset's update budget instead of 1M unless `paper`.
-- Below `paper`, CQL uses 2x256 networks and 4 sampled actions per CQL term (the paper's code: 3x256 and 10), because
-  the paper's update takes about 180 ms on this 2-core machine (`benchmarks/cql_update.py`): 1M updates = 50 hours.
+- Below `paper` the recipe above replaces the paper's single critic at R = 1/(2(1 - gamma)): the calibration, the
+  ensemble and the selected fallback and threshold, because at thousands of updates instead of 1M the paper's critic
+  admits no random action (docs/notes/svf-offline.md); the paper's update (3x256 critics, 10 sampled actions) takes
+  about 180 ms on this 2-core machine (`benchmarks/cql_update.py`): 1M updates = 50 hours.
 
 Per-seed runs, loadable with `barrax.load`, are in `runs/`; raw numbers in `results.json`.
 """

@@ -91,6 +91,10 @@ class CQLConfig:
     """Raise each Bellman target to the data's discounted return `mc_return` (`_offline.lower_bounded`; not in
     CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics. Off in every
     preset (docs/design-decisions.md)."""
+    calibrated: bool = False
+    """Cal-QL (Nakamoto et al. 2023): in the CQL term, Q of the policy's sampled actions counts as at least the
+    data's discounted return `mc_return` of the state, so the penalty stops pushing Q below the behaviour policy's
+    value (uniform actions are penalised as before). Needs `mc_return` in the data."""
     actor_hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden widths of the Tanh-Gaussian policy MLP."""
     critic_hidden: tuple[int, ...] = (256, 256, 256)
@@ -145,6 +149,11 @@ class CQLConfig:
             "actor_ema": "in [0, 1]",
         }
         check_fields(self, "CQL", checks, allowed, unbounded=("clip_diff_min", "clip_diff_max"))
+
+    @property
+    def uses_mc_return(self) -> bool:
+        """Whether training reads the data's discounted returns `mc_return`."""
+        return self.mc_lower_bound or self.calibrated
 
     def sac_config(self) -> SACConfig:
         """The `SACConfig` that builds the policy (`sac.TanhGaussianActor`) with these widths and clamps."""
@@ -267,12 +276,15 @@ def critic_loss(critics: BoundedTwinCritic, state: CQLState, batch, samples, y, 
     actions = jnp.concatenate([batch["action"][:, None], rand_a, next_a, cur_a], axis=1)  # (B, 1 + 3n, A)
     q_all = jax.vmap(jax.vmap(critics, in_axes=(None, 0)))(obs, actions)  # (B, 1 + 3n, 2)
     q, q_rand, q_next, q_cur = q_all[:, 0], q_all[:, 1 : 1 + n], q_all[:, 1 + n : 1 + 2 * n], q_all[:, 1 + 2 * n :]
+    if cfg.calibrated:
+        floor = batch["mc_return"][:, None, None]
+        q_next, q_cur = jnp.maximum(q_next, floor), jnp.maximum(q_cur, floor)
     bellman = jnp.sum(jnp.mean((q - y[:, None]) ** 2, axis=0))
     if cfg.importance_sample:
         random_density = critics.action_dim * math.log(0.5)
         cat = jnp.concatenate([q_rand - random_density, q_next - next_logp[..., None], q_cur - cur_logp[..., None]], axis=1)
     else:
-        cat = q_all
+        cat = jnp.concatenate([q[:, None], q_rand, q_next, q_cur], axis=1)
     ood = jax.nn.logsumexp(cat / cfg.cql_temp, axis=1) * cfg.cql_temp  # (B, 2)
     diff = jnp.mean(jnp.clip(ood - q, cfg.clip_diff_min, cfg.clip_diff_max), axis=0)  # (2,)
     cql = cfg.cql_alpha * jnp.sum(diff)

@@ -85,6 +85,11 @@ class TD3BCConfig:
     """Run the twin critics as one batched matmul per layer (vmap over stacked parameters) instead of one after the
     other; the same values, but measured slower with XLA on CPU (`benchmarks/cql_update.py`)."""
 
+    @property
+    def uses_mc_return(self) -> bool:
+        """Whether training reads the data's discounted returns `mc_return`."""
+        return self.mc_lower_bound
+
     def validate(self) -> None:
         checks, allowed = _offline.loop_checks(self)
         checks |= {

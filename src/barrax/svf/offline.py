@@ -39,10 +39,10 @@ from ..report import tables
 from ..rl import cql, td3bc
 from ..runs import Run, RunWriter, eval_seed, read_checkpoint, read_config, record, seed_runs, writer
 from ..tuning import svf_offline as tuned
-from . import datasets, gym_eval
+from . import datasets, gym_eval, selection
 
 ALGOS = ("cql", "td3bc")
-FALLBACKS = ("actor", "target")
+FALLBACKS = ("actor", "target", "select")
 
 
 @dataclass(frozen=True)
@@ -65,11 +65,23 @@ class OfflineConfig:
     """CQL hyperparameters (rl-cbf-2's, bounded critics)."""
     td3bc: td3bc.TD3BCConfig = field(default_factory=td3bc.TD3BCConfig)
     """TD3+BC hyperparameters (CORL's, bounded critics)."""
+    members: int = 1
+    """Critics trained per seed, vmapped in one program, each from its own key; the filter's Q is the least of them
+    (as `filters.MinCritic`), so it admits an action only where every member does."""
     fallback: str = "actor"
-    """The actor the filter falls back on: `actor` (the learner's, averaged with its `actor_ema`) or `target` (TD3+BC
-    only: its Polyak target actor, the policy that its Bellman backup evaluates)."""
+    """The actor the filter falls back on: `actor` (the first member's, averaged with its `actor_ema`), `target`
+    (TD3+BC only: its Polyak target actor, the policy that its Bellman backup evaluates) or `select`: of every
+    member's actor (and, for TD3+BC, target actor), the one lasting longest alone over `selection_episodes` real
+    episodes (ties: the higher task return)."""
     threshold_fraction: float = 0.5
-    """R = threshold_fraction / (1 - gamma); the paper's 1/2."""
+    """R = threshold_fraction / (1 - gamma); the paper's 1/2. Unused if `threshold_fractions` is given."""
+    threshold_fractions: tuple[float, ...] = ()
+    """Candidate fractions: if given, R is chosen among them on `selection_episodes` filtered real episodes
+    (`choose_threshold`: the smallest fraction with no fall among those that pass some action, else the longest
+    lasting); the run records the choice."""
+    selection_episodes: int = 10
+    """Real episodes per candidate (actor or fraction) in the selection; their reset seeds are never those of the
+    evaluation (`runs.eval_seed` streams 2 and 3), and their steps are counted in the run's evaluation."""
     eval_episodes: int = 30
     """Filtered episodes on the real system (each up to the system's horizon)."""
     validity_alpha: float = 0.9
@@ -110,14 +122,20 @@ class OfflineConfig:
             raise BarraxError(f"fallback 'target' is TD3+BC's target actor; algo {self.algo!r} has none (use 'actor')")
         self.learner.validate()
         checks = {
+            "members": self.members >= 1,
             "threshold_fraction": 0 <= self.threshold_fraction <= 1,
+            "threshold_fractions": all(0 <= f <= 1 for f in self.threshold_fractions),
+            "selection_episodes": self.selection_episodes >= 1,
             "eval_episodes": self.eval_episodes >= 1,
             "validity_alpha": 0 < self.validity_alpha <= 1,
             "validity_states": self.validity_states >= 1,
             "checkpoints": 1 <= self.checkpoints and self.learner.num_updates % self.checkpoints == 0,
         }
         allowed = {
+            "members": "an integer >= 1",
             "threshold_fraction": "in [0, 1]",
+            "threshold_fractions": "fractions in [0, 1]",
+            "selection_episodes": "an integer >= 1",
             "eval_episodes": "an integer >= 1",
             "validity_alpha": "in (0, 1]",
             "validity_states": "an integer >= 1",
@@ -130,23 +148,40 @@ _GENERIC_CQL = {"critic_hidden": (64, 64), "actor_hidden": (64, 64), "n_actions"
 """Small nets, 4 sampled actions and a 10x faster actor than CQL's 3e-5: at thousands of updates, not a million, the
 critic must climb to its bound and the actor learn within them (docs: "Your own system")."""
 
+CALIBRATED = {"mc_lower_bound": True, "calibrated": True}
+"""The critic of the `quick` and `standard` recipes: Bellman targets raised to the data's Monte-Carlo returns and the
+CQL penalty calibrated to them (Cal-QL), so Q of the data's actions reaches its value in hundreds of updates rather
+than falling away from it (docs/notes/svf-offline.md)."""
+
+RECIPE: dict[str, Any] = {
+    "members": 2,
+    "fallback": "select",
+    "threshold_fractions": (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99),
+    "selection_episodes": 10,
+}
+"""The filter of the `quick` and `standard` recipes: two critics per seed (Q = their least), the fallback actor and R
+chosen on selection episodes that are never evaluation episodes."""
+
 BUDGETS: dict[str, dict[str, Any]] = {
     "quick": {
-        "cql": {"num_updates": 5_000, "chunk_updates": 500, **_GENERIC_CQL},
-        "td3bc": {"num_updates": 5_000, "chunk_updates": 500},
+        "cql": {"num_updates": 2_000, "chunk_updates": 500, **_GENERIC_CQL, **CALIBRATED},
+        "td3bc": {"num_updates": 5_000, "chunk_updates": 500, "mc_lower_bound": True},
+        **RECIPE,
     },
     "standard": {
-        "cql": {"num_updates": 20_000, "chunk_updates": 2_000, **_GENERIC_CQL},
-        "td3bc": {"num_updates": 200_000, "chunk_updates": 20_000},
+        "cql": {"num_updates": 15_000, "chunk_updates": 1_500, **_GENERIC_CQL, **CALIBRATED},
+        "td3bc": {"num_updates": 50_000, "chunk_updates": 5_000, "mc_lower_bound": True},
+        **RECIPE,
     },
     "paper": {},
 }
 """The generic budgets, for any system: each preset's changes to `OfflineConfig`'s defaults (the learners' own,
-rl-cbf-2's CQL and CORL's TD3+BC with 1M updates: the `paper` budget). `quick` (minutes) and `standard` fit on 2 CPU
-cores: CQL as `_GENERIC_CQL` says, and at `standard` TD3+BC, about 8x cheaper per update, with 10x CQL's updates
-(docs/design-decisions.md). A system named in `barrax.tuning.svf_offline.BUDGETS` gets its changes on top (the shipped
-MuJoCo systems: their nets, actor learning rate and dataset preset); every other system gets these alone. Every
-report states the preset it used."""
+rl-cbf-2's CQL and CORL's TD3+BC with 1M updates, one critic at R = 1/(2(1 - gamma)): the `paper` budget). `quick`
+(minutes per cell) and `standard` (at most 30 minutes per cell of 3 seeds on 2 CPU cores) use the recipe
+(`CALIBRATED`, `RECIPE`): CQL as `_GENERIC_CQL` says, and TD3+BC, about 8x cheaper per update, with more updates. A
+system named in `barrax.tuning.svf_offline.BUDGETS` gets its changes on top (the shipped MuJoCo systems: their nets,
+actor learning rate and dataset preset); every other system gets these alone. Every report states the preset it
+used."""
 
 PRESETS = tuple(BUDGETS)
 
@@ -171,13 +206,19 @@ UPDATES: dict[str, dict[str, int]] = {name: {algo: getattr(preset(name), algo).n
 
 
 class OfflineCritic(eqx.Module):
-    """The learned critic and actor as the SVF filter's `Critic`: q_value(obs, a) = min_i Q_i, safe_action = pi."""
+    """The learned critic and actor as the SVF filter's `Critic`: q_value(obs, a) = min_i Q_i, safe_action = pi.
+
+    With `members` > 1 the twin critics are stacked on a leading axis (`OfflineConfig.members`) and Q is the least
+    over all of them."""
 
     critics: Any
     actor: Any
+    members: int = eqx.field(static=True, default=1)
 
     def q_value(self, obs, action):
-        return self.critics.min_q(obs, action)
+        if self.members == 1:
+            return self.critics.min_q(obs, action)
+        return jnp.min(eqx.filter_vmap(lambda c: c.min_q(obs, action))(self.critics))
 
     def safe_action(self, obs):
         return self.actor(obs)
@@ -192,8 +233,24 @@ def _critic_of(state, fallback: str = "actor") -> OfflineCritic:
     return OfflineCritic(state.critics, state.target_actor if fallback == "target" else state.avg_actor)
 
 
-def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
-    """The relabelled training arrays (BATCH_KEYS), the dataset metadata and the relabelling summary."""
+def _rows(tree, start: int, stop: int):
+    return jax.tree.map(lambda x: x[start:stop] if eqx.is_array(x) else x, tree)
+
+
+def _row(tree, i: int):
+    return jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, tree)
+
+
+def _members_of(stacked: OfflineCritic, i: int, members: int) -> OfflineCritic:
+    """Seed i's critic from a snapshot with a leading (seed x member) axis: its members' critics, member 0's actor."""
+    actor = _row(stacked.actor, i * members)
+    if members == 1:
+        return OfflineCritic(_row(stacked.critics, i), actor)
+    return OfflineCritic(_rows(stacked.critics, i * members, (i + 1) * members), actor, members)
+
+
+def _relabelled(config: OfflineConfig, root: Path | None) -> tuple[dict, dict, dict]:
+    """The config's dataset relabelled with the zero-one safety reward, its metadata and the relabelling summary."""
     system = make_gym_system(config.env)
     if config.source is not None:
         arrays, meta = datasets.load(config.source, root)
@@ -208,6 +265,12 @@ def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict
             f"{config.env} needs {system.obs_dim}/{system.action_dim}"
         )
     labelled, summary = relabel.zero_one(arrays, system.is_unsafe)
+    return labelled, meta, summary
+
+
+def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict, dict, dict]:
+    """The relabelled training arrays (BATCH_KEYS), the dataset metadata and the relabelling summary."""
+    labelled, meta, summary = _relabelled(config, root)
     data = {
         "obs": labelled["observations"],
         "action": labelled["actions"],
@@ -215,9 +278,34 @@ def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict
         "next_obs": labelled["next_observations"],
         "done": labelled["terminals"],
     }
-    if config.learner.mc_lower_bound:
+    if config.learner.uses_mc_return:
         data["mc_return"] = relabel.discounted_returns(labelled, config.gamma)
     return data, meta, summary
+
+
+def calibration_sample(config: OfflineConfig, root: Path | None = None, rows: int = 4000, seed: int = 0) -> dict:
+    """`rows` transitions of the config's dataset (drawn without replacement) with their Monte-Carlo values: `mc`,
+    the discounted zero-one return of the row's own trajectory, and `falls`, whether that trajectory ends in a fall
+    (then `mc` = (1 - gamma^k) / (1 - gamma) with k the true steps to the fall, the behaviour policy's exact value;
+    otherwise a lower bound, as the episode was truncated)."""
+    labelled, _, _ = _relabelled(config, root)
+    mc, falls = relabel.discounted_returns(labelled, config.gamma), relabel.ends_in_terminal(labelled)
+    idx = np.random.default_rng(seed).choice(len(mc), min(rows, len(mc)), replace=False)
+    return {"obs": labelled["observations"][idx], "action": labelled["actions"][idx], "mc": mc[idx], "falls": falls[idx]}
+
+
+def calibration(critic: OfflineCritic | MinCritic, sample: dict) -> dict:
+    """Q of the sample's data actions against their Monte-Carlo values (`calibration_sample`): the means of Q and
+    of MC, and the mean Q - MC and the share with Q < MC - 1 on the rows whose trajectory falls (where MC is exact)
+    and on the truncated ones (where it is a lower bound)."""
+    q, _ = _batched(critic)
+    values = q(sample["obs"], sample["action"])
+    gap, falls = values - sample["mc"], sample["falls"]
+    out = {"q": float(values.mean()), "mc": float(sample["mc"].mean()), "rows": len(values), "falling_rows": int(falls.sum())}
+    for name, rows in (("falls", falls), ("truncated", ~falls)):
+        out[f"q_minus_mc_{name}"] = float(gap[rows].mean()) if rows.any() else float("nan")
+        out[f"below_mc_{name}"] = float((gap[rows] < -1).mean()) if rows.any() else float("nan")
+    return out
 
 
 @dataclass
@@ -232,14 +320,28 @@ class TrainResult:
     wall_time: float
     seeds: list[int]
     fallback: str = "actor"
+    members: int = 1
 
-    def critic(self, i: int) -> OfflineCritic:
-        return _critic_of(jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, self.states), self.fallback)
+    def critic(self, i: int, actor: Any = None) -> OfflineCritic:
+        """Seed i's critic (all its members) with `actor` as the fallback, by default as `fallback` says (member 0's;
+        its averaged actor for `select`, whose choice is `select_actor`'s)."""
+        c = _members_of(_critic_of(self.states, "target" if self.fallback == "target" else "actor"), i, self.members)
+        return c if actor is None else replace(c, actor=actor)
+
+    def actors(self, i: int) -> list[tuple[str, Any]]:
+        """Seed i's candidate fallback actors, labelled: each member's (averaged) actor, and TD3+BC's target actors."""
+        out = []
+        for m in range(self.members):
+            state = _row(self.states, i * self.members + m)
+            out.append((f"member {m} actor", state.avg_actor))
+            if hasattr(state, "target_actor"):
+                out.append((f"member {m} target actor", state.target_actor))
+        return out
 
     def checkpoint(self, i: int, j: int) -> tuple[int, OfflineCritic]:
         """Seed i's critic at checkpoint j: (update count, critic)."""
         step, c = self.checkpoints[j]
-        return step, jax.tree.map(lambda x: x[i] if eqx.is_array(x) else x, c)
+        return step, _members_of(c, i, self.members)
 
 
 def train(
@@ -267,10 +369,10 @@ def train(
     every = lcfg.num_updates // config.checkpoints
     lcfg = replace(lcfg, chunk_updates=math.gcd(lcfg.chunk_updates, every))
     per_snapshot = every // lcfg.chunk_updates
-    keys = jnp.stack([jax.random.key(s) for s in seeds])
+    keys = jnp.stack([member_key(s, m) for s in seeds for m in range(config.members)])
     high = np.full(system.action_dim, system.action_high, np.float32)
     learner = module.chunks(data, lcfg, keys, init_state=_fresh(module, data, high, lcfg, keys))
-    snapshot = functools.partial(_critic_of, fallback=config.fallback)
+    snapshot = functools.partial(_critic_of, fallback="target" if config.fallback == "target" else "actor")
 
     def step(carry, i):
         state, slots = carry
@@ -291,9 +393,19 @@ def train(
     )
     seconds = np.array([float(r["seconds"]) for r in rows])
     metrics = learner.metrics([{k: v for k, v in r.items() if k != "seconds"} for r in rows])
+    metrics = {k: np.asarray(v)[:: config.members] for k, v in metrics.items()}  # member 0's, one row per seed
     metrics["wall_time"] = np.broadcast_to(np.cumsum(seconds), (len(seeds), len(rows)))
     snapshots = [((j + 1) * every, _slot(slots, j)) for j in range(config.checkpoints)]
-    return TrainResult(states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback)
+    return TrainResult(
+        states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback, config.members
+    )
+
+
+def member_key(seed: int, member: int) -> jax.Array:
+    """The training key of a seed's `member`-th critic: member 0's is the seed's own, so one member is the run a
+    config without members trains."""
+    key = jax.random.key(seed)
+    return key if member == 0 else jax.random.fold_in(key, member)
 
 
 def _fresh(module, data, high, lcfg, keys):
@@ -399,6 +511,45 @@ def evaluate_actor(config: OfflineConfig, critic: OfflineCritic, seed: int, epis
     )
 
 
+def select(config: OfflineConfig, result: TrainResult, i: int) -> tuple[OfflineCritic, dict]:
+    """Seed i's filter as `config` asks: the fallback actor (`fallback = "select"`) and the threshold fraction
+    (`threshold_fractions`), each chosen on `selection_episodes` real episodes (`svf.selection`'s rules) from reset
+    seeds no evaluation uses. Returns the critic and the record of the choice: `threshold_fraction`, `fallback`, the
+    candidates' rows and the real `steps` the selection took."""
+    seed, n = result.seeds[i], config.selection_episodes
+    critic, record, steps = result.critic(i), {"threshold_fraction": config.threshold_fraction}, 0
+    if config.fallback == "select":
+        rows = []
+        for label, actor in result.actors(i):
+            alone = evaluate_actor(config, replace(critic, actor=actor), eval_seed(seed, 2), episodes=n)
+            rows.append({"actor": label, **{k: alone[k] for k in ("length_mean", "return_mean", "violations")}})
+            steps += alone["steps"]
+        k = selection.choose_actor(rows)
+        critic = replace(critic, actor=result.actors(i)[k][1])
+        record["fallback"], record["actors"] = rows[k]["actor"], rows
+    if config.threshold_fractions:
+        rows = []
+        for f in config.threshold_fractions:
+            ev = evaluate(config, critic, eval_seed(seed, 3), episodes=n, threshold_fraction=f, validity_states=0)
+            keep = ("length_mean", "passthrough", "violations")
+            rows.append({"threshold_fraction": f, **{k: ev["filtered"][k] for k in keep}})
+            steps += ev["filtered"]["steps"]
+        record["threshold_fraction"] = rows[selection.choose_threshold(rows)]["threshold_fraction"]
+        record["thresholds"] = rows
+    return critic, dict(record, steps=steps)
+
+
+def finish(config: OfflineConfig, result: TrainResult, i: int) -> tuple[OfflineCritic, dict]:
+    """Seed i's filter (`select`) and its evaluation on the real system: `evaluate` at the chosen threshold, the
+    fallback actor alone (`actor`, as many episodes from other starts) and the `selection` record."""
+    seed = result.seeds[i]
+    critic, chosen = select(config, result, i)
+    ev = evaluate(config, critic, eval_seed(seed), threshold_fraction=chosen["threshold_fraction"])
+    ev["actor"] = evaluate_actor(config, critic, eval_seed(seed, 1))
+    ev["selection"] = chosen
+    return critic, ev
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Runs
 
@@ -413,7 +564,16 @@ class SvfOfflineRun(Run):
 
     method = "svf-offline"
 
-    def __init__(self, run_dir: Path | None, config: OfflineConfig, critic: OfflineCritic | MinCritic, seed: int):
+    def __init__(
+        self,
+        run_dir: Path | None,
+        config: OfflineConfig,
+        critic: OfflineCritic | MinCritic,
+        seed: int,
+        threshold_fraction: float | None = None,
+    ):
+        if threshold_fraction is not None:  # the one its selection chose (`select`): the run's `config.threshold`
+            config = replace(config, threshold_fraction=threshold_fraction)
         self.run_dir, self.config, self.critic, self.seed = run_dir, config, critic, seed
         self.env_id = config.env
         system = make_gym_system(config.env)
@@ -466,7 +626,11 @@ def _skeleton(config: OfflineConfig) -> OfflineCritic:
     system = make_gym_system(config.env)
     high = np.full(system.action_dim, system.action_high, np.float32)
     stats = (np.zeros(system.obs_dim, np.float32), np.ones(system.obs_dim, np.float32))
-    return _critic_of(_module(config.algo).init(jax.random.key(0), stats, -high, high, config.learner))
+    one = _critic_of(_module(config.algo).init(jax.random.key(0), stats, -high, high, config.learner))
+    if config.members == 1:
+        return one
+    stacked = jax.tree.map(lambda x: jnp.stack([x] * config.members) if eqx.is_array(x) else x, one.critics)
+    return OfflineCritic(stacked, one.actor, config.members)
 
 
 def _serialise(module) -> bytes:
@@ -492,17 +656,31 @@ def metric_rows(ev: dict) -> list[tuple[str, str]]:
     if "actor" in ev:
         a = ev["actor"]
         rows.append(("actor alone: return / length", f"{a['return_mean']:.1f} / {a['length_mean']:.1f}"))
+    if "selection" in ev:
+        c = ev["selection"]
+        rows.append(("R / (1 - gamma) (the fraction used)", f"{c['threshold_fraction']:g}"))
+        if "fallback" in c:
+            rows.append(("fallback actor (selected)", c["fallback"]))
+        rows.append(("real steps of the selection episodes", f"{c['steps']:,}"))
     return rows
 
 
 def save(
-    out: Path | str | RunWriter, config: OfflineConfig, result: TrainResult, i: int, evaluation: dict, overwrite: bool = False
+    out: Path | str | RunWriter,
+    config: OfflineConfig,
+    result: TrainResult,
+    i: int,
+    evaluation: dict,
+    overwrite: bool = False,
+    critic: OfflineCritic | None = None,
 ) -> Path:
-    """Write seed i of `result` as a run directory (atomically): config, metrics, checkpoint(s), eval, report."""
+    """Write seed i of `result` as a run directory (atomically): config (with the `selection` of `evaluation`, if
+    any), metrics, checkpoint (`critic`, by default `result.critic(i)`) and the training checkpoints, eval, report."""
     seed = result.seeds[i]
-    critic = result.critic(i)
+    critic = result.critic(i) if critic is None else critic
+    extra = {"selection": evaluation["selection"]} if "selection" in evaluation else {}
     with writer(out, overwrite) as w:
-        w.json("config.json", record("svf-offline", config, seed))
+        w.json("config.json", record("svf-offline", config, seed, **extra))
         w.jsonl("metrics.jsonl", _metric_rows(result.metrics, i))
         w.path("checkpoint.eqx").write_bytes(_serialise(critic))
         for j in range(len(result.checkpoints)):
@@ -553,11 +731,10 @@ def train_run(
     with RunWriter(out, overwrite, resume) as w:  # `out` is checked before training, and the run kept if it appears meanwhile
         checkpointing = begin(w, checkpointing, "svf-offline", config, seed)
         result = train(config, [seed], root, progress, checkpointing)
-        critic = result.critic(0)
-        ev = evaluate(config, critic, eval_seed(seed))
-        ev["actor"] = evaluate_actor(config, critic, eval_seed(seed, 1), episodes=min(10, config.eval_episodes))
-        path = save(w, config, result, 0, ev)
-    return SvfOfflineRun(path, config, critic, seed), dict(ev, train_wall_time=result.wall_time)
+        critic, ev = finish(config, result, 0)
+        path = save(w, config, result, 0, ev, critic=critic)
+    run = SvfOfflineRun(path, config, critic, seed, ev["selection"]["threshold_fraction"])
+    return run, dict(ev, train_wall_time=result.wall_time)
 
 
 def train_runs(
@@ -576,10 +753,8 @@ def train_runs(
     config.validate()
 
     def write(result, i, out):
-        critic = result.critic(i)
-        ev = evaluate(config, critic, eval_seed(seeds[i]))
-        ev["actor"] = evaluate_actor(config, critic, eval_seed(seeds[i], 1), episodes=min(10, config.eval_episodes))
-        save(out, config, result, i, ev)
+        critic, ev = finish(config, result, i)
+        save(out, config, result, i, ev, critic=critic)
 
     train_all = lambda ck: train(config, seeds, root, progress, ck)  # noqa: E731
     return seed_runs("svf-offline", config, seeds, outs, checkpointing, train_all, write)
@@ -595,7 +770,10 @@ def restore(run_dir: Path, record: dict) -> SvfOfflineRun:
     """Rebuild an `SvfOfflineRun` from its directory (called by `barrax.load`)."""
     config = read_config(run_dir, record, OfflineConfig)
     critic = read_checkpoint(run_dir, _skeleton(config))
-    return SvfOfflineRun(run_dir, config, critic, int(record.get("seed", 0)))
+    chosen = record.get("selection", {}).get("threshold_fraction")
+    if chosen is not None and not (isinstance(chosen, int | float) and 0 <= chosen <= 1):
+        raise BarraxError(f"{run_dir}/config.json: selection.threshold_fraction must be in [0, 1], got {chosen!r}")
+    return SvfOfflineRun(run_dir, config, critic, int(record.get("seed", 0)), chosen)
 
 
 def load_checkpoints(run_dir: Path, config: OfflineConfig) -> list[tuple[int, OfflineCritic]]:
