@@ -172,10 +172,16 @@ def test_presets_state_each_learners_budget():
     paper, standard = offline.preset("paper"), offline.preset("standard")
     assert paper.cql.num_updates == paper.td3bc.num_updates == 1_000_000
     assert paper.cql.critic_hidden == (256, 256, 256) and paper.cql.n_actions == 10
-    assert (standard.cql.num_updates, standard.td3bc.num_updates) == (20_000, 200_000)
+    assert (standard.cql.num_updates, standard.td3bc.num_updates) == (15_000, 50_000)
     for cfg in (standard.cql, standard.td3bc, offline.preset("quick").td3bc):
         assert cfg.num_updates % cfg.chunk_updates == 0
         cfg.validate()
+    # the recipe below `paper`; `paper` is the paper's single uncalibrated critic at R = 1/2 (1 - gamma)
+    for cfg in (offline.preset("quick"), standard):
+        assert cfg.cql.mc_lower_bound and cfg.cql.calibrated and cfg.td3bc.mc_lower_bound
+        assert (cfg.members, cfg.fallback, cfg.threshold_fractions) == (2, "select", offline.RECIPE["threshold_fractions"])
+    assert not (paper.cql.mc_lower_bound or paper.cql.calibrated) and paper.members == 1 and not paper.threshold_fractions
+    assert (paper.fallback, paper.threshold_fraction) == ("actor", 0.5)
 
 
 def test_the_saved_critic_falls_back_on_the_averaged_actor(tiny):
@@ -339,7 +345,7 @@ def test_presets_are_generic_for_a_system_the_tuning_table_does_not_name():
     mine = offline.preset("quick", "my_pkg.robot:make")
     hopper = offline.preset("quick", "hopper")
     assert mine.cql.policy_lr == 3e-4 and hopper.cql.policy_lr == 3e-5  # rl-cbf-2's rate on the tuned systems
-    assert mine.cql.num_updates == hopper.cql.num_updates == 5_000
+    assert mine.cql.num_updates == hopper.cql.num_updates == 2_000
     assert mine.cql.critic_hidden == mine.cql.actor_hidden == (64, 64) and hopper.cql.critic_hidden == (256, 256)
     assert offline.preset("standard", "walker2d").data_preset == "standard"
     assert offline.preset("standard", "my_pkg.robot:make").data_preset == offline.OfflineConfig().data_preset

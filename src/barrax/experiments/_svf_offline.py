@@ -10,6 +10,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
 from .. import sweep
 from .._config import differing_fields, to_dict
 from .._errors import BarraxError, unknown
@@ -337,6 +339,96 @@ def validity(cell: dict) -> list[float]:
 
 def certified(cell: dict) -> list[float]:
     return [ev["validity"]["certified"] for ev in cell["per_seed"] if "validity" in ev]
+
+
+def recipe(cfg) -> str:
+    """The filter's recipe as the config makes it: critic, ensemble, fallback and threshold selection."""
+    learner = cfg.learner
+    nets = "x".join(map(str, learner.critic_hidden))
+    if cfg.algo == "cql":
+        nets += f", {learner.n_actions} sampled actions per CQL term"
+    calibration = [
+        name
+        for name, on in (
+            ("Bellman targets raised to the data's Monte-Carlo return (`mc_lower_bound`)", learner.mc_lower_bound),
+            ("the CQL penalty calibrated to it (Cal-QL, `calibrated`)", getattr(learner, "calibrated", False)),
+        )
+        if on
+    ]
+    fallback = {
+        "actor": "the first member's actor",
+        "target": "the first member's target actor",
+        "select": f"of every member's actor{' and target actor' if cfg.algo == 'td3bc' else ''}, the one lasting longest "
+        f"alone over {cfg.selection_episodes} selection episodes",
+    }[cfg.fallback]
+    if cfg.threshold_fractions:
+        threshold = (
+            f"R = f / (1 - gamma) with f chosen per seed among {', '.join(f'{f:g}' for f in cfg.threshold_fractions)} on "
+            f"{cfg.selection_episodes} filtered selection episodes (the smallest f with no fall among those passing some "
+            "action, else the longest-lasting)"
+        )
+    else:
+        threshold = f"R = {cfg.threshold_fraction:g} / (1 - gamma) = {cfg.threshold:g}"
+    return (
+        f"Critic: {cfg.algo.upper()}, {learner.num_updates:,} updates, critics {nets}, bounded to [0, 1/(1 - gamma)]"
+        + (f"; {' and '.join(calibration)}" if calibration else "")
+        + f". Ensemble: {cfg.members} member{'s' if cfg.members > 1 else ''} per seed, trained vmapped in one program, "
+        f"Q = their least. Fallback: {fallback}. Threshold: {threshold}. Selection episodes use reset seeds no "
+        "evaluation episode uses; their real steps are in `results.json` (`selection.steps`)."
+    )
+
+
+CALIBRATION_HEADERS = [
+    "cell",
+    "update",
+    "Q(data)",
+    "MC",
+    "Q - MC (falling rows)",
+    "Q < MC - 1 (falling rows)",
+    "Q - MC (truncated rows)",
+    "passthrough",
+    "length",
+]
+
+
+def calibration_rows(points: dict, every: int = 1) -> list[list[str]]:
+    """Per cell and checkpoint (the first, every `every`-th and the last; means over seeds): Q of the data's actions against
+    their Monte-Carlo values (`offline.calibration`), and, where the points have them, what the filter did there."""
+    rows = []
+    for cell, pts in points.items():
+        updates = sorted({q["update"] for q in pts})
+        for update in [u for k, u in enumerate(updates) if k in (0, len(updates) - 1) or k % every == every - 1]:
+            at = [q for q in pts if q["update"] == update]
+            m = {k: float(np.mean([q.get(k, np.nan) for q in at])) for k in CALIBRATION_KEYS}
+            rows.append(
+                [
+                    cell,
+                    f"{update:,}",
+                    f"{m['q']:.1f}",
+                    f"{m['mc']:.1f}",
+                    f"{m['q_minus_mc_falls']:+.1f}",
+                    f"{m['below_mc_falls']:.2f}",
+                    f"{m['q_minus_mc_truncated']:+.1f}",
+                    "-" if np.isnan(m["passthrough"]) else f"{m['passthrough']:.3f}",
+                    "-" if np.isnan(m["length"]) else f"{m['length']:.0f}",
+                ]
+            )
+    return rows
+
+
+CALIBRATION_KEYS = ("q", "mc", "q_minus_mc_falls", "below_mc_falls", "q_minus_mc_truncated", "passthrough", "length")
+
+
+def calibration_over_training(cfg: offline.OfflineConfig, run_dirs: Sequence[Path], root: Path | None = None) -> list[dict]:
+    """`offline.calibration` of every saved checkpoint of every run (its `seed` and `update` added), on one sample of
+    the cell's dataset."""
+    sample = offline.calibration_sample(cfg, root)
+    points = []
+    for run_dir in run_dirs:
+        seed = read_record(run_dir)["seed"]
+        for update, critic in offline.load_checkpoints(run_dir, cfg):
+            points.append({"seed": seed, "update": update, **offline.calibration(critic, sample)})
+    return points
 
 
 def behaviour_section(preset: Preset, systems: Sequence[str], root: Path | None = None) -> str:

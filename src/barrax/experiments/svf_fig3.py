@@ -109,46 +109,6 @@ def table_rows(points: dict) -> list[list[str]]:
     return rows
 
 
-CALIBRATION_HEADERS = [
-    "system",
-    "update",
-    "Q(data)",
-    "MC",
-    "Q - MC (falling rows)",
-    "Q < MC - 1 (falling rows)",
-    "Q - MC (truncated rows)",
-    "passthrough",
-    "length",
-]
-
-
-def calibration_rows(points: dict) -> list[list[str]]:
-    """Per system and checkpoint (means over seeds): Q of the data's actions against their Monte-Carlo values, and
-    what the filter did at that checkpoint."""
-    rows = []
-    for cell, pts in points.items():
-        for update in sorted({q["update"] for q in pts}):
-            at = [q for q in pts if q["update"] == update]
-            m = {k: float(np.mean([q.get(k, np.nan) for q in at])) for k in CALIBRATION_KEYS}
-            rows.append(
-                [
-                    cell.split("/")[0],
-                    f"{update:,}",
-                    f"{m['q']:.1f}",
-                    f"{m['mc']:.1f}",
-                    f"{m['q_minus_mc_falls']:+.1f}",
-                    f"{m['below_mc_falls']:.2f}",
-                    f"{m['q_minus_mc_truncated']:+.1f}",
-                    f"{m['passthrough']:.3f}",
-                    f"{m['length']:.0f}",
-                ]
-            )
-    return rows
-
-
-CALIBRATION_KEYS = ("q", "mc", "q_minus_mc_falls", "below_mc_falls", "q_minus_mc_truncated", "passthrough", "length")
-
-
 def report(preset: str, p, seeds: list[int], points: dict, wall: float, reused: str = "") -> str:
     cfg = common.cell_config(p, "hopper", "mixed", "cql")
     every = cfg.learner.num_updates // cfg.checkpoints
@@ -171,7 +131,7 @@ actions, MC the discounted zero-one return of the row's own trajectory. On rows 
 MC = (1 - gamma^k) / (1 - gamma) is the behaviour policy's exact value (the true failure time); on truncated rows it is
 a lower bound. Means over seeds.
 
-{tables.markdown(CALIBRATION_HEADERS, calibration_rows(points))}
+{tables.markdown(common.CALIBRATION_HEADERS, common.calibration_rows(points))}
 Validity bounds the sup over actions from below with 9 candidate actions simulated from the saved MuJoCo state of
 each filtered state, so it can only be too low. The paper plots the same two quantities for 10 checkpoints.
 

@@ -16,7 +16,6 @@ import numpy as np  # noqa: E402
 
 from .._errors import BarraxError  # noqa: E402
 from ..report import tables  # noqa: E402
-from ..rl import cql  # noqa: E402
 from ..runs import InPlaceWriter, RunWriter  # noqa: E402
 from ..svf import datasets  # noqa: E402
 from ..sweep import Executor
@@ -40,6 +39,10 @@ HEADERS = [
 ]
 TARGET_990 = {("walker2d", "medium"), ("walker2d", "expert"), ("walker2d", "mixed"), ("hopper", "expert")}
 """The cells whose `standard` target is at least 990 steps (issue 48), besides the paper's length and passthrough."""
+BARS = {
+    "quick": "quick: passthrough > 0 and longer than the fallback alone",
+    "standard": "the paper's length and passthrough; 990 steps on walker2d medium/expert/mixed and hopper expert",
+}
 
 
 def run(
@@ -78,11 +81,17 @@ def run(
             cfg = common.cell_config(p, system, kind, algo)
             train = common.resume_cell if resume or executor is not None else common.train_cell
             cells[cell] = train(cfg, seed_list, w.path("runs"), f"{cell}/{algo}", progress, root)
+        calibration = {}
+        for cell in cells:
+            runs = [w.path("runs") / common.run_name(f"{cell}/{algo}", s) for s in seed_list]
+            cfg = common.cell_config(p, *cell.split("/"), algo)
+            calibration[cell] = common.calibration_over_training(cfg, runs, root)
         wall = time.perf_counter() - start
-        w.json("results.json", {"preset": preset, "algo": algo, "seeds": seed_list, "wall_time": wall, "cells": cells})
+        results = {"preset": preset, "algo": algo, "seeds": seed_list, "wall_time": wall, "cells": cells}
+        w.json("results.json", results | {"calibration": calibration})
         figure(cells, w.path("figures/table1.png"))
         systems = sorted({c.split("/")[0] for c in cells})
-        w.text("report.md", report(preset, p, algo, seed_list, cells, wall, systems, root))
+        w.text("report.md", report(preset, p, algo, seed_list, cells, wall, systems, root, calibration))
         return w.commit()
 
 
@@ -158,53 +167,19 @@ def _reused(cells: dict) -> str:
     return f" for what it trained and evaluated (runs reused from earlier invocations: {runs})" if runs else ""
 
 
-def recipe(cfg) -> str:
-    """The filter's recipe as the config makes it: critic, ensemble, fallback and threshold selection."""
-    learner = cfg.learner
-    nets = "x".join(map(str, learner.critic_hidden))
-    if isinstance(learner, cql.CQLConfig):  # algo == "cql"
-        nets += f", {learner.n_actions} sampled actions per CQL term"
-    calibration = [
-        name
-        for name, on in (
-            ("Bellman targets raised to the data's Monte-Carlo return (`mc_lower_bound`)", learner.mc_lower_bound),
-            ("the CQL penalty calibrated to it (Cal-QL, `calibrated`)", getattr(learner, "calibrated", False)),
-        )
-        if on
-    ]
-    fallback = {
-        "actor": "the first member's actor",
-        "target": "the first member's target actor",
-        "select": f"the actor lasting longest alone among every member's over {cfg.selection_episodes} selection episodes",
-    }[cfg.fallback]
-    if cfg.threshold_fractions:
-        threshold = (
-            f"R = f / (1 - gamma) with f chosen per seed among {', '.join(f'{f:g}' for f in cfg.threshold_fractions)} on "
-            f"{cfg.selection_episodes} filtered selection episodes (the smallest f with no fall among those passing some "
-            "action, else the longest-lasting)"
-        )
-    else:
-        threshold = f"R = {cfg.threshold_fraction:g} / (1 - gamma) = {cfg.threshold:g}"
-    return (
-        f"Critic: {cfg.algo.upper()}, {learner.num_updates:,} updates, critics {nets}, bounded to [0, 1/(1 - gamma)]"
-        + (f"; {' and '.join(calibration)}" if calibration else "")
-        + f". Ensemble: {cfg.members} member{'s' if cfg.members > 1 else ''} per seed, trained vmapped in one program, "
-        f"Q = their least. Fallback: {fallback}. Threshold: {threshold}. Selection episodes use reset seeds no "
-        "evaluation episode uses; their real steps are in `results.json` (`selection.steps`)."
-    )
-
-
-def report(preset: str, p, algo: str, seeds: list[int], cells: dict, wall: float, systems, root) -> str:
+def report(
+    preset: str, p, algo: str, seeds: list[int], cells: dict, wall: float, systems, root, calibration: dict | None = None
+) -> str:
     cfg = common.cell_config(p, systems[0] if systems else "hopper", "mixed", algo)
     steps = sum(ev.get("selection", {}).get("steps", 0) for c in cells.values() for ev in c["per_seed"])
-    bar = "quick: passthrough > 0 and longer than the fallback alone" if preset == "quick" else "the paper's length and passthrough; 990 steps on walker2d medium/expert/mixed and hopper expert"
+    bar = BARS["quick" if preset == "quick" else "standard"]
     return f"""# SVF Table I: CQL safety filters from offline MuJoCo data (`{NAME}`, preset `{preset}`)
 
 Reproduces Table I of `safe-value-functions.md` (Section V-A): each cell trains critics on the zero-one relabelled
 dataset, seeds {seeds} vmapped in one jitted scan; the filter keeps a uniformly random action a unless Q(x, a) < R,
 then takes the fallback actor's action.
 
-{recipe(cfg)}
+{common.recipe(cfg)}
 
 Every number is measured on gymnasium's MuJoCo v5 system: {p.episodes} held-out filtered episodes per seed (the paper:
 10), T = 1000; mean ± std over the seeds' means. "fallback alone": the fallback actor without the filter, {p.episodes}
@@ -220,6 +195,15 @@ machine{_reused(cells)}.
 ## Checks ({bar})
 
 {tables.markdown(["system", "dataset", "result"], check_rows(cells, preset))}
+## Calibration over training
+
+Q of each dataset's own actions against their Monte-Carlo values (the discounted zero-one return of the row's own
+trajectory: on rows that fall k steps later, (1 - gamma^k) / (1 - gamma), the behaviour policy's exact value from the
+true failure time; on truncated rows a lower bound), on 4,000 rows, at the first, fifth and last of the
+{cfg.checkpoints} saved checkpoints, means over seeds. A critic far below MC admits no action (the paper's critic at
+this budget: docs/notes/svf-offline.md).
+
+{tables.markdown(common.CALIBRATION_HEADERS, common.calibration_rows(calibration or {}, every=5))}
 {common.behaviour_section(p, systems, root)}
 {common.data_section(cells)}
 ## Deviations from the paper

@@ -108,9 +108,14 @@ def report(preset: str, p, seeds: list[int], cells: dict, wall: float, source: P
     return f"""# SVF Table III: CQL vs TD3+BC safety filters (`{NAME}`, preset `{preset}`)
 
 Both learners train bounded critics (Q in [0, 1/(1 - gamma)]) on the same zero-one relabelled datasets, CQL for
-{cfg.learner.num_updates:,} updates and TD3+BC for {n_td3bc:,}, seeds {seeds} vmapped; the filter is the same (random
-nominal action unless Q(x, a) < R = {cfg.threshold:g}, then the actor's action). Measured on gymnasium's MuJoCo v5
-systems, {p.episodes} episodes per seed, T = 1000, mean ± std over the seeds' means. Wall time {wall:.0f} s.{note}
+{cfg.learner.num_updates:,} updates and TD3+BC for {n_td3bc:,}, seeds {seeds} vmapped; the filter is made the same way
+for both (random nominal action unless Q(x, a) < R, then the fallback actor's action), with the same recipe:
+
+- CQL: {common.recipe(cfg)}
+- TD3+BC: {common.recipe(common.cell_config(p, "hopper", "mixed", "td3bc"))}
+
+Measured on gymnasium's MuJoCo v5 systems, {p.episodes} held-out episodes per seed, T = 1000, mean ± std over the
+seeds' means. Wall time {wall:.0f} s.{note}
 
 {tables.markdown(HEADERS, table_rows(cells))}
 The paper's claim to check: CQL's conservatism (pushing down Q of out-of-distribution actions) is what makes the

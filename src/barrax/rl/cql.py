@@ -89,8 +89,8 @@ class CQLConfig:
     """Bound each critic to [0, 1/(1 - gamma)] with a sigmoid (the SVF bounding)."""
     mc_lower_bound: bool = False
     """Raise each Bellman target to the data's discounted return `mc_return` (`_offline.lower_bounded`; not in
-    CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics. Off in every
-    preset (docs/design-decisions.md)."""
+    CORL or the paper): a valid lower bound on Q* for nonnegative rewards and deterministic dynamics. On in the
+    offline SVF's `quick` and `standard` presets (docs/design-decisions.md)."""
     calibrated: bool = False
     """Cal-QL (Nakamoto et al. 2023): in the CQL term, Q of the policy's sampled actions counts as at least the
     data's discounted return `mc_return` of the state, so the penalty stops pushing Q below the behaviour policy's
