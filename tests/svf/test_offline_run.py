@@ -178,7 +178,7 @@ def test_presets_state_each_learners_budget():
         cfg.validate()
     # the recipe below `paper`; `paper` is the paper's single uncalibrated critic at R = 1/2 (1 - gamma)
     for cfg in (offline.preset("quick"), standard):
-        assert cfg.cql.mc_lower_bound and cfg.cql.calibrated and cfg.td3bc.mc_lower_bound
+        assert cfg.cql.mc_lower_bound and not cfg.cql.calibrated and cfg.td3bc.mc_lower_bound
         assert (cfg.members, cfg.fallback, cfg.threshold_fractions) == (2, "select", offline.RECIPE["threshold_fractions"])
     assert not (paper.cql.mc_lower_bound or paper.cql.calibrated) and paper.members == 1 and not paper.threshold_fractions
     assert (paper.fallback, paper.threshold_fraction) == ("actor", 0.5)

@@ -148,15 +148,16 @@ _GENERIC_CQL = {"critic_hidden": (64, 64), "actor_hidden": (64, 64), "n_actions"
 """Small nets, 4 sampled actions and a 10x faster actor than CQL's 3e-5: at thousands of updates, not a million, the
 critic must climb to its bound and the actor learn within them (docs: "Your own system")."""
 
-CALIBRATED = {"mc_lower_bound": True, "calibrated": True}
-"""The critic of the `quick` and `standard` recipes: Bellman targets raised to the data's Monte-Carlo returns and the
-CQL penalty calibrated to them (Cal-QL), so Q of the data's actions reaches its value in hundreds of updates rather
-than falling away from it (docs/notes/svf-offline.md)."""
+CALIBRATED = {"mc_lower_bound": True}
+"""The critic of the `quick` and `standard` recipes: Bellman targets raised to the data's Monte-Carlo returns, so Q
+of the data's actions reaches its value in hundreds of updates rather than falling away from it under CQL's penalty.
+Cal-QL's floor on the penalty (`calibrated`) is left off: it lets random actions on medium and expert data through
+(docs/notes/svf-offline.md, "Issue 48")."""
 
 RECIPE: dict[str, Any] = {
     "members": 2,
     "fallback": "select",
-    "threshold_fractions": (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99),
+    "threshold_fractions": (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 0.995),
     "selection_episodes": 10,
 }
 """The filter of the `quick` and `standard` recipes: two critics per seed (Q = their least), the fallback actor and R
