@@ -84,7 +84,8 @@ def run(
         calibration = {}
         for cell in cells:
             runs = [w.path("runs") / common.run_name(f"{cell}/{algo}", s) for s in seed_list]
-            cfg = common.cell_config(p, *cell.split("/"), algo)
+            system, kind = cell.split("/")
+            cfg = common.cell_config(p, system, kind, algo)
             calibration[cell] = common.calibration_over_training(cfg, runs, root)
         wall = time.perf_counter() - start
         results = {"preset": preset, "algo": algo, "seeds": seed_list, "wall_time": wall, "cells": cells}

@@ -518,7 +518,8 @@ def select(config: OfflineConfig, result: TrainResult, i: int) -> tuple[OfflineC
     seeds no evaluation uses. Returns the critic and the record of the choice: `threshold_fraction`, `fallback`, the
     candidates' rows and the real `steps` the selection took."""
     seed, n = result.seeds[i], config.selection_episodes
-    critic, record, steps = result.critic(i), {"threshold_fraction": config.threshold_fraction}, 0
+    critic, steps = result.critic(i), 0
+    record: dict[str, Any] = {"threshold_fraction": config.threshold_fraction}
     if config.fallback == "select":
         rows = []
         for label, actor in result.actors(i):
