@@ -759,7 +759,7 @@ class Experiment:
     ones, writing each as soon as it finishes, and report over all of them."""
     reuse: Path | None = None
     """svf-fig3, svf-fig4, svf-table2 and svf-table3: take the CQL runs (same preset) of this earlier report (e.g.
-    svf-table1's) instead of training them again."""
+    svf-table1's) instead of training them again; svf-table3 takes its TD3+BC runs too (e.g. an earlier svf-table3's)."""
     executor: Literal["local", "ray"] = "local"
     """local: cells train in this process; ray: as Ray tasks (`barrax sweep`'s), retried and resumed, on a local Ray
     or the cluster at --address (the experiments that train runs per cell)."""

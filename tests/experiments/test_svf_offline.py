@@ -174,6 +174,10 @@ def test_table3_reuses_table1s_cql_runs_and_trains_only_td3bc(table1, tmp_path, 
     run = barrax.load(out / cql["runs"][0])  # copied into this report's runs/, not linked to table1's
     assert run.config.algo == "cql" and run.run_dir.parent == out / "runs"
     assert "Reused, not trained here" in (out / "report.md").read_text()
+    trained.clear()  # a Table III report's runs of both learners are reused: nothing is trained again
+    t3r = svf_table3.run("quick", tmp_path / "t3r", only=["hopper/random"], reuse=out)
+    again = json.loads((t3r / "results.json").read_text())
+    assert trained == [] and again["cells"]["hopper/random/td3bc"]["per_seed"] == data["cells"]["hopper/random/td3bc"]["per_seed"]
     with pytest.raises(barrax.BarraxError, match="is not a directory of svf-offline runs"):
         svf_table3.run("quick", tmp_path / "t3b", only=["hopper/random"], reuse=tmp_path / "missing")
     from barrax.cli import main

@@ -52,9 +52,10 @@ def run(
 ) -> Path:
     """Train CQL and TD3+BC on every cell (or those in `only`), evaluate both filters on the real system, report.
 
-    With `reuse` (an `svf-table1` report directory, or a directory of its runs), the CQL runs found there with this
-    preset's config are copied into `out/runs/` with their saved evaluations instead of being trained again; a run
-    there of another config is a BarraxError naming what differs."""
+    With `reuse` (an `svf-table1` or `svf-table3` report directory, or a directory of runs), the runs of either
+    learner found there with this preset's config are copied into `out/runs/` with their saved evaluations instead of
+    being trained again (the others are trained); a run there of another config is a BarraxError naming what
+    differs."""
     p = common.check(preset, only, CELLS)
     seed_list = list(range(seeds if seeds is not None else p.seeds))
     source = common.runs_source(reuse)
@@ -65,7 +66,7 @@ def run(
             system, kind = cell.split("/")
             for algo in ALGOS:
                 cfg, label = common.cell_config(p, system, kind, algo), f"{cell}/{algo}"
-                if algo == "cql" and source is not None:
+                if source is not None:
                     for seed in seed_list:
                         name = common.run_name(label, seed)
                         if (source / name).is_dir():

@@ -170,7 +170,7 @@ BUDGETS: dict[str, dict[str, Any]] = {
         **RECIPE,
     },
     "standard": {
-        "cql": {"num_updates": 15_000, "chunk_updates": 1_500, **_GENERIC_CQL, **CALIBRATED},
+        "cql": {"num_updates": 8_000, "chunk_updates": 800, **_GENERIC_CQL, **CALIBRATED},
         "td3bc": {"num_updates": 50_000, "chunk_updates": 5_000, "mc_lower_bound": True},
         **RECIPE,
     },
@@ -178,8 +178,9 @@ BUDGETS: dict[str, dict[str, Any]] = {
 }
 """The generic budgets, for any system: each preset's changes to `OfflineConfig`'s defaults (the learners' own,
 rl-cbf-2's CQL and CORL's TD3+BC with 1M updates, one critic at R = 1/(2(1 - gamma)): the `paper` budget). `quick`
-(minutes per cell) and `standard` (at most 30 minutes per cell of 3 seeds on 2 CPU cores) use the recipe
-(`CALIBRATED`, `RECIPE`): CQL as `_GENERIC_CQL` says, and TD3+BC, about 8x cheaper per update, with more updates. A
+(minutes per cell) and `standard` (sized for at most 30 minutes per cell of 3 seeds on 2 CPU cores: the MuJoCo
+systems' 2x256 CQL update of 2 members x 3 seeds takes about 0.2 s on one core) use the recipe (`CALIBRATED`,
+`RECIPE`): CQL as `_GENERIC_CQL` says, and TD3+BC, about 8x cheaper per update, with more updates. A
 system named in `barrax.tuning.svf_offline.BUDGETS` gets its changes on top (the shipped MuJoCo systems: their nets,
 actor learning rate and dataset preset); every other system gets these alone. Every report states the preset it
 used."""
