@@ -345,7 +345,7 @@ def test_presets_are_generic_for_a_system_the_tuning_table_does_not_name():
     mine = offline.preset("quick", "my_pkg.robot:make")
     hopper = offline.preset("quick", "hopper")
     assert mine.cql.policy_lr == 3e-4 and hopper.cql.policy_lr == 3e-5  # rl-cbf-2's rate on the tuned systems
-    assert mine.cql.num_updates == hopper.cql.num_updates == 2_000
+    assert (mine.cql.num_updates, hopper.cql.num_updates) == (5_000, 2_000)  # the tuned 2x256 nets cost more per update
     assert mine.cql.critic_hidden == mine.cql.actor_hidden == (64, 64) and hopper.cql.critic_hidden == (256, 256)
     assert offline.preset("standard", "walker2d").data_preset == "standard"
     assert offline.preset("standard", "my_pkg.robot:make").data_preset == offline.OfflineConfig().data_preset

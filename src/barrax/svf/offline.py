@@ -161,26 +161,27 @@ RECIPE: dict[str, Any] = {
     "selection_episodes": 10,
 }
 """The filter of the `quick` and `standard` recipes: two critics per seed (Q = their least), the fallback actor and R
-chosen on selection episodes that are never evaluation episodes."""
+chosen on selection episodes that are never evaluation episodes (30 per candidate at `standard`: 10 cannot tell a
+3 % fall rate from none, measured on the gymnasium pendulum, docs/your-own-system.md)."""
 
 BUDGETS: dict[str, dict[str, Any]] = {
     "quick": {
-        "cql": {"num_updates": 2_000, "chunk_updates": 500, **_GENERIC_CQL, **CALIBRATED},
+        "cql": {"num_updates": 5_000, "chunk_updates": 500, **_GENERIC_CQL, **CALIBRATED},
         "td3bc": {"num_updates": 5_000, "chunk_updates": 500, "mc_lower_bound": True},
         **RECIPE,
     },
     "standard": {
-        "cql": {"num_updates": 8_000, "chunk_updates": 800, **_GENERIC_CQL, **CALIBRATED},
+        "cql": {"num_updates": 20_000, "chunk_updates": 2_000, **_GENERIC_CQL, **CALIBRATED},
         "td3bc": {"num_updates": 50_000, "chunk_updates": 5_000, "mc_lower_bound": True},
         **RECIPE,
+        "selection_episodes": 30,
     },
     "paper": {},
 }
 """The generic budgets, for any system: each preset's changes to `OfflineConfig`'s defaults (the learners' own,
 rl-cbf-2's CQL and CORL's TD3+BC with 1M updates, one critic at R = 1/(2(1 - gamma)): the `paper` budget). `quick`
-(minutes per cell) and `standard` (sized for at most 30 minutes per cell of 3 seeds on 2 CPU cores: the MuJoCo
-systems' 2x256 CQL update of 2 members x 3 seeds takes about 0.2 s on one core) use the recipe (`CALIBRATED`,
-`RECIPE`): CQL as `_GENERIC_CQL` says, and TD3+BC, about 8x cheaper per update, with more updates. A
+(minutes per cell) and `standard` use the recipe (`CALIBRATED`, `RECIPE`): CQL as `_GENERIC_CQL` says, and
+TD3+BC, about 8x cheaper per update, with more updates. A
 system named in `barrax.tuning.svf_offline.BUDGETS` gets its changes on top (the shipped MuJoCo systems: their nets,
 actor learning rate and dataset preset); every other system gets these alone. Every report states the preset it
 used."""
