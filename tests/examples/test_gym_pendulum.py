@@ -205,3 +205,19 @@ def test_the_certificate_never_certifies_an_unsafe_observation(run_dir):
     h = np.asarray(run.certificate(obs))
     assert np.all(h[unsafe] < 0) and np.isfinite(h).all()
     assert (h[~unsafe] >= 0).any()  # it still certifies some safe observations
+
+
+@pytest.mark.slow  # the generic quick budget end to end: about 90 s of training, 100 filtered episodes
+def test_the_quick_recipe_filters_the_random_policy_without_a_fall(root, dataset, tmp_path):
+    """The offline recipe at the generic `quick` budget (docs/your-own-system.md, 8.4): on 100 filtered episodes of
+    uniform random torques on the true Pendulum-v1, no fall, and the filter passes a good share of the torques."""
+    from conftest import _run_cli
+
+    out = tmp_path / "svf-offline"
+    _run_cli("train", "svf-offline", "--env", ENV_ID, "--source", dataset[0], "--root", str(root), "--out", str(out))
+    run = barrax.load(out)
+    assert run.config.members == 2 and run.config.fallback == "select" and run.config.threshold_fractions
+    checks = barrax.svf.offline.filtered_checks(run, seed=50_000, episodes=100, states=200)
+    assert checks["violations"] == 0
+    assert checks["passthrough"] > 0.3
+    assert checks["certified"] > 0.5 * checks["states"]
