@@ -45,6 +45,10 @@ nav:
       - crabs-fig2 (quick): results/crabs-fig2-quick.md
       - softbarrier-table1 (quick): results/softbarrier-table1-quick.md
       - svf-cartpole-ablation (quick): results/svf-cartpole-ablation-quick.md
+      - svf-fig3 (quick): results/svf-fig3-quick.md
+      - svf-fig4 (quick): results/svf-fig4-quick.md
+      - svf-table1 (quick): results/svf-table1-quick.md
+      - svf-table3 (quick): results/svf-table3-quick.md
       - verify-table (quick): results/verify-table-quick.md
   - Notes:
       - Status: notes/status.md
