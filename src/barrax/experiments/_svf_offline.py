@@ -347,14 +347,11 @@ def recipe(cfg) -> str:
     nets = "x".join(map(str, learner.critic_hidden))
     if cfg.algo == "cql":
         nets += f", {learner.n_actions} sampled actions per CQL term"
-    calibration = [
-        name
-        for name, on in (
-            ("Bellman targets raised to the data's Monte-Carlo return (`mc_lower_bound`)", learner.mc_lower_bound),
-            ("the CQL penalty calibrated to it (Cal-QL, `calibrated`)", getattr(learner, "calibrated", False)),
-        )
-        if on
-    ]
+    calibration = []
+    if learner.mc_lower_bound:
+        calibration.append("Bellman targets raised to the data's Monte-Carlo return (`mc_lower_bound`)")
+    if getattr(learner, "calibrated", False):  # CQL's only
+        calibration.append("the CQL penalty calibrated to it (Cal-QL, `calibrated`)")
     fallback = {
         "actor": "the first member's actor",
         "target": "the first member's target actor",
@@ -391,6 +388,9 @@ CALIBRATION_HEADERS = [
 ]
 
 
+CALIBRATION_KEYS = ("q", "mc", "q_minus_mc_falls", "below_mc_falls", "q_minus_mc_truncated", "passthrough", "length")
+
+
 def calibration_rows(points: dict, every: int = 1) -> list[list[str]]:
     """Per cell and checkpoint (the first, every `every`-th and the last; means over seeds): Q of the data's actions against
     their Monte-Carlo values (`offline.calibration`), and, where the points have them, what the filter did there."""
@@ -414,9 +414,6 @@ def calibration_rows(points: dict, every: int = 1) -> list[list[str]]:
                 ]
             )
     return rows
-
-
-CALIBRATION_KEYS = ("q", "mc", "q_minus_mc_falls", "below_mc_falls", "q_minus_mc_truncated", "passthrough", "length")
 
 
 def calibration_over_training(cfg: offline.OfflineConfig, run_dirs: Sequence[Path], root: Path | None = None) -> list[dict]:

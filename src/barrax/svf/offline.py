@@ -327,8 +327,8 @@ class TrainResult:
 
     def critic(self, i: int, actor: Any = None) -> OfflineCritic:
         """Seed i's critic (all its members) with `actor` as the fallback, by default as `fallback` says (member 0's;
-        its averaged actor for `select`, whose choice is `select_actor`'s)."""
-        c = _members_of(_critic_of(self.states, "target" if self.fallback == "target" else "actor"), i, self.members)
+        its averaged actor for `select`, whose choice is `select`'s)."""
+        c = _members_of(_critic_of(self.states, self.fallback), i, self.members)
         return c if actor is None else replace(c, actor=actor)
 
     def actors(self, i: int) -> list[tuple[str, Any]]:
@@ -375,7 +375,7 @@ def train(
     keys = jnp.stack([member_key(s, m) for s in seeds for m in range(config.members)])
     high = np.full(system.action_dim, system.action_high, np.float32)
     learner = module.chunks(data, lcfg, keys, init_state=_fresh(module, data, high, lcfg, keys))
-    snapshot = functools.partial(_critic_of, fallback="target" if config.fallback == "target" else "actor")
+    snapshot = functools.partial(_critic_of, fallback=config.fallback)
 
     def step(carry, i):
         state, slots = carry
@@ -398,7 +398,7 @@ def train(
     metrics = learner.metrics([{k: v for k, v in r.items() if k != "seconds"} for r in rows])
     metrics = {k: np.asarray(v)[:: config.members] for k, v in metrics.items()}  # member 0's, one row per seed
     metrics["wall_time"] = np.broadcast_to(np.cumsum(seconds), (len(seeds), len(rows)))
-    snapshots = [((j + 1) * every, _slot(slots, j)) for j in range(config.checkpoints)]
+    snapshots = [((j + 1) * every, _row(slots, j)) for j in range(config.checkpoints)]
     return TrainResult(
         states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback, config.members
     )
@@ -423,10 +423,6 @@ def _slots(snapshot: OfflineCritic, n: int) -> OfflineCritic:
 
 def _put(slots: OfflineCritic, j: int, snapshot: OfflineCritic) -> OfflineCritic:
     return jax.tree.map(lambda s, x: s.at[j].set(x) if eqx.is_array(s) else s, slots, snapshot)
-
-
-def _slot(slots: OfflineCritic, j: int) -> OfflineCritic:
-    return jax.tree.map(lambda x: x[j] if eqx.is_array(x) else x, slots)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -523,13 +519,13 @@ def select(config: OfflineConfig, result: TrainResult, i: int) -> tuple[OfflineC
     critic, steps = result.critic(i), 0
     record: dict[str, Any] = {"threshold_fraction": config.threshold_fraction}
     if config.fallback == "select":
-        rows = []
-        for label, actor in result.actors(i):
+        rows, candidates = [], result.actors(i)
+        for label, actor in candidates:
             alone = evaluate_actor(config, replace(critic, actor=actor), eval_seed(seed, 2), episodes=n)
             rows.append({"actor": label, **{k: alone[k] for k in ("length_mean", "return_mean", "violations")}})
             steps += alone["steps"]
         k = selection.choose_actor(rows)
-        critic = replace(critic, actor=result.actors(i)[k][1])
+        critic = replace(critic, actor=candidates[k][1])
         record["fallback"], record["actors"] = rows[k]["actor"], rows
     if config.threshold_fractions:
         rows = []
