@@ -496,3 +496,42 @@ def test_members_filter_by_their_least_q_and_the_selection_is_recorded_and_resto
     actor = dict(res.actors(0))[label]
     np.testing.assert_allclose(np.asarray(jax.vmap(loaded.critic.safe_action)(obs[1])), np.asarray(jax.vmap(actor)(obs[1])))
     assert f"fallback actor (selected) | {label}" in (path / "report.md").read_text()
+
+
+def test_fallback_learners_train_beside_the_critic_and_their_actors_are_candidates_saved_and_restored(root, tiny, tmp_path):
+    cfg = replace(tiny(offline.preset("quick", "hopper", "mixed", "cql")), members=1)
+    assert cfg.fallback_learners == ("td3bc",) and offline.preset("quick", "hopper", algo="td3bc").fallback_learners == ()
+    res = offline.train(cfg, [0], root)
+    alone = offline.train(replace(tiny(offline.preset("quick", "hopper", "mixed", "td3bc")), members=1), [0], root)
+    # the TD3+BC beside the critic is the one `algo="td3bc"` trains (same key, data and chunks), and CQL's is untouched
+    td3 = res.fallback_states["td3bc"]
+    for a, b in zip(jax.tree.leaves(eqx.filter(td3, eqx.is_array)), jax.tree.leaves(eqx.filter(alone.states, eqx.is_array))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert "td3bc/critic_loss" in res.metrics and "critic_loss" in res.metrics
+    labels = [label for label, _ in res.actors(0)]
+    assert labels == ["member 0 actor", "td3bc member 0 actor", "td3bc member 0 target actor"]
+
+    _, ev = offline.finish(cfg, res, 0)
+    assert [r["actor"] for r in ev["selection"]["actors"]] == labels
+    target = offline._row(td3, 0).target_actor
+    ev["selection"]["fallback"] = "td3bc member 0 target actor"  # saved as if chosen, to restore a TD3+BC actor
+    path = offline.save(tmp_path / "run", cfg, res, 0, ev, critic=res.critic(0, target))
+    loaded = barrax.load(path)
+    obs = np.random.default_rng(3).normal(size=(16, 11)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(jax.vmap(loaded.critic.safe_action)(obs)), np.asarray(jax.vmap(target)(obs)))
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(loaded.critic.q_value)(obs, obs[:, :3].clip(-1, 1))),
+        np.asarray(jax.vmap(res.critic(0).q_value)(obs, obs[:, :3].clip(-1, 1))),
+        rtol=1e-5,
+    )
+
+
+def test_fallback_learner_errors_name_the_bad_value():
+    cfg = offline.preset("quick", "hopper")
+    with pytest.raises(BarraxError, match="unknown fallback learner 'iql'; allowed: cql, td3bc"):
+        replace(cfg, fallback_learners=("iql",)).validate()
+    assert replace(cfg, fallback_learners=("cql", "td3bc")).others == ("td3bc",)  # the critic's own learner is ignored
+    with pytest.raises(BarraxError, match="need fallback 'select'.*got 'actor'"):
+        replace(cfg, fallback="actor").validate()
+    with pytest.raises(BarraxError, match=r"td3bc.num_updates \(4999\) must be a multiple of the critic's 20 chunks"):
+        replace(cfg, td3bc=replace(cfg.td3bc, num_updates=4999, chunk_updates=4999)).validate()

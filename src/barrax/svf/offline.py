@@ -71,8 +71,13 @@ class OfflineConfig:
     fallback: str = "actor"
     """The actor the filter falls back on: `actor` (the first member's, averaged with its `actor_ema`), `target`
     (TD3+BC only: its Polyak target actor, the policy that its Bellman backup evaluates) or `select`: of every
-    member's actor (and, for TD3+BC, target actor), the one lasting longest alone over `selection_episodes` real
-    episodes (ties: the higher task return)."""
+    member's actor (and, for TD3+BC, target actor), and those of `fallback_learners`, the one lasting longest alone
+    over `selection_episodes` real episodes (ties: the higher task return)."""
+    fallback_learners: tuple[str, ...] = ()
+    """Other learners (of `ALGOS`; `algo` itself is ignored, its actors being candidates anyway) trained beside the critic, `members` per seed on the same data and in
+    the same program, whose actors (and TD3+BC's target actors) join `select`'s candidates; their critics are not
+    used. Why: a behaviour-regularised actor (TD3+BC's) learns the data's gait in thousands of updates, CQL's does
+    not, and the filter can only last as long as its fallback (docs/notes/svf-offline.md, "Issue 48", fallback learners)."""
     threshold_fraction: float = 0.5
     """R = threshold_fraction / (1 - gamma); the paper's 1/2. Unused if `threshold_fractions` is given."""
     threshold_fractions: tuple[float, ...] = ()
@@ -94,6 +99,11 @@ class OfflineConfig:
     @property
     def learner(self):
         return self.cql if self.algo == "cql" else self.td3bc
+
+    @property
+    def others(self) -> tuple[str, ...]:
+        """The `fallback_learners` trained beside the critic: all but `algo`."""
+        return tuple(a for a in self.fallback_learners if a != self.algo)
 
     @property
     def gamma(self) -> float:
@@ -142,6 +152,35 @@ class OfflineConfig:
             "checkpoints": f"an integer >= 1 dividing the learner's num_updates ({self.learner.num_updates})",
         }
         check_fields(self, "offline SVF", checks, allowed)
+        self._validate_fallback_learners()
+
+    def _validate_fallback_learners(self) -> None:
+        for name in self.fallback_learners:
+            if name not in ALGOS:
+                raise unknown("fallback learner", name, ALGOS)
+        for name in self.others:
+            if self.fallback != "select":
+                raise BarraxError(
+                    f"fallback_learners {self.others} need fallback 'select' (their actors are its candidates), got "
+                    f"{self.fallback!r}; pass --fallback select, or --fallback-learners with none of them"
+                )
+            other = getattr(self, name)
+            other.validate()
+            chunks = _chunking(self)[2]
+            if other.num_updates % chunks:
+                raise BarraxError(
+                    f"{name}.num_updates ({other.num_updates}) must be a multiple of the critic's {chunks} chunks "
+                    f"(each chunk trains the fallback learners too)"
+                )
+
+
+def _chunking(config: OfflineConfig) -> tuple[int, int, int]:
+    """The critic's (updates per chunk, chunks per checkpoint, chunks): chunks of gcd(chunk_updates, num_updates /
+    checkpoints), so that a chunk ends at every checkpoint."""
+    lcfg = config.learner
+    every = lcfg.num_updates // config.checkpoints
+    chunk = math.gcd(lcfg.chunk_updates, every)
+    return chunk, every // chunk, lcfg.num_updates // chunk
 
 
 _GENERIC_CQL = {"critic_hidden": (64, 64), "actor_hidden": (64, 64), "n_actions": 4, "policy_lr": 3e-4}
@@ -191,7 +230,8 @@ PRESETS = tuple(BUDGETS)
 
 def preset(name: str, env: str | None = None, dataset: str = "mixed", algo: str = "cql") -> OfflineConfig:
     """The `name` budget (`BUDGETS`: `quick`, `standard` or `paper`) for `env` (default `OfflineConfig`'s), `dataset`
-    and `algo`: the generic budget, then the system's tuned changes if `barrax.tuning.svf_offline` has them.
+    and `algo`: the generic budget, then the system's tuned changes if `barrax.tuning.svf_offline` has them (less
+    `algo` itself among their `fallback_learners`).
 
     Raises:
         BarraxError: an unknown preset or algo, naming the known ones."""
@@ -201,7 +241,8 @@ def preset(name: str, env: str | None = None, dataset: str = "mixed", algo: str 
         raise unknown("algo", algo, ALGOS)
     env = OfflineConfig.env if env is None else env
     system = tuned.BUDGETS.get(env, {}).get(name, {})
-    return merged(OfflineConfig(), BUDGETS[name], system, {"env": env, "dataset": dataset, "algo": algo})
+    config = merged(OfflineConfig(), BUDGETS[name], system, {"env": env, "dataset": dataset, "algo": algo})
+    return replace(config, fallback_learners=config.others)
 
 
 UPDATES: dict[str, dict[str, int]] = {name: {algo: getattr(preset(name), algo).num_updates for algo in ALGOS} for name in BUDGETS}
@@ -281,7 +322,7 @@ def training_data(config: OfflineConfig, root: Path | None = None) -> tuple[dict
         "next_obs": labelled["next_observations"],
         "done": labelled["terminals"],
     }
-    if config.learner.uses_mc_return:
+    if any(getattr(config, a).uses_mc_return for a in (config.algo, *config.others)):
         data["mc_return"] = relabel.discounted_returns(labelled, config.gamma)
     return data, meta, summary
 
@@ -324,6 +365,8 @@ class TrainResult:
     seeds: list[int]
     fallback: str = "actor"
     members: int = 1
+    fallback_states: dict[str, Any] = field(default_factory=dict)
+    """Per fallback learner (`OfflineConfig.fallback_learners`), its trained states (leading seed x member axis)."""
 
     def critic(self, i: int, actor: Any = None) -> OfflineCritic:
         """Seed i's critic (all its members) with `actor` as the fallback, by default as `fallback` says (member 0's;
@@ -332,13 +375,15 @@ class TrainResult:
         return c if actor is None else replace(c, actor=actor)
 
     def actors(self, i: int) -> list[tuple[str, Any]]:
-        """Seed i's candidate fallback actors, labelled: each member's (averaged) actor, and TD3+BC's target actors."""
+        """Seed i's candidate fallback actors, labelled: each member's (averaged) actor and TD3+BC's target actors,
+        then the same of each fallback learner, labelled with its name first ("td3bc member 0 actor")."""
         out = []
-        for m in range(self.members):
-            state = _row(self.states, i * self.members + m)
-            out.append((f"member {m} actor", state.avg_actor))
-            if hasattr(state, "target_actor"):
-                out.append((f"member {m} target actor", state.target_actor))
+        for prefix, states in (("", self.states), *((f"{a} ", s) for a, s in self.fallback_states.items())):
+            for m in range(self.members):
+                state = _row(states, i * self.members + m)
+                out.append((f"{prefix}member {m} actor", state.avg_actor))
+                if hasattr(state, "target_actor"):
+                    out.append((f"{prefix}member {m} target actor", state.target_actor))
         return out
 
     def checkpoint(self, i: int, j: int) -> tuple[int, OfflineCritic]:
@@ -357,7 +402,8 @@ def train(
     """Train the critic of every seed at once (vmapped), keeping `config.checkpoints` snapshots of critic and actor.
 
     Updates run in chunks of gcd(chunk_updates, num_updates / checkpoints), so that a chunk ends at every snapshot;
-    the snapshots live in fixed slots of the loop's state beside the learners. With `checkpointing`, that state and
+    the snapshots live in fixed slots of the loop's state beside the learners. Each chunk also trains the
+    `fallback_learners` (their updates split over the same chunks), whose states come back in `fallback_states`. With `checkpointing`, that state and
     the chunk metrics are checkpointed at its interval, and a resumed run continues from the newest checkpoint, ending
     where the uninterrupted run ends (`barrax.checkpoints`). `TrainResult.wall_time` sums the seconds of every chunk,
     those of earlier processes included.
@@ -368,21 +414,33 @@ def train(
     config.validate()
     data, meta, summary = training_data(config, root)
     system = make_gym_system(config.env)
-    module, lcfg = _module(config.algo), config.learner
-    every = lcfg.num_updates // config.checkpoints
-    lcfg = replace(lcfg, chunk_updates=math.gcd(lcfg.chunk_updates, every))
-    per_snapshot = every // lcfg.chunk_updates
+    chunk, per_snapshot, n_chunks = _chunking(config)
     keys = jnp.stack([member_key(s, m) for s in seeds for m in range(config.members)])
     high = np.full(system.action_dim, system.action_high, np.float32)
-    learner = module.chunks(data, lcfg, keys, init_state=_fresh(module, data, high, lcfg, keys))
+
+    def learner_of(algo: str):
+        module, lcfg = _module(algo), getattr(config, algo)
+        lcfg = replace(lcfg, chunk_updates=lcfg.num_updates // n_chunks)
+        return module.chunks(data, lcfg, keys, init_state=_fresh(module, data, high, lcfg, keys))
+
+    learner, others = learner_of(config.algo), {a: learner_of(a) for a in config.others}
     snapshot = functools.partial(_critic_of, fallback=config.fallback)
 
-    def step(carry, i):
-        state, slots = carry
+    def step(carry, i):  # carry: (critic learner, checkpoint slots[, fallback learners]), as saved in checkpoints
+        state, slots, *rest = carry
         state, m = learner.step(state, i)
+        fallbacks = {}
+        for a, other in others.items():
+            fallbacks[a], fm = other.step(rest[0][a], i)
+            m |= {f"{a}/{k}": v for k, v in fm.items()}
         if (i + 1) % per_snapshot == 0:
             slots = _put(slots, (i + 1) // per_snapshot - 1, snapshot(state))
-        return (state, slots), m
+        return (state, slots, *([fallbacks] if others else [])), m
+
+    def check(i, m):
+        learner.check(i, m)
+        for a, other in others.items():
+            other.check(i, {k.removeprefix(f"{a}/"): v for k, v in m.items() if k.startswith(f"{a}/")})
 
     last = time.perf_counter()
 
@@ -391,16 +449,19 @@ def train(
         m["seconds"], last = time.perf_counter() - last, time.perf_counter()  # kept in the row, so a resumed run keeps it
 
     carry = (learner.state, _slots(snapshot(learner.state), config.checkpoints))
-    (states, slots), rows = run_chunks(
-        step, carry, learner.n_chunks, check=learner.check, on_chunk=timed, progress=progress, checkpoints=checkpointing
+    carry += ({a: other.state for a, other in others.items()},) if others else ()
+    (states, slots, *rest), rows = run_chunks(
+        step, carry, n_chunks, check=check, on_chunk=timed, progress=progress, checkpoints=checkpointing
     )
     seconds = np.array([float(r["seconds"]) for r in rows])
     metrics = learner.metrics([{k: v for k, v in r.items() if k != "seconds"} for r in rows])
     metrics = {k: np.asarray(v)[:: config.members] for k, v in metrics.items()}  # member 0's, one row per seed
     metrics["wall_time"] = np.broadcast_to(np.cumsum(seconds), (len(seeds), len(rows)))
+    every = chunk * per_snapshot
     snapshots = [((j + 1) * every, _row(slots, j)) for j in range(config.checkpoints)]
     return TrainResult(
-        states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback, config.members
+        states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback, config.members,
+        rest[0] if rest else {},
     )
 
 
@@ -622,11 +683,17 @@ def at_checkpoint(run: SvfOfflineRun, updates: int) -> SvfOfflineRun:
     return SvfOfflineRun(run.run_dir, run.config, saved[updates], run.seed)
 
 
-def _skeleton(config: OfflineConfig) -> OfflineCritic:
+def _skeleton(config: OfflineConfig, fallback: str | None = None) -> OfflineCritic:
+    """A critic of `config`'s shapes to read a checkpoint into; its actor is the critic learner's, or, if `fallback`
+    (a selection's label) names one of `fallback_learners` ("td3bc member 0 actor"), that learner's."""
     system = make_gym_system(config.env)
     high = np.full(system.action_dim, system.action_high, np.float32)
     stats = (np.zeros(system.obs_dim, np.float32), np.ones(system.obs_dim, np.float32))
-    one = _critic_of(_module(config.algo).init(jax.random.key(0), stats, -high, high, config.learner))
+    init = lambda algo: _module(algo).init(jax.random.key(0), stats, -high, high, getattr(config, algo))  # noqa: E731
+    one = _critic_of(init(config.algo))
+    learner = (fallback or "").split(" ")[0]
+    if learner in config.others:
+        one = replace(one, actor=init(learner).actor)
     if config.members == 1:
         return one
     stacked = jax.tree.map(lambda x: jnp.stack([x] * config.members) if eqx.is_array(x) else x, one.critics)
@@ -769,10 +836,12 @@ def summary(config: OfflineConfig, evaluation: dict) -> tuple[str, list[tuple[st
 def restore(run_dir: Path, record: dict) -> SvfOfflineRun:
     """Rebuild an `SvfOfflineRun` from its directory (called by `barrax.load`)."""
     config = read_config(run_dir, record, OfflineConfig)
-    critic = read_checkpoint(run_dir, _skeleton(config))
-    chosen = record.get("selection", {}).get("threshold_fraction")
+    chosen, fallback = (record.get("selection", {}).get(k) for k in ("threshold_fraction", "fallback"))
     if chosen is not None and not (isinstance(chosen, int | float) and 0 <= chosen <= 1):
         raise BarraxError(f"{run_dir}/config.json: selection.threshold_fraction must be in [0, 1], got {chosen!r}")
+    if fallback is not None and not isinstance(fallback, str):
+        raise BarraxError(f"{run_dir}/config.json: selection.fallback must be an actor's label, got {fallback!r}")
+    critic = read_checkpoint(run_dir, _skeleton(config, fallback))
     return SvfOfflineRun(run_dir, config, critic, int(record.get("seed", 0)), chosen)
 
 

@@ -19,14 +19,17 @@ DATA_SIZES: dict[str, int] = {"quick": 50_000, "standard": 200_000, "paper": 1_0
 """Transitions per kind of a `barrax data make` dataset, per data preset (`mixed` holds three times as many)."""
 
 _MUJOCO_CQL = {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "policy_lr": 3e-5}
+_FALLBACK = {"fallback_learners": ("td3bc",)}
 _MUJOCO: dict[str, dict[str, Any]] = {
-    "quick": {"data_preset": "quick", "cql": {**_MUJOCO_CQL, "num_updates": 2_000, "chunk_updates": 500}},
-    "standard": {"data_preset": "standard", "cql": {**_MUJOCO_CQL, "num_updates": 8_000, "chunk_updates": 800}},
+    "quick": {"data_preset": "quick", "cql": {**_MUJOCO_CQL, "num_updates": 2_000, "chunk_updates": 500}, **_FALLBACK},
+    "standard": {"data_preset": "standard", "cql": {**_MUJOCO_CQL, "num_updates": 8_000, "chunk_updates": 800}, **_FALLBACK},
     "paper": {"data_preset": "paper"},
 }
 BUDGETS: dict[str, dict[str, dict[str, Any]]] = {"hopper": _MUJOCO, "walker2d": _MUJOCO}
 """Per system and budget, the changes to the generic budget (`barrax.svf.offline.BUDGETS`): the shipped MuJoCo
 systems train on the `barrax data make` dataset of the budget's own size, with 2x256 nets and rl-cbf-2's actor
-learning rate at `quick` and `standard` (rl-cbf-2's sizes; docs/notes/svf-offline-results.md), and so fewer CQL
-updates than the generic budget: 2 members x 3 seeds of this update take about 0.2 s on one core, so `quick` is about
+learning rate at `quick` and `standard` (rl-cbf-2's sizes; docs/notes/svf-offline-results.md), TD3+BC's actors
+trained beside the CQL critic as fallback candidates (`fallback_learners`: CQL's own actor lasts 160-300 steps alone
+after these budgets, TD3+BC's 450-1000; docs/notes/svf-offline.md, "Issue 48", fallback learners), and so fewer CQL updates than the
+generic budget: 2 members x 3 seeds of this update take about 0.2 s on one core, so `quick` is about
 8 minutes per cell and `standard` sized for at most 30 minutes per cell on 2 cores."""
