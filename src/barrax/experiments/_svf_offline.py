@@ -355,8 +355,8 @@ def recipe(cfg) -> str:
     fallback = {
         "actor": "the first member's actor",
         "target": "the first member's target actor",
-        "select": f"of every member's actor{' and target actor' if cfg.algo == 'td3bc' else ''}, the one lasting longest "
-        f"alone over {cfg.selection_episodes} selection episodes",
+        "select": f"of every member's actor{' and target actor' if cfg.algo == 'td3bc' else ''}{_beside(cfg)}, the one "
+        f"lasting longest alone over {cfg.selection_episodes} selection episodes",
     }[cfg.fallback]
     if cfg.threshold_fractions:
         threshold = (
@@ -373,6 +373,14 @@ def recipe(cfg) -> str:
         f"Q = their least. Fallback: {fallback}. Threshold: {threshold}. Selection episodes use reset seeds no "
         "evaluation episode uses; their real steps are in `results.json` (`selection.steps`)."
     )
+
+
+def _beside(cfg) -> str:
+    """The recipe's words for the fallback learners trained beside the critic, if any."""
+    others = [f"{getattr(cfg, a).num_updates:,}-update {a.upper().replace('TD3BC', 'TD3+BC')}" for a in cfg.others]
+    if not others:
+        return ""
+    return f" and those of a {' and a '.join(others)} trained beside each member (its actor and target actor)"
 
 
 CALIBRATION_HEADERS = [

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
@@ -56,8 +57,9 @@ def run(
             reused |= {cell: cc.reused_seeds} if cc.reused_seeds else {}
             points[cell] = []
             sample = offline.calibration_sample(cfg, root)
-            for seed, checkpoints, frac in zip(seed_list, cc.checkpoints, cc.fractions):
-                for j, (step, critic) in enumerate(checkpoints):
+            for seed, final, checkpoints, frac in zip(seed_list, cc.final, cc.checkpoints, cc.fractions):
+                for j, (step, snapshot) in enumerate(checkpoints):
+                    critic = replace(snapshot, actor=final.actor)  # one fallback for every checkpoint: the seed's choice
                     ev = offline.evaluate(
                         cfg, critic, 30_000 + 100 * seed + j, episodes=EPISODES, threshold_fraction=frac, validity_states=500
                     )
@@ -118,8 +120,8 @@ def report(preset: str, p, seeds: list[int], points: dict, wall: float, reused: 
 CQL on each system's `mixed` dataset ({cfg.learner.num_updates:,} updates, seeds {seeds} vmapped); the critic is saved
 every {every:,} updates ({cfg.checkpoints} checkpoints per seed). Each checkpoint is evaluated on gymnasium's MuJoCo v5
 system: {EPISODES} filtered episodes (random nominal, R = f / (1 - gamma) with each seed's final f: {", ".join(fractions) or "-"})
-and validity (alpha {cfg.validity_alpha:g}) on 500 of their states. Each checkpoint falls back on the first member's
-actor of that checkpoint. Wall time {wall:.0f} s.
+and validity (alpha {cfg.validity_alpha:g}) on 500 of their states. Every checkpoint's critic falls back on the seed's
+selected fallback actor (the final run's), so the points differ by the critic alone. Wall time {wall:.0f} s.
 
 {tables.markdown(HEADERS, table_rows(points))}
 ![Fig. 3](figures/fig3_validity_vs_length.png)
