@@ -245,3 +245,19 @@ def test_table1_on_ray_trains_its_runs_as_tasks_and_reports_them_as_the_local_ta
     strip = lambda ev: {k: v for k, v in ev.items() if k != "train_wall_time"}  # noqa: E731
     assert cell["runs"] == first["runs"] and cell["reused_seeds"] == [0]  # trained by the task, then reused
     assert [strip(ev) for ev in cell["per_seed"]] == [strip(ev) for ev in first["per_seed"]]
+
+
+def test_the_quick_check_counts_a_longer_filter_and_apart_one_at_the_horizon_with_its_fallback():
+    def seed(length, passthrough, alone, horizon=1000):
+        return {"filtered": {"length_mean": length, "passthrough": passthrough, "horizon": horizon}, "actor": {"length_mean": alone}}
+
+    cells = {
+        "walker2d/expert": {"per_seed": [seed(1000, 0.01, 1000), seed(1000, 0.0, 1000), seed(990, 0.02, 980)]},
+        "hopper/expert": {"per_seed": [seed(20, 1.0, 30), seed(999, 0.1, 1000), seed(40, 0.5, 30)]},
+    }
+    rows = svf_table1.check_rows(cells, "quick")
+    # passing nothing is vacuous even at T; 999 steps is not "at T"
+    assert rows == [
+        ["walker2d", "expert", "1 of 3 seeds (and 1 at T, as their fallback alone)"],
+        ["hopper", "expert", "1 of 3 seeds"],
+    ]

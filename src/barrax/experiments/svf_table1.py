@@ -125,15 +125,18 @@ def table_rows(cells: dict) -> list[list[str]]:
 
 def check_rows(cells: dict, preset: str) -> list[list[str]]:
     """Per cell, the issue's bar for `preset`: at `quick`, some passthrough and longer than the fallback alone (every
-    seed); at `standard` and `paper`, the paper's length and passthrough (the seeds' means), and 990 steps where
+    seed; seeds whose filter and fallback alone both last every episode to T, where longer cannot be, are counted
+    apart); at `standard` and `paper`, the paper's length and passthrough (the seeds' means), and 990 steps where
     `TARGET_990` asks for it."""
     rows = []
     for cell, c in cells.items():
         system, kind = cell.split("/")
         lengths, passes = common.lengths(c), common.passthrough(c)
         alone = [ev.get("actor", {}).get("length_mean", float("inf")) for ev in c["per_seed"]]
+        horizon = [ev["filtered"].get("horizon") or float("inf") for ev in c["per_seed"]]
         live = sum(p > 0 and n > a for p, n, a in zip(passes, lengths, alone))
-        quick = f"{live} of {len(lengths)} seeds"
+        capped = sum(p > 0 and n >= t and a >= t for p, n, a, t in zip(passes, lengths, alone, horizon))
+        quick = f"{live} of {len(lengths)} seeds" + (f" (and {capped} at T, as their fallback alone)" if capped else "")
         length, passthrough = (float(np.mean(lengths)), float(np.mean(passes)))
         paper_len, paper_pass = (float(v.split(" ")[0]) for v in common.PAPER_TABLE1[(system, kind)])
         bar = max(paper_len, 990.0) if (system, kind) in TARGET_990 else paper_len
