@@ -249,7 +249,8 @@ def test_table1_on_ray_trains_its_runs_as_tasks_and_reports_them_as_the_local_ta
 
 def test_the_quick_check_counts_a_longer_filter_and_apart_one_at_the_horizon_with_its_fallback():
     def seed(length, passthrough, alone, horizon=1000):
-        return {"filtered": {"length_mean": length, "passthrough": passthrough, "horizon": horizon}, "actor": {"length_mean": alone}}
+        filtered = {"length_mean": length, "passthrough": passthrough, "horizon": horizon}
+        return {"filtered": filtered, "actor": {"length_mean": alone}}
 
     cells = {
         "walker2d/expert": {"per_seed": [seed(1000, 0.01, 1000), seed(1000, 0.0, 1000), seed(990, 0.02, 980)]},

@@ -74,10 +74,11 @@ class OfflineConfig:
     member's actor (and, for TD3+BC, target actor), and those of `fallback_learners`, the one lasting longest alone
     over `selection_episodes` real episodes (ties: the higher task return)."""
     fallback_learners: tuple[str, ...] = ()
-    """Other learners (of `ALGOS`; `algo` itself is ignored, its actors being candidates anyway) trained beside the critic, `members` per seed on the same data and in
-    the same program, whose actors (and TD3+BC's target actors) join `select`'s candidates; their critics are not
-    used. Why: a behaviour-regularised actor (TD3+BC's) learns the data's gait in thousands of updates, CQL's does
-    not, and the filter can only last as long as its fallback (docs/notes/svf-offline.md, "Issue 48", fallback learners)."""
+    """Other learners (of `ALGOS`; `algo` itself is ignored, its actors being candidates anyway) trained beside the
+    critic, `members` per seed on the same data and in the same program, whose actors (and TD3+BC's target actors)
+    join `select`'s candidates; their critics are not used. Why: a behaviour-regularised actor (TD3+BC's) learns the
+    data's gait in thousands of updates, CQL's does not, and the filter can only last as long as its fallback
+    (docs/notes/svf-offline.md, "Issue 48", fallback learners)."""
     threshold_fraction: float = 0.5
     """R = threshold_fraction / (1 - gamma); the paper's 1/2. Unused if `threshold_fractions` is given."""
     threshold_fractions: tuple[float, ...] = ()
@@ -403,7 +404,8 @@ def train(
 
     Updates run in chunks of gcd(chunk_updates, num_updates / checkpoints), so that a chunk ends at every snapshot;
     the snapshots live in fixed slots of the loop's state beside the learners. Each chunk also trains the
-    `fallback_learners` (their updates split over the same chunks), whose states come back in `fallback_states`. With `checkpointing`, that state and
+    `fallback_learners` (their updates split over the same chunks), whose states come back in `fallback_states`.
+    With `checkpointing`, that state and
     the chunk metrics are checkpointed at its interval, and a resumed run continues from the newest checkpoint, ending
     where the uninterrupted run ends (`barrax.checkpoints`). `TrainResult.wall_time` sums the seconds of every chunk,
     those of earlier processes included.
@@ -460,7 +462,15 @@ def train(
     every = chunk * per_snapshot
     snapshots = [((j + 1) * every, _row(slots, j)) for j in range(config.checkpoints)]
     return TrainResult(
-        states, metrics, snapshots, meta, summary, float(seconds.sum()), list(seeds), config.fallback, config.members,
+        states,
+        metrics,
+        snapshots,
+        meta,
+        summary,
+        float(seconds.sum()),
+        list(seeds),
+        config.fallback,
+        config.members,
         rest[0] if rest else {},
     )
 

@@ -30,6 +30,6 @@ BUDGETS: dict[str, dict[str, dict[str, Any]]] = {"hopper": _MUJOCO, "walker2d": 
 systems train on the `barrax data make` dataset of the budget's own size, with 2x256 nets and rl-cbf-2's actor
 learning rate at `quick` and `standard` (rl-cbf-2's sizes; docs/notes/svf-offline-results.md), TD3+BC's actors
 trained beside the CQL critic as fallback candidates (`fallback_learners`: CQL's own actor lasts 160-300 steps alone
-after these budgets, TD3+BC's 450-1000; docs/notes/svf-offline.md, "Issue 48", fallback learners), and so fewer CQL updates than the
-generic budget: 2 members x 3 seeds of this update take about 0.2 s on one core, so `quick` is about
+after these budgets, TD3+BC's 450-1000; docs/notes/svf-offline.md, "Issue 48", fallback learners), and so fewer
+CQL updates than the generic budget: 2 members x 3 seeds of this update take about 0.2 s on one core, so `quick` is about
 8 minutes per cell and `standard` sized for at most 30 minutes per cell on 2 cores."""
