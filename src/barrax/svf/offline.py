@@ -405,9 +405,8 @@ def train(
     Updates run in chunks of gcd(chunk_updates, num_updates / checkpoints), so that a chunk ends at every snapshot;
     the snapshots live in fixed slots of the loop's state beside the learners. Each chunk also trains the
     `fallback_learners` (their updates split over the same chunks), whose states come back in `fallback_states`.
-    With `checkpointing`, that state and
-    the chunk metrics are checkpointed at its interval, and a resumed run continues from the newest checkpoint, ending
-    where the uninterrupted run ends (`barrax.checkpoints`). `TrainResult.wall_time` sums the seconds of every chunk,
+    With `checkpointing`, that state and the chunk metrics are checkpointed at its interval, and a resumed run
+    continues from the newest checkpoint, ending where the uninterrupted run ends (`barrax.checkpoints`). `TrainResult.wall_time` sums the seconds of every chunk,
     those of earlier processes included.
 
     Raises:
