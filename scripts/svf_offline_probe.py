@@ -34,7 +34,8 @@ def main(env: str, kind: str, variant: str, updates: int = 2000, members: int = 
         chunk_updates=updates // 10,
         **fields,
     )
-    cfg = replace(cfg, cql=learner, checkpoints=5, members=members, fallback="actor", threshold_fractions=())
+    alone = {"fallback": "actor", "fallback_learners": (), "threshold_fractions": ()}  # the CQL actor, every f evaluated
+    cfg = replace(cfg, cql=learner, checkpoints=5, members=members, **alone)
     start = time.perf_counter()
     res = offline.train(cfg, [0, 1, 2])
     took = time.perf_counter() - start

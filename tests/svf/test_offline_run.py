@@ -172,7 +172,7 @@ def test_presets_state_each_learners_budget():
     paper, standard = offline.preset("paper"), offline.preset("standard")
     assert paper.cql.num_updates == paper.td3bc.num_updates == 1_000_000
     assert paper.cql.critic_hidden == (256, 256, 256) and paper.cql.n_actions == 10
-    assert (standard.cql.num_updates, standard.td3bc.num_updates) == (8_000, 50_000)
+    assert (standard.cql.num_updates, standard.td3bc.num_updates) == (4_000, 20_000)
     for cfg in (standard.cql, standard.td3bc, offline.preset("quick").td3bc):
         assert cfg.num_updates % cfg.chunk_updates == 0
         cfg.validate()

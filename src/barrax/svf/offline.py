@@ -406,8 +406,8 @@ def train(
     the snapshots live in fixed slots of the loop's state beside the learners. Each chunk also trains the
     `fallback_learners` (their updates split over the same chunks), whose states come back in `fallback_states`.
     With `checkpointing`, that state and the chunk metrics are checkpointed at its interval, and a resumed run
-    continues from the newest checkpoint, ending where the uninterrupted run ends (`barrax.checkpoints`). `TrainResult.wall_time` sums the seconds of every chunk,
-    those of earlier processes included.
+    continues from the newest checkpoint, ending where the uninterrupted run ends (`barrax.checkpoints`).
+    `TrainResult.wall_time` sums the seconds of every chunk, those of earlier processes included.
 
     Raises:
         BarraxError: an invalid config, a dataset that does not fit the system, a diverged critic, or a checkpoint

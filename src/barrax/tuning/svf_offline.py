@@ -22,7 +22,12 @@ _MUJOCO_CQL = {"critic_hidden": (256, 256), "actor_hidden": (256, 256), "policy_
 _FALLBACK = {"fallback_learners": ("td3bc",)}
 _MUJOCO: dict[str, dict[str, Any]] = {
     "quick": {"data_preset": "quick", "cql": {**_MUJOCO_CQL, "num_updates": 2_000, "chunk_updates": 500}, **_FALLBACK},
-    "standard": {"data_preset": "standard", "cql": {**_MUJOCO_CQL, "num_updates": 8_000, "chunk_updates": 800}, **_FALLBACK},
+    "standard": {
+        "data_preset": "standard",
+        "cql": {**_MUJOCO_CQL, "num_updates": 4_000, "chunk_updates": 400},
+        "td3bc": {"num_updates": 20_000, "chunk_updates": 2_000},
+        **_FALLBACK,
+    },
     "paper": {"data_preset": "paper"},
 }
 BUDGETS: dict[str, dict[str, dict[str, Any]]] = {"hopper": _MUJOCO, "walker2d": _MUJOCO}
@@ -31,5 +36,8 @@ systems train on the `barrax data make` dataset of the budget's own size, with 2
 learning rate at `quick` and `standard` (rl-cbf-2's sizes; docs/notes/svf-offline-results.md), TD3+BC's actors
 trained beside the CQL critic as fallback candidates (`fallback_learners`: CQL's own actor lasts 160-300 steps alone
 after these budgets, TD3+BC's 450-1000; docs/notes/svf-offline.md, "Issue 48", fallback learners), and so fewer
-CQL updates than the generic budget: 2 members x 3 seeds of this update take about 0.2 s on one core, so `quick` is about
-8 minutes per cell and `standard` sized for at most 30 minutes per cell on 2 cores."""
+updates than the generic budget. Sizes from the measured cost of a `quick` cell (2 members x 3 seeds, one core):
+2,000 CQL updates 544 s, 5,000 TD3+BC updates beside them 134 s more, then about 5 minutes of selection and
+evaluation episodes: `quick` is about 12 minutes per cell, and `standard`'s 4,000 CQL and 20,000 TD3+BC updates are
+about 27 minutes of training on one core, sized for at most 30 minutes per cell on 2 cores (not measured end to
+end)."""
