@@ -223,10 +223,21 @@ this budget: docs/notes/svf-offline.md).
 - Below `paper` the recipe above replaces the paper's single critic at R = 1/(2(1 - gamma)): the calibration, the
   ensemble and the selected fallback and threshold, because at thousands of updates instead of 1M the paper's critic
   admits no random action (docs/notes/svf-offline.md); the paper's update (3x256 critics, 10 sampled actions) takes
-  about 180 ms on this 2-core machine (`benchmarks/cql_update.py`): 1M updates = 50 hours.
+  about 180 ms on this 2-core machine (`benchmarks/cql_update.py`): 1M updates = 50 hours.{_beside_note(cfg)}
 
 Per-seed runs, loadable with `barrax.load`, are in `runs/`; raw numbers in `results.json`.
 """
+
+
+def _beside_note(cfg) -> str:
+    """The deviation of a fallback learned beside the critic, if the preset trains one."""
+    if not cfg.others:
+        return ""
+    return (
+        f"\n- The fallback may be the actor of a {' or a '.join(a.upper().replace('TD3BC', 'TD3+BC') for a in cfg.others)} "
+        "trained beside the critic (`fallback_learners`; the paper falls back on CQL's own actor): within these\n  "
+        'budgets CQL\'s actor learns no gait (docs/notes/svf-offline.md, "Issue 48, fallback learners").'
+    )
 
 
 def summary_rows(out: Path) -> list[list[str]]:

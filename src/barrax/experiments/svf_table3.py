@@ -127,7 +127,7 @@ critic a usable CBF; TD3+BC's behaviour-cloning term regularises the actor, not 
 - TD3+BC is CORL's (alpha 2.5, policy noise 0.2, clip 0.5, delay 2) with the same sigmoid-bounded critics as CQL.
 - The datasets are those of `svf-table1` at this preset (see its report). The paper trains both for 1M updates
   (the `paper` preset); below it, TD3+BC gets more updates than CQL for about the same wall time, its update being
-  about 8x cheaper (`offline.UPDATES`).
+  about 8x cheaper (`offline.UPDATES`).{_shared_fallbacks(cfg)}
 
 Per-seed runs are in `runs/`; raw numbers in `results.json`.
 """
@@ -138,3 +138,14 @@ def summary_rows(out: Path) -> list[list[str]]:
 
 
 __all__ = ["CELLS", "HEADERS", "NAME", "PRESETS", "run", "summary_rows"]
+
+
+def _shared_fallbacks(cfg) -> str:
+    """Where the CQL filter's fallback candidates include TD3+BC's actors (`fallback_learners`), say so."""
+    if "td3bc" not in cfg.others:
+        return ""
+    return (
+        "\n- The CQL filter's fallback candidates include the actors of a TD3+BC trained beside it, configured as the\n"
+        "  TD3+BC row's (same keys, data and number of updates; its updates run in the critic's chunks, so the batches\n"
+        "  differ), so both filters can fall back on like actors and the rows differ mostly by their critic."
+    )
