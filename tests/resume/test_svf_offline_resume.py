@@ -9,7 +9,10 @@ pytestmark = pytest.mark.xdist_group("svf-offline")  # with the offline tests: `
 
 SMALL = ["--cql.num-updates", "200", "--cql.chunk-updates", "50", "--cql.critic-hidden", "64", "64"]
 SMALL += ["--cql.actor-hidden", "32", "32", "--checkpoints", "2", "--eval-episodes", "2", "--validity-states", "10"]
-"""4 chunks of 50 updates, a snapshot after every second one (updates 100 and 200)."""
+SMALL += ["--td3bc.num-updates", "200", "--td3bc.chunk-updates", "50"]
+SMALL += ["--td3bc.critic-hidden", "64", "64", "--td3bc.actor-hidden", "32", "32"]
+"""4 chunks of 50 updates, a snapshot after every second one (updates 100 and 200); the preset's TD3+BC trained beside
+the critic runs 50 of its updates in each chunk, and resumes with it."""
 
 KILLS = ("kill-after-save:2", "kill-during:3")
 """A kill right after chunk 2's checkpoint (the first snapshot is in it), then one while chunk 3 computes."""

@@ -239,6 +239,8 @@ def test_cli_data_and_train(root, tmp_path, capsys):
         "--cql.actor-hidden",
         "32",
         "32",
+        *["--td3bc.num-updates", "200", "--td3bc.chunk-updates", "100"],  # the TD3+BC trained beside (the preset's)
+        *["--td3bc.critic-hidden", "64", "64", "--td3bc.actor-hidden", "32", "32"],
     ]
     assert main(args + small + ["--eval-episodes", "2", "--validity-states", "10", "--checkpoints", "2"]) == 0
     assert (out / "report.md").exists() and isinstance(barrax.load(out), offline.SvfOfflineRun)

@@ -34,10 +34,7 @@ BUDGETS: dict[str, dict[str, dict[str, Any]]] = {"hopper": _MUJOCO, "walker2d": 
 """Per system and budget, the changes to the generic budget (`barrax.svf.offline.BUDGETS`): the shipped MuJoCo
 systems train on the `barrax data make` dataset of the budget's own size, with 2x256 nets and rl-cbf-2's actor
 learning rate at `quick` and `standard` (rl-cbf-2's sizes; docs/notes/svf-offline-results.md), TD3+BC's actors
-trained beside the CQL critic as fallback candidates (`fallback_learners`: CQL's own actor lasts 160-300 steps alone
-after these budgets, TD3+BC's 450-1000; docs/notes/svf-offline.md, "Issue 48", fallback learners), and so fewer
-updates than the generic budget. Sizes from the measured cost of a `quick` cell (2 members x 3 seeds, one core):
-2,000 CQL updates 544 s, 5,000 TD3+BC updates beside them 134 s more, then about 5 minutes of selection and
-evaluation episodes: `quick` is about 12 minutes per cell, and `standard`'s 4,000 CQL and 20,000 TD3+BC updates are
-about 27 minutes of training on one core, sized for at most 30 minutes per cell on 2 cores (not measured end to
-end)."""
+trained beside the CQL critic as fallback candidates (`fallback_learners`: within these budgets CQL's actor learns no
+gait, TD3+BC's does), and so fewer updates than the generic budget: `quick` is about 12 minutes per cell on one core,
+and `standard` is sized from the measured per-update costs for at most 30 minutes per cell on 2 cores
+(docs/notes/svf-offline.md, "Issue 48, fallback learners")."""
