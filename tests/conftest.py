@@ -198,15 +198,17 @@ class OfflineTiny:
         """The `quick` data preset of the tests: 320 transitions per kind from an 800-step behaviour SAC."""
 
     def config(self, cfg, updates: int = 200):
-        """`cfg` with the tests' small learners: `updates` updates, 2 checkpoints, 3 evaluation episodes, and (where
-        `cfg` selects them) 2 selection episodes per candidate, of 3 threshold fractions."""
+        """`cfg` with the tests' small learners: `updates` updates, 2 checkpoints, 3 evaluation episodes, (where
+        `cfg` selects them) 2 selection episodes per candidate, of 3 threshold fractions, and no fallback learner
+        (the tests of that feature ask for one)."""
         from dataclasses import replace
 
         small = {"num_updates": updates, "chunk_updates": updates // 2, "actor_hidden": (32, 32), "critic_hidden": (64, 64)}
         learners = {"cql": replace(cfg.cql, **small), "td3bc": replace(cfg.td3bc, **small)}
         fractions = cfg.threshold_fractions[::3]
         small_eval = {"eval_episodes": 3, "validity_states": 40, "checkpoints": 2}
-        return replace(cfg, **learners, **small_eval, selection_episodes=2, threshold_fractions=fractions)
+        selection = {"selection_episodes": 2, "threshold_fractions": fractions, "fallback_learners": ()}
+        return replace(cfg, **learners, **small_eval, **selection)
 
     def patch(self, mp: pytest.MonkeyPatch) -> None:
         """`quick` means `self.data` and `$BARRAX_DATA` is `self.root` (until `mp` is undone)."""

@@ -501,8 +501,9 @@ def test_members_filter_by_their_least_q_and_the_selection_is_recorded_and_resto
 
 
 def test_fallback_learners_train_beside_the_critic_and_their_actors_are_candidates_saved_and_restored(root, tiny, tmp_path):
-    cfg = replace(tiny(offline.preset("quick", "hopper", "mixed", "cql")), members=1)
-    assert cfg.fallback_learners == ("td3bc",) and offline.preset("quick", "hopper", algo="td3bc").fallback_learners == ()
+    assert offline.preset("quick", "hopper").fallback_learners == ("td3bc",)
+    assert offline.preset("quick", "hopper", algo="td3bc").fallback_learners == ()
+    cfg = replace(tiny(offline.preset("quick", "hopper", "mixed", "cql")), members=1, fallback_learners=("td3bc",))
     res = offline.train(cfg, [0], root)
     alone = offline.train(replace(tiny(offline.preset("quick", "hopper", "mixed", "td3bc")), members=1), [0], root)
     # the TD3+BC beside the critic is the one `algo="td3bc"` trains (same key, data and chunks), and CQL's is untouched
