@@ -375,9 +375,14 @@ def recipe(cfg) -> str:
     )
 
 
+def learner_name(algo: str) -> str:
+    """A learner as the reports name it: CQL, TD3+BC."""
+    return algo.upper().replace("TD3BC", "TD3+BC")
+
+
 def _beside(cfg) -> str:
     """The recipe's words for the fallback learners trained beside the critic, if any."""
-    others = [f"{getattr(cfg, a).num_updates:,}-update {a.upper().replace('TD3BC', 'TD3+BC')}" for a in cfg.others]
+    others = [f"{getattr(cfg, a).num_updates:,}-update {learner_name(a)}" for a in cfg.others]
     if not others:
         return ""
     return f" and those of a {' and a '.join(others)} trained beside each member (its actor and target actor)"

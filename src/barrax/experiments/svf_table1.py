@@ -234,7 +234,7 @@ def _beside_note(cfg) -> str:
     if not cfg.others:
         return ""
     return (
-        f"\n- The fallback may be the actor of a {' or a '.join(a.upper().replace('TD3BC', 'TD3+BC') for a in cfg.others)} "
+        f"\n- The fallback may be the actor of a {' or a '.join(map(common.learner_name, cfg.others))} "
         "trained beside the critic (`fallback_learners`; the paper falls back on CQL's own actor): within these\n  "
         'budgets CQL\'s actor learns no gait (docs/notes/svf-offline.md, "Issue 48, fallback learners").'
     )
